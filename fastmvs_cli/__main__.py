@@ -1,0 +1,3 @@
+from fastmvs_cli.cli import main
+
+main()

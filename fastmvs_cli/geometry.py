@@ -1,0 +1,99 @@
+"""Pure, batched camera geometry shared by the network, fusion and eval.
+
+Conventions (the only place they are written as formulas):
+
+- ``cam_from_world`` is a 4x4 world-to-camera matrix: ``x_cam = R @ x_world + t``.
+- Camera axes: x right, y down, z forward. Depth is ``z_cam`` (along the optical axis).
+- Pixel (row i, col j) has its centre at ``(u, v) = (j + 0.5, i + 0.5)`` (COLMAP's convention).
+  A point projects to ``u = fx * x / z + cx``, ``v = fy * y / z + cy``.
+- Scaling an image by (sx, sy) (``cv2.resize``, whose samples are pixel centres) scales
+  ``fx, cx`` by sx and ``fy, cy`` by sy exactly; cropping ``x0`` columns / ``y0`` rows from the
+  left / top subtracts them from ``cx`` / ``cy``.
+- ``shape = (H, W)`` (rows, columns); ``size = (W, H)``.
+- ``grid_sample`` is always called with ``align_corners=False``; continuous pixel coordinate u
+  maps to the normalised ``u / W * 2 - 1`` (see :func:`uv_to_grid`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+ArrayLike = np.ndarray | torch.Tensor
+
+
+def scale_intrinsics(K: ArrayLike, sx: float, sy: float | None = None) -> ArrayLike:
+    """K of an image resized by (sx, sy). K: [..., 3, 3] -> [..., 3, 3]."""
+    sy = sx if sy is None else sy
+    out = K.clone() if isinstance(K, torch.Tensor) else np.array(K, dtype=np.float64, copy=True)
+    out[..., 0, :] = out[..., 0, :] * sx
+    out[..., 1, :] = out[..., 1, :] * sy
+    return out
+
+
+def crop_intrinsics(K: ArrayLike, x0: float, y0: float) -> ArrayLike:
+    """K of an image cropped by ``x0`` columns on the left and ``y0`` rows on top."""
+    out = K.clone() if isinstance(K, torch.Tensor) else np.array(K, dtype=np.float64, copy=True)
+    out[..., 0, 2] = out[..., 0, 2] - x0
+    out[..., 1, 2] = out[..., 1, 2] - y0
+    return out
+
+
+def pixel_grid(h: int, w: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """Pixel centres, homogeneous. -> [3, h*w] rows (u, v, 1), u = j + 0.5, v = i + 0.5, row-major."""
+    v, u = torch.meshgrid(
+        torch.arange(h, device=device, dtype=dtype) + 0.5,
+        torch.arange(w, device=device, dtype=dtype) + 0.5,
+        indexing="ij",
+    )
+    return torch.stack([u.reshape(-1), v.reshape(-1), torch.ones_like(u).reshape(-1)])
+
+
+def unproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Back-project every pixel centre. depth: [B, 1, H, W], K: [B, 3, 3] -> xyz_cam [B, 3, H*W]."""
+    b, _, h, w = depth.shape
+    rays = torch.linalg.inv(K) @ pixel_grid(h, w, depth.device, depth.dtype)  # [B, 3, HW]
+    return rays * depth.reshape(b, 1, h * w)
+
+
+def transform(a_from_b: torch.Tensor, xyz_b: torch.Tensor) -> torch.Tensor:
+    """Apply 4x4 transforms. a_from_b: [B, 4, 4], xyz_b: [B, 3, N] -> xyz_a [B, 3, N]."""
+    return a_from_b[:, :3, :3] @ xyz_b + a_from_b[:, :3, 3:4]
+
+
+def project(xyz_cam: torch.Tensor, K: torch.Tensor, eps: float = 1e-8) -> tuple[torch.Tensor, torch.Tensor]:
+    """Perspective projection. xyz_cam: [B, 3, N], K: [B, 3, 3] -> (uv [B, 2, N], z [B, 1, N])."""
+    z = xyz_cam[:, 2:3]
+    p = K @ xyz_cam
+    return p[:, :2] / z.clamp(min=eps), z
+
+
+def uv_to_grid(uv: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """Continuous pixel coordinates to grid_sample's [-1, 1] (align_corners=False).
+
+    uv: [B, 2, ...] -> grid [B, ..., 2].
+    """
+    g = torch.stack([uv[:, 0] / w * 2 - 1, uv[:, 1] / h * 2 - 1], dim=-1)
+    return g
+
+
+def sample(image: torch.Tensor, uv: torch.Tensor, padding_mode: str = "zeros") -> torch.Tensor:
+    """Bilinear samples of image at pixel coordinates. image: [B, C, H, W], uv: [B, 2, h, w] -> [B, C, h, w]."""
+    h, w = image.shape[-2:]
+    return F.grid_sample(image, uv_to_grid(uv, h, w), mode="bilinear",
+                         padding_mode=padding_mode, align_corners=False)
+
+
+def camera_centre(cam_from_world: ArrayLike) -> ArrayLike:
+    """World position of the camera centre, C = -R^T t. [..., 4, 4] -> [..., 3]."""
+    R = cam_from_world[..., :3, :3]
+    t = cam_from_world[..., :3, 3:4]
+    if isinstance(R, torch.Tensor):
+        return (-R.transpose(-1, -2) @ t)[..., 0]
+    return (-np.swapaxes(R, -1, -2) @ t)[..., 0]
+
+
+def relative_pose(dst_from_world: torch.Tensor, src_from_world: torch.Tensor) -> torch.Tensor:
+    """dst_from_src = dst_from_world @ inv(src_from_world). [B, 4, 4] each -> [B, 4, 4]."""
+    return dst_from_world @ torch.linalg.inv(src_from_world)
