@@ -1,0 +1,123 @@
+"""Per-view inference: one reference view -> depth and confidence maps on disk.
+
+Files in ``DIR/depth/`` (see :mod:`fastmvs_cli.depth_io`): ``<stem>.pfm`` (refined depth),
+``<stem>.conf.pfm`` (confidence at the same resolution), ``<stem>_cam.txt`` (that map's camera:
+world->camera extrinsic, K at the depth map's resolution, depth range), ``<stem>.png`` (preview:
+coloured depth beside confidence). ``--save-stages`` adds ``<stem>.coarse.pfm`` and
+``<stem>.propagated.pfm``. The refined depth is at half the network input size, so its K is the
+network K scaled by 1/2 (pixel centres at +0.5 make this exact).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from fastmvs_cli import depth_io
+from fastmvs_cli.errors import DepthFileError, ViewError
+from fastmvs_cli.geometry import scale_intrinsics
+
+log = logging.getLogger("fastmvs")
+
+#: Output stages saved with --save-stages: key in the network's outputs -> file suffix.
+STAGE_FILES = {"coarse_depth": ".coarse.pfm", "propagated_depth": ".propagated.pfm"}
+
+
+def resolve_device(name: str) -> torch.device:
+    """'auto' -> CUDA when present else CPU; 'cpu'; 'cuda' / 'cuda:k' (ViewError-free: plain ValueError for typos)."""
+    from fastmvs_cli.errors import FastMVSError
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        raise FastMVSError(f"--device {name!r}: unknown device; use auto, cpu or cuda[:k]") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise FastMVSError(f"--device {name}: CUDA is not available on this machine; use --device cpu")
+    return dev
+
+
+def depth_paths(out_dir: Path, view_name: str) -> dict[str, Path]:
+    """Paths of one view's depth files in ``out_dir`` (the workspace's depth/ folder)."""
+    stem = depth_io.stem_of(view_name)
+    return {
+        "depth": out_dir / f"{stem}.pfm",
+        "conf": out_dir / f"{stem}.conf.pfm",
+        "cam": out_dir / f"{stem}_cam.txt",
+        "preview": out_dir / f"{stem}.png",
+    }
+
+
+def outputs_valid(out_dir: Path, view_name: str) -> bool:
+    """True when this view's depth, confidence and camera files exist and agree in size."""
+    p = depth_paths(out_dir, view_name)
+    if not all(p[k].is_file() for k in ("depth", "conf", "cam")):
+        return False
+    try:
+        d = depth_io.read_pfm(p["depth"])
+        c = depth_io.read_pfm(p["conf"])
+        cam = depth_io.read_cam_txt(p["cam"])
+    except DepthFileError:
+        return False
+    return d.shape == c.shape and cam.num_depth > 0 and np.isfinite(d).all()
+
+
+def depth_camera(plan, depth_shape: tuple[int, int]) -> depth_io.DepthCamera:
+    """Camera of the refined depth map: network K scaled to the depth map's size (exact with +0.5 centres)."""
+    cam = plan.ref.camera
+    h, w = depth_shape
+    K = scale_intrinsics(cam.K, w / cam.width, h / cam.height)
+    r = plan.depth
+    return depth_io.DepthCamera(plan.ref.cam_from_world, K, r.depth_min, r.depth_interval, r.num_depth, r.depth_max)
+
+
+def preview_image(depth: np.ndarray, conf: np.ndarray, dmin: float, dmax: float) -> np.ndarray:
+    """Coloured depth beside confidence, BGR uint8 [h, 2w, 3]. depth, conf: [h, w]."""
+    x = np.clip((depth - dmin) / max(dmax - dmin, 1e-12), 0, 1)
+    dcol = cv2.applyColorMap((255 * (1 - x)).astype(np.uint8), cv2.COLORMAP_TURBO)
+    dcol[~(depth > 0)] = 0
+    ccol = cv2.applyColorMap((255 * np.clip(conf, 0, 1)).astype(np.uint8), cv2.COLORMAP_INFERNO)
+    return np.concatenate([dcol, ccol], axis=1)
+
+
+def write_view_outputs(out_dir: Path, plan, outputs: dict[str, np.ndarray], save_stages: bool = False) -> dict[str, Path]:
+    """Write one view's files atomically (each file: temporary name, then rename). outputs: [h, w] float32 maps."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    p = depth_paths(out_dir, plan.ref.name)
+    depth = outputs["refined_depth"]
+    conf = outputs["confidence"]
+    cam = depth_camera(plan, depth.shape)
+    # The camera file goes last: outputs_valid() needs all three, so a kill mid-way leaves the view "not done".
+    depth_io.write_pfm(p["depth"], depth)
+    depth_io.write_pfm(p["conf"], conf)
+    tmp = depth_io.atomic_path(p["preview"])
+    try:
+        cv2.imwrite(str(tmp), preview_image(depth, conf, cam.depth_min, cam.depth_max))
+        depth_io.commit(tmp, p["preview"])
+    finally:
+        tmp.unlink(missing_ok=True)
+    if save_stages:
+        stem = depth_io.stem_of(plan.ref.name)
+        for key, suffix in STAGE_FILES.items():
+            if key in outputs:
+                p[key] = out_dir / f"{stem}{suffix}"
+                depth_io.write_pfm(p[key], outputs[key])
+    depth_io.write_cam_txt(p["cam"], cam)
+    return p
+
+
+@dataclass
+class DepthResult:
+    """What one view's inference produced."""
+
+    view: str
+    paths: dict[str, Path]
+    seconds: dict[str, float] = field(default_factory=dict)
+    skipped: bool = False
