@@ -84,6 +84,34 @@ class FuseConfig:
     """Neighbours checked per view; None: the view's selected sources."""
 
 
+@dataclass(frozen=True)
+class EvalConfig:
+    """Scores of depth maps and clouds against ground truth (``fastmvs eval``)."""
+
+    rel_thresholds: tuple[float, ...] = (0.005, 0.01, 0.02)
+    """Relative depth errors |d - d_true| / d_true counted as 'within' (0.5 %, 1 %, 2 %)."""
+    thresholds: tuple[float, ...] | None = None
+    """Absolute thresholds in scene units (depth errors, cloud precision/recall/F-score);
+    None: auto_threshold_fractions of the median true depth, rounded to one significant digit."""
+    auto_threshold_fractions: tuple[float, ...] = (0.0015, 0.003, 0.015)
+    """Fractions of the median true depth used when ``thresholds`` is None (DTU, ~650 mm: 1, 2, 10 mm)."""
+    min_track: int = 3
+    """Sparse-point metric: only points observed in at least this many images."""
+    min_confidence: float | None = None
+    """Only depth pixels whose confidence is at least this (None: every valid pixel)."""
+    edge_tolerance: float = 0.05
+    """Bilinear depth samples are trusted only where the four neighbours' depths agree within this
+    relative spread; ground truth beyond it (depth edges) is left out, estimates fall back to nearest."""
+    mesh_samples: int = 1_000_000
+    """Points sampled uniformly on a ground-truth mesh for completeness when no GT cloud is given."""
+    gt_folder: str = "gt"
+    """Ground-truth folder looked for in the project: depth/<stem>.pfm, mesh.ply, points.ply."""
+    mask_folder: str = "masks"
+    """Object-mask folder looked for in the project (one image per view; non-zero = object)."""
+    mask_point_ids_file: str = "points3D_ids_inside_all_masks.txt"
+    """Optional file (project or mask folder's parent) listing the sparse point ids on the object."""
+
+
 def to_dict(cfg: Any) -> dict[str, Any]:
     """JSON-ready dict of a config dataclass (paths as strings)."""
     out = asdict(cfg)
@@ -106,6 +134,7 @@ __all__ = [
     "ViewConfig",
     "NetworkConfig",
     "FuseConfig",
+    "EvalConfig",
     "to_dict",
     "replace_some",
     "field",
