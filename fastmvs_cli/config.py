@@ -82,6 +82,8 @@ class FuseConfig:
     """Geometric filter: keep a pixel when at least this many neighbours are consistent."""
     check_views: int | None = None
     """Neighbours checked per view; None: the view's selected sources."""
+    cache_maps: int = 8
+    """Depth maps kept in memory at once (LRU); raised to the neighbour count + 1 when smaller."""
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,526 @@
+"""Depth-map fusion: photometric and geometric filters of Fast-MVSNet, one coloured PLY.
+
+For every reference view r (depth D_r, confidence C_r, camera K_r, cam_from_world T_r):
+
+1. photometric filter: keep pixels with ``D_r > 0`` and ``C_r >= prob``;
+2. geometric filter: back-project each kept pixel p to X (ref camera frame), project it into each
+   neighbour j (pixel p'), sample the neighbour's depth there and back-project p' to X_j. With
+   z_j the depth of X_j *in the reference camera* (both depths are compared in one frame), the
+   discrepancy is ``f_r * baseline_rj * |1 / D_r(p) - 1 / z_j|`` in pixels of disparity
+   (f_r: reference focal length at the depth-map resolution, baseline: distance between the camera
+   centres). Neighbour j is consistent when it is below ``eta``; p is kept when at least ``views``
+   neighbours are consistent, and its point is the mean of X and the consistent X_j.
+
+Sampling D_j at p': bilinear interpolation of the *inverse* depth, and only where all four taps
+are valid. Inverse depth is affine in (u, v) over a plane, so planar pieces are reproduced
+exactly (nearest sampling costs up to half a pixel of slope, which alone exceeds eta = 0.12 px of
+disparity on slanted surfaces); requiring four valid taps means no depth is invented from holes
+or from the zeros of filtered pixels; at a depth edge the blended value simply fails the test.
+Neighbour maps get the same photometric filter as the reference.
+
+Normals come from the reference depth map (cross product of the one-sided 3D differences along u
+and v, each side picked where the depth changes least, so edges do not bend them), oriented
+towards the camera and rotated to world. Colour is the reference image resized to the depth size.
+
+Memory: per reference view only its neighbours' maps are loaded (an LRU cache of
+``FuseConfig.cache_maps`` maps); the fused points of each view are appended to the output, whose
+size is the only thing that grows with the number of views.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from fastmvs_cli import geometry
+from fastmvs_cli.config import FuseConfig, ViewConfig, to_dict
+from fastmvs_cli.depth_io import DepthCamera, atomic_path, commit, read_cam_txt, read_pfm, stem_of
+from fastmvs_cli.errors import DepthFileError, FastMVSError
+
+log = logging.getLogger("fastmvs")
+
+ImageSource = np.ndarray | Path | str | Callable[[], np.ndarray] | None
+
+
+class FusionError(FastMVSError):
+    """Fusion cannot run with the given inputs or settings."""
+
+
+# --------------------------------------------------------------------------------------------
+# inputs and outputs
+
+
+@dataclass
+class FuseInput:
+    """One view to fuse: its depth-map files (or arrays), colour image and neighbour stems.
+
+    depth: ``Path`` to ``<stem>.pfm`` or float32 [h, w] (0 / non-finite = no depth);
+    conf: ``Path`` to ``<stem>.conf.pfm``, float32 [h, w], or None (all pixels confidence 1);
+    camera: ``Path`` to ``<stem>_cam.txt`` or a :class:`DepthCamera` (K at the depth resolution);
+    image: BGR uint8 [H, W, 3] at any size (resized to [h, w]), a path, a callable returning one,
+    or None (grey); neighbours: stems of the views its pixels are checked against.
+    """
+
+    stem: str
+    depth: Path | np.ndarray
+    conf: Path | np.ndarray | None
+    camera: Path | DepthCamera
+    image: ImageSource = None
+    neighbours: list[str] = field(default_factory=list)
+
+    @classmethod
+    def from_depth_dir(cls, depth_dir: Path, stem: str, image: ImageSource = None,
+                       neighbours: Sequence[str] = ()) -> "FuseInput":
+        """The files ``depth_dir/<stem>.pfm``, ``<stem>.conf.pfm`` and ``<stem>_cam.txt``."""
+        d = Path(depth_dir)
+        return cls(stem, d / f"{stem}.pfm", d / f"{stem}.conf.pfm", d / f"{stem}_cam.txt",
+                   image, list(neighbours))
+
+
+@dataclass
+class ViewStats:
+    """How many pixels of one reference view each filter kept."""
+
+    stem: str
+    pixels: int
+    """Pixels of the depth map (h * w)."""
+    with_depth: int
+    """Pixels with a positive, finite depth."""
+    photometric: int
+    """... of which have confidence >= prob."""
+    geometric: int
+    """... of which are consistent in >= views neighbours (= points fused from this view)."""
+    neighbours: int
+    """Neighbours checked."""
+
+
+@dataclass
+class FusedCloud:
+    """The fused point cloud. xyz, normals: [N, 3] float32 (world); rgb: [N, 3] uint8."""
+
+    xyz: np.ndarray
+    rgb: np.ndarray
+    normals: np.ndarray
+    stats: list[ViewStats]
+    seconds: float = 0.0
+
+    @property
+    def num_points(self) -> int:
+        return int(self.xyz.shape[0])
+
+    def totals(self) -> dict[str, int]:
+        """Summed per-view counts (pixels, with_depth, photometric, geometric)."""
+        keys = ("pixels", "with_depth", "photometric", "geometric")
+        return {k: int(sum(getattr(s, k) for s in self.stats)) for k in keys}
+
+
+@dataclass
+class FuseResult:
+    """What :func:`run_fuse` wrote: the PLY, its settings/statistics JSON and the counts."""
+
+    path: Path
+    json_path: Path
+    cloud_stats: list[ViewStats]
+    totals: dict[str, int]
+    seconds: float
+
+
+# --------------------------------------------------------------------------------------------
+# loading (one view's maps, cached)
+
+
+@dataclass
+class _Maps:
+    depth: torch.Tensor  # [1, 1, h, w] depth, 0 where filtered out (no depth or conf < prob)
+    samplable: torch.Tensor  # [1, 2, h, w] (inverse depth * valid, valid) for bilinear sampling
+    K: torch.Tensor  # [1, 3, 3]
+    cam_from_world: torch.Tensor  # [1, 4, 4]
+    with_depth: int
+
+
+def _load_array(src: Path | np.ndarray, what: str) -> np.ndarray:
+    if isinstance(src, (str, Path)):
+        return read_pfm(Path(src))
+    arr = np.asarray(src, dtype=np.float32)
+    if arr.ndim != 2:
+        raise DepthFileError(f"{what}: expected a [h, w] map, got shape {arr.shape}; pass one map per view")
+    return arr
+
+
+def _load_camera(src: Path | DepthCamera) -> DepthCamera:
+    return read_cam_txt(Path(src)) if isinstance(src, (str, Path)) else src
+
+
+def _name(src, stem: str, what: str) -> str:
+    return str(src) if isinstance(src, (str, Path)) else f"{what} of view {stem}"
+
+
+def _load_maps(item: FuseInput, prob: float, device: torch.device) -> _Maps:
+    depth = _load_array(item.depth, _name(item.depth, item.stem, "depth"))
+    cam = _load_camera(item.camera)
+    h, w = depth.shape
+    if item.conf is None:
+        conf = np.ones_like(depth)
+    else:
+        conf = _load_array(item.conf, _name(item.conf, item.stem, "confidence"))
+        if conf.shape != depth.shape:
+            raise DepthFileError(
+                f"{_name(item.conf, item.stem, 'confidence')}: confidence map is {conf.shape[1]}x{conf.shape[0]} "
+                f"but the depth map is {w}x{h}; delete both and rerun `fastmvs depth` for this view")
+    K = np.asarray(cam.K, dtype=np.float64)
+    if not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0 and np.isfinite(cam.cam_from_world).all()):
+        raise DepthFileError(f"{_name(item.camera, item.stem, 'camera')}: invalid camera (intrinsics or pose); "
+                             "delete it and rerun `fastmvs depth` for this view")
+    d = torch.from_numpy(np.ascontiguousarray(depth)).to(device)
+    c = torch.from_numpy(np.ascontiguousarray(conf)).to(device)
+    has_depth = torch.isfinite(d) & (d > 0)
+    valid = has_depth & (c >= prob)
+    d = torch.where(valid, d, torch.zeros_like(d))
+    inv = torch.where(valid, 1.0 / d.clamp(min=1e-12), torch.zeros_like(d))
+    samplable = torch.stack([inv, valid.to(d.dtype)])[None]  # [1, 2, h, w]
+    return _Maps(
+        depth=d[None, None],
+        samplable=samplable,
+        K=torch.as_tensor(K, dtype=torch.float32, device=device)[None],
+        cam_from_world=torch.as_tensor(cam.cam_from_world, dtype=torch.float32, device=device)[None],
+        with_depth=int(has_depth.sum()),
+    )
+
+
+class _MapCache:
+    """LRU cache of loaded maps, keyed by stem (bounded: never all views at once)."""
+
+    def __init__(self, items: dict[str, FuseInput], prob: float, device: torch.device, size: int):
+        self.items, self.prob, self.device, self.size = items, prob, device, max(1, size)
+        self._maps: OrderedDict[str, _Maps] = OrderedDict()
+        self.loads = 0
+
+    def get(self, stem: str) -> _Maps:
+        if stem in self._maps:
+            self._maps.move_to_end(stem)
+            return self._maps[stem]
+        if stem not in self.items:
+            raise FusionError(f"view {stem!r} is a neighbour but has no depth map input; "
+                              "compute its depth map or leave it out of the neighbour lists")
+        maps = _load_maps(self.items[stem], self.prob, self.device)
+        self.loads += 1
+        self._maps[stem] = maps
+        while len(self._maps) > self.size:
+            self._maps.popitem(last=False)
+        return maps
+
+
+def _load_colour(src: ImageSource, h: int, w: int, stem: str) -> np.ndarray:
+    """RGB uint8 [h, w, 3] from a BGR image of any size (grey when there is none)."""
+    if src is None:
+        return np.full((h, w, 3), 128, np.uint8)
+    if callable(src):
+        img = src()
+    elif isinstance(src, (str, Path)):
+        img = cv2.imread(str(src), cv2.IMREAD_COLOR)
+        if img is None:
+            raise FusionError(f"{src}: cannot read the image of view {stem}; check the file")
+    else:
+        img = src
+    img = np.asarray(img)
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    if img.dtype != np.uint8:
+        img = np.clip(img, 0, 255).astype(np.uint8)
+    if img.shape[:2] != (h, w):
+        img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(img[..., ::-1])
+
+
+# --------------------------------------------------------------------------------------------
+# geometry of one reference view
+
+
+def depth_normals(xyz_cam: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """Per-pixel normals of a depth map, in the camera frame, facing the camera.
+
+    xyz_cam: [3, h, w] back-projected pixels, depth: [h, w] (0 = none) -> normals [3, h, w]
+    (unit; pixels without a usable neighbour get the reversed viewing ray).
+    For u and v, the forward or backward difference is used, whichever has a valid neighbour and
+    the smaller depth change (so an edge between two surfaces does not tilt the normal).
+    """
+    big = torch.finfo(xyz_cam.dtype).max
+
+    def one_sided(dim: int) -> torch.Tensor:
+        n = depth.shape[dim - 1]
+        x, d = xyz_cam, depth
+        fwd = torch.zeros_like(x)
+        bwd = torch.zeros_like(x)
+        fdz = torch.full_like(d, big)
+        bdz = torch.full_like(d, big)
+        sl_a = [slice(None)] * 3
+        sl_b = [slice(None)] * 3
+        sl_a[dim] = slice(1, n)
+        sl_b[dim] = slice(0, n - 1)
+        diff = x[tuple(sl_a)] - x[tuple(sl_b)]  # X(i+1) - X(i)
+        ok = (d[tuple(sl_a[1:])] > 0) & (d[tuple(sl_b[1:])] > 0)
+        dz = torch.where(ok, (d[tuple(sl_a[1:])] - d[tuple(sl_b[1:])]).abs(), torch.full_like(diff[0], big))
+        fwd[tuple(sl_b)] = diff
+        fdz[tuple(sl_b[1:])] = dz
+        bwd[tuple(sl_a)] = diff
+        bdz[tuple(sl_a[1:])] = dz
+        use_fwd = fdz <= bdz
+        return torch.where(use_fwd[None], fwd, bwd), torch.minimum(fdz, bdz) < big
+
+    du, ok_u = one_sided(2)
+    dv, ok_v = one_sided(1)
+    n = torch.cross(du, dv, dim=0)
+    norm = n.norm(dim=0)
+    ray = -xyz_cam / xyz_cam.norm(dim=0, keepdim=True).clamp(min=1e-12)
+    good = ok_u & ok_v & (norm > 0)
+    n = torch.where(good[None], n / norm.clamp(min=1e-30), ray)
+    facing = (n * xyz_cam).sum(0) > 0  # pointing away from the camera -> flip
+    return torch.where(facing[None], -n, n)
+
+
+def _fuse_reference(ref: _Maps, neighbours: list[_Maps], config: FuseConfig):
+    """Filter and fuse one reference view.
+
+    Returns (xyz_world [N, 3], normals_world [N, 3], flat pixel indices [N], photometric count).
+    """
+    _, _, h, w = ref.depth.shape
+    depth = ref.depth[0, 0]
+    xyz_all = geometry.unproject(ref.depth, ref.K)[0]  # [3, h*w], camera frame
+    keep_photo = (depth > 0).reshape(-1)
+    idx = torch.nonzero(keep_photo).squeeze(1)  # [N]
+    x_ref = xyz_all[:, idx][None]  # [1, 3, N]
+    d_ref = depth.reshape(-1)[idx]  # [N]
+    n_photo = int(idx.numel())
+    f_ref = 0.5 * (ref.K[0, 0, 0] + ref.K[0, 1, 1])
+    c_ref = geometry.camera_centre(ref.cam_from_world)  # [1, 3]
+
+    count = torch.zeros_like(d_ref, dtype=torch.int32)
+    acc = x_ref[0].clone()  # [3, N] sum of the reference point and consistent neighbour points
+    for nb in neighbours:
+        _, _, hj, wj = nb.depth.shape
+        j_from_ref = geometry.relative_pose(nb.cam_from_world, ref.cam_from_world)  # [1, 4, 4]
+        x_j = geometry.transform(j_from_ref, x_ref)  # [1, 3, N]
+        uv_j, z_j = geometry.project(x_j, nb.K)  # [1, 2, N], [1, 1, N]
+        taps = geometry.sample(nb.samplable, uv_j[:, :, None, :])[0, :, 0]  # [2, N]
+        inv_j, wsum = taps[0], taps[1]
+        ok = (z_j[0, 0] > 0) & (wsum > 1.0 - 1e-4) & (inv_j > 0)
+        d_j = 1.0 / inv_j.clamp(min=1e-30)  # interpolated inverse depth -> depth
+        rays_j = torch.linalg.inv(nb.K[0]) @ torch.cat([uv_j[0], torch.ones_like(uv_j[0, :1])], 0)
+        xj_cam = rays_j * d_j  # [3, N] neighbour's surface point, its camera frame
+        ref_from_j = torch.linalg.inv(j_from_ref)
+        xj_ref = geometry.transform(ref_from_j, xj_cam[None])[0]  # [3, N]
+        z_ref = xj_ref[2]
+        baseline = (geometry.camera_centre(nb.cam_from_world) - c_ref).norm()
+        disc = f_ref * baseline * (1.0 / d_ref - 1.0 / z_ref.clamp(min=1e-12)).abs()
+        cons = ok & (z_ref > 0) & (disc < config.eta)
+        count += cons.to(torch.int32)
+        acc += torch.where(cons[None], xj_ref, torch.zeros_like(xj_ref))
+
+    keep = count >= config.views
+    pts_ref = acc[:, keep] / (1.0 + count[keep].to(acc.dtype))[None]  # [3, M]
+    world_from_ref = torch.linalg.inv(ref.cam_from_world)
+    xyz_world = geometry.transform(world_from_ref, pts_ref[None])[0].T  # [M, 3]
+    normals_cam = depth_normals(xyz_all.reshape(3, h, w), depth).reshape(3, -1)[:, idx[keep]]
+    normals_world = (world_from_ref[0, :3, :3] @ normals_cam).T  # [M, 3]
+    return xyz_world, normals_world, idx[keep], n_photo
+
+
+# --------------------------------------------------------------------------------------------
+# public API
+
+
+def resolve_device(device: str | torch.device | None) -> torch.device:
+    """'auto' / None: CUDA when present, else CPU; otherwise the named torch device."""
+    if device is None or str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise FusionError(f"device {device!r} requested but CUDA is not available; use --device cpu")
+    return dev
+
+
+def check_config(config: FuseConfig) -> None:
+    """Refuse settings that cannot work (one-line messages for the CLI)."""
+    if not config.eta > 0:
+        raise FusionError(f"--eta must be > 0 (got {config.eta})")
+    if config.views < 0:
+        raise FusionError(f"--views must be >= 0 (got {config.views})")
+    if not 0 <= config.prob <= 1:
+        raise FusionError(f"--prob must be in [0, 1] (got {config.prob})")
+    if config.check_views is not None and config.check_views < 1:
+        raise FusionError(f"--check-views must be >= 1 (got {config.check_views})")
+
+
+def fuse_views(items: Sequence[FuseInput], config: FuseConfig = FuseConfig(),
+               device: str | torch.device | None = "cpu", refs: Sequence[str] | None = None,
+               progress: Callable[[ViewStats], None] | None = None) -> FusedCloud:
+    """Fuse depth maps into one point cloud (no Scene needed).
+
+    items: all views that may be used (as reference or neighbour); refs: stems fused as reference
+    views (default: all items, in order). Each reference's neighbours are its ``neighbours``
+    stems; a pixel needs ``config.views`` consistent ones. ``progress`` is called after each view.
+    """
+    check_config(config)
+    dev = resolve_device(device)
+    by_stem = {it.stem: it for it in items}
+    if len(by_stem) != len(items):
+        raise FusionError("two fusion inputs share a stem; stems must be unique")
+    refs = [it.stem for it in items] if refs is None else list(refs)
+    max_nb = max((len(by_stem[s].neighbours) for s in refs if s in by_stem), default=0)
+    cache = _MapCache(by_stem, config.prob, dev, max(config.cache_maps, max_nb + 1))
+    t0 = time.perf_counter()
+    xyz_parts, rgb_parts, nrm_parts, stats = [], [], [], []
+    with torch.no_grad():
+        for stem in refs:
+            if stem not in by_stem:
+                raise FusionError(f"reference view {stem!r} has no depth map input")
+            item = by_stem[stem]
+            nb_stems = [s for s in item.neighbours if s != stem]
+            ref = cache.get(stem)
+            nbs = [cache.get(s) for s in nb_stems]
+            xyz, nrm, pix, n_photo = _fuse_reference(ref, nbs, config)
+            _, _, h, w = ref.depth.shape
+            rgb = _load_colour(item.image, h, w, stem).reshape(-1, 3)[pix.cpu().numpy()]
+            xyz_parts.append(xyz.cpu().numpy().astype(np.float32))
+            nrm_parts.append(nrm.cpu().numpy().astype(np.float32))
+            rgb_parts.append(rgb)
+            st = ViewStats(stem, h * w, ref.with_depth, n_photo, int(xyz.shape[0]), len(nbs))
+            stats.append(st)
+            log.info("fuse %s: %d with depth, %d photometric, %d geometric (%d neighbours)",
+                     stem, st.with_depth, st.photometric, st.geometric, st.neighbours)
+            if progress is not None:
+                progress(st)
+    cat = (lambda parts, dt: np.concatenate(parts, 0) if parts else np.zeros((0, 3), dt))
+    return FusedCloud(cat(xyz_parts, np.float32), cat(rgb_parts, np.uint8), cat(nrm_parts, np.float32),
+                      stats, time.perf_counter() - t0)
+
+
+PLY_PROPERTIES = ("x", "y", "z", "nx", "ny", "nz", "red", "green", "blue")
+
+
+def ply_header(path: Path) -> tuple[str, int, list[str]]:
+    """(format, vertex count, vertex property names) of a PLY file's header."""
+    with open(path, "rb") as fh:
+        if fh.readline().strip() != b"ply":
+            raise FusionError(f"{path}: not a PLY file")
+        fmt, count, props, in_vertex = "", 0, [], False
+        for raw in fh:
+            line = raw.decode("ascii", "replace").split()
+            if not line:
+                continue
+            if line[0] == "format":
+                fmt = line[1]
+            elif line[0] == "element":
+                in_vertex = line[1] == "vertex"
+                if in_vertex:
+                    count = int(line[2])
+            elif line[0] == "property" and in_vertex:
+                props.append(line[-1])
+            elif line[0] == "end_header":
+                break
+    return fmt, count, props
+
+
+def write_ply(path: Path, cloud: FusedCloud) -> Path:
+    """Binary PLY with x y z nx ny nz (float) red green blue (uchar), via open3d, atomically."""
+    import open3d as o3d
+
+    path = Path(path)
+    tmp = atomic_path(path)
+    try:
+        pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(cloud.xyz, np.float32)))
+        pcd.point.normals = o3d.core.Tensor(np.ascontiguousarray(cloud.normals, np.float32))
+        pcd.point.colors = o3d.core.Tensor(np.ascontiguousarray(cloud.rgb, np.uint8))
+        if not o3d.t.io.write_point_cloud(str(tmp), pcd, write_ascii=False, compressed=False):
+            raise FusionError(f"{path}: open3d could not write the point cloud; check the folder is writable")
+        fmt, count, props = ply_header(tmp)
+        if not fmt.startswith("binary") or count != cloud.num_points or not set(PLY_PROPERTIES) <= set(props):
+            raise FusionError(f"{path}: the written PLY lacks binary x/y/z/normals/colours ({fmt}, {props})")
+        commit(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def write_json(path: Path, data: dict) -> None:
+    tmp = atomic_path(Path(path))
+    try:
+        tmp.write_text(json.dumps(data, indent=2))
+        commit(tmp, Path(path))
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def neighbour_stems(scene, config: FuseConfig, view_config: ViewConfig = ViewConfig()) -> dict[str, list[str]]:
+    """Neighbours per view stem: the planned sources, or the ``check_views`` best-scored views."""
+    from fastmvs_cli import views as views_mod
+
+    if config.check_views is None:
+        plans = views_mod.plan_views(scene, view_config)
+        return {stem_of(p.ref.name): [stem_of(v.name) for v, _ in p.sources] for p in plans}
+    scores = np.asarray(views_mod.view_scores(scene, view_config))
+    out = {}
+    for i, v in enumerate(scene.views):
+        order = [j for j in np.argsort(-scores[i], kind="stable") if j != i and scores[i, j] > 0]
+        out[stem_of(v.name)] = [stem_of(scene.views[j].name) for j in order[:config.check_views]]
+    return out
+
+
+def scene_inputs(scene, depth_dir: Path, neighbours: dict[str, list[str]]) -> list[FuseInput]:
+    """A FuseInput per registered view of ``scene``: its depth files, lazily loaded colour image."""
+    items = []
+    for v in scene.views:
+        stem = stem_of(v.name)
+        items.append(FuseInput.from_depth_dir(depth_dir, stem, image=(lambda v=v: scene.load_image(v)),
+                                              neighbours=neighbours.get(stem, [])))
+    return items
+
+
+def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = None,
+             device: str | torch.device | None = "auto", view_config: ViewConfig = ViewConfig(),
+             views: Sequence[str] | None = None,
+             progress: Callable[[ViewStats], None] | None = None) -> FuseResult:
+    """Fuse ``WORKSPACE/depth/`` into ``WORKSPACE/fused.ply`` (+ ``fused.json``: settings, counts).
+
+    workspace: default ``scene.workspace``; views: image names (or stems) used as reference views
+    (default all registered views). Missing or corrupt depth files raise DepthFileError before the
+    PLY is touched (it is written to a temporary name and renamed).
+    """
+    check_config(config)
+    ws = Path(workspace) if workspace is not None else Path(scene.workspace)
+    depth_dir = ws / "depth"
+    if not depth_dir.is_dir():
+        raise DepthFileError(f"{depth_dir}: no depth maps folder; run `fastmvs depth` first (or pass --output)")
+    nbs = neighbour_stems(scene, config, view_config)
+    items = scene_inputs(scene, depth_dir, nbs)
+    refs = None if views is None else [stem_of(str(v)) for v in views]
+    cloud = fuse_views(items, config, device, refs=refs, progress=progress)
+    if cloud.num_points == 0:
+        raise FusionError(f"no point passed the filters (prob={config.prob}, eta={config.eta}, "
+                          f"views={config.views}); try a larger --eta, fewer --views or a lower --prob")
+    out = write_ply(ws / "fused.ply", cloud)
+    totals = cloud.totals()
+    json_path = ws / "fused.json"
+    write_json(json_path, {
+        "config": to_dict(config), "view_config": to_dict(view_config), "points": cloud.num_points,
+        "totals": totals, "seconds": cloud.seconds, "views": [asdict(s) for s in cloud.stats],
+    })
+    log.info("fused %d points from %d views in %.2f s -> %s", cloud.num_points, len(cloud.stats),
+             cloud.seconds, out)
+    return FuseResult(out, json_path, cloud.stats, totals, cloud.seconds)
+
+
+__all__ = [
+    "FuseInput", "FusedCloud", "FuseResult", "ViewStats", "FusionError", "fuse_views", "run_fuse",
+    "write_ply", "ply_header", "depth_normals", "neighbour_stems", "scene_inputs", "resolve_device",
+    "check_config", "PLY_PROPERTIES",
+]

@@ -1,0 +1,264 @@
+"""Fusion on exact depth maps: an analytic scene (a ground plane and a sphere) seen by a ring of
+hand-placed cameras, its depth maps ray-cast in closed form with the geometry.py conventions."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fastmvs_cli import geometry
+from fastmvs_cli.config import FuseConfig
+from fastmvs_cli.depth_io import DepthCamera, write_cam_txt, write_pfm
+from fastmvs_cli.errors import DepthFileError
+from fastmvs_cli.fusion import (PLY_PROPERTIES, FuseInput, FusionError, depth_normals, fuse_views,
+                                ply_header, write_ply)
+
+# the scene: plane z = PLANE_Z (world up = +z) and a sphere resting on it
+PLANE_Z = -1.0
+SPHERE_C = np.array([0.0, 0.0, 0.0])
+SPHERE_R = 1.0
+H, W = 64, 80  # depth-map size
+
+
+def look_at(centre: np.ndarray, target: np.ndarray, up=np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+    """cam_from_world [4, 4] of a camera at ``centre`` looking at ``target`` (x right, y down, z forward)."""
+    z = target - centre
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, up)
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ centre
+    return T
+
+
+def ring_cameras(n: int = 6, radius: float = 5.0, height: float = 2.0, spread_deg: float = 60.0):
+    """n cameras on an arc around the sphere, all looking at it. -> (K [3,3], [n, 4, 4])."""
+    K = np.array([[70.0, 0, W / 2], [0, 70.0, H / 2], [0, 0, 1]])
+    angles = np.deg2rad(np.linspace(-spread_deg / 2, spread_deg / 2, n))
+    poses = [look_at(np.array([radius * np.cos(a), radius * np.sin(a), height]), np.array([0, 0, -0.3]))
+             for a in angles]
+    return K, np.stack(poses)
+
+
+def raycast(K: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
+    """Exact z-depth [H, W] float32 of plane + sphere at every pixel centre (0: no surface)."""
+    rays = (np.linalg.inv(K) @ geometry.pixel_grid(H, W, dtype=torch.float64).numpy())  # [3, HW], z = 1
+    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
+    c = R @ SPHERE_C + t  # sphere centre, camera frame
+    a = (rays ** 2).sum(0)
+    b = -2 * (rays * c[:, None]).sum(0)
+    cc = c @ c - SPHERE_R ** 2
+    disc = b * b - 4 * a * cc
+    s_sphere = np.where(disc >= 0, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), np.inf)
+    s_sphere = np.where(s_sphere > 0, s_sphere, np.inf)
+    n = R @ np.array([0.0, 0.0, 1.0])  # plane normal in the camera frame
+    d = n @ (R @ np.array([0, 0, PLANE_Z]) + t)  # n . x = d on the plane
+    denom = n @ rays
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_plane = np.where(np.abs(denom) > 1e-12, d / denom, np.inf)
+    s_plane = np.where(s_plane > 0, s_plane, np.inf)
+    s = np.minimum(s_sphere, s_plane)
+    s = np.where(s < 40.0, s, 0.0)  # far plane: nothing beyond (leaves invalid pixels above the horizon)
+    return s.reshape(H, W).astype(np.float32)
+
+
+def surface_distance(xyz: np.ndarray) -> np.ndarray:
+    """Distance of world points [N, 3] to the nearest of plane and sphere."""
+    d_plane = np.abs(xyz[:, 2] - PLANE_Z)
+    d_sphere = np.abs(np.linalg.norm(xyz - SPHERE_C, axis=1) - SPHERE_R)
+    return np.minimum(d_plane, d_sphere)
+
+
+def texture(K: np.ndarray, cam_from_world: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """BGR uint8 [2H, 2W, 3] image: a world-space checkerboard (an image larger than the depth map)."""
+    xyz = geometry.unproject(torch.from_numpy(depth.astype(np.float64))[None, None],
+                             torch.from_numpy(K)[None])[0].numpy()
+    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
+    xw = (R.T @ (xyz - t[:, None])).T
+    chk = ((np.floor(xw[:, 0] * 2) + np.floor(xw[:, 1] * 2) + np.floor(xw[:, 2] * 2)) % 2).reshape(H, W)
+    img = np.stack([60 + 150 * chk, 100 + 0 * chk, 200 - 150 * chk], -1).astype(np.uint8)
+    img[depth <= 0] = 0
+    return np.repeat(np.repeat(img, 2, 0), 2, 1)
+
+
+def analytic_inputs(n: int = 6, noise: dict[int, float] | None = None, seed: int = 0):
+    """FuseInputs of the analytic scene; every view's neighbours are all the others.
+
+    noise: {view index: relative std} multiplicative Gaussian noise on that view's depth.
+    """
+    K, poses = ring_cameras(n)
+    rng = np.random.default_rng(seed)
+    items = []
+    stems = [f"v{i:02d}" for i in range(n)]
+    for i in range(n):
+        d = raycast(K, poses[i])
+        img = texture(K, poses[i], d)
+        if noise and i in noise:
+            d = np.where(d > 0, d * (1 + noise[i] * rng.standard_normal(d.shape)), 0).astype(np.float32)
+        items.append(FuseInput(stems[i], d, np.ones_like(d), DepthCamera(poses[i], K, 1.0, 0.1, 96, 10.5),
+                               img, [s for s in stems if s != stems[i]]))
+    return items
+
+
+def write_depth_dir(items: list[FuseInput], depth_dir: Path) -> list[FuseInput]:
+    """Write the inputs as a workspace depth/ folder and return file-based inputs for it."""
+    out = []
+    for it in items:
+        write_pfm(depth_dir / f"{it.stem}.pfm", it.depth)
+        write_pfm(depth_dir / f"{it.stem}.conf.pfm", it.conf)
+        write_cam_txt(depth_dir / f"{it.stem}_cam.txt", it.camera)
+        out.append(FuseInput.from_depth_dir(depth_dir, it.stem, it.image, it.neighbours))
+    return out
+
+
+DEVICE = "cpu"
+
+
+def test_raycast_fixture_is_exact():
+    """The fixture itself: back-projected GT pixels lie on the analytic surface."""
+    K, poses = ring_cameras(3)
+    d = raycast(K, poses[1])
+    assert (d > 0).mean() > 0.5 and (d == 0).any()
+    xyz = geometry.unproject(torch.from_numpy(d.astype(np.float64))[None, None], torch.from_numpy(K)[None])[0]
+    m = torch.from_numpy(d.reshape(-1) > 0)
+    xw = geometry.transform(torch.linalg.inv(torch.from_numpy(poses[1]))[None], xyz[:, m][None])[0].T.numpy()
+    assert surface_distance(xw).max() < 1e-5 * 10
+
+
+def test_fused_gt_depth_lies_on_surface():
+    items = analytic_inputs()
+    cloud = fuse_views(items, FuseConfig(eta=0.12, views=3), DEVICE)
+    tot = cloud.totals()
+    assert tot["photometric"] == tot["with_depth"]  # confidence 1 everywhere
+    # most valid pixels are seen consistently by >= 3 of the 5 other views
+    assert cloud.num_points > 0.6 * tot["with_depth"], tot
+    dist = surface_distance(cloud.xyz.astype(np.float64))
+    pixel_footprint = 5.0 / 70.0  # ~depth / focal: one pixel on the surface
+    # exact on the plane (inverse depth interpolates exactly there); on the sphere the bilinear
+    # chord error (second order); a few points at occlusion edges blend two surfaces slightly
+    assert np.median(dist) < 1e-4 * pixel_footprint, np.percentile(dist, [50, 99, 100])
+    assert np.percentile(dist, 99) < 0.05 * pixel_footprint, np.percentile(dist, [50, 99, 100])
+    assert dist.max() < 0.25 * pixel_footprint, np.percentile(dist, [50, 99, 100])
+    # normals: unit, close to the analytic normal and facing the cameras
+    assert np.allclose(np.linalg.norm(cloud.normals, axis=1), 1, atol=1e-4)
+    on_plane = np.abs(cloud.xyz[:, 2] - PLANE_Z) < 1e-3
+    on_sphere = ~on_plane
+    n_true = np.where(on_plane[:, None], np.array([0, 0, 1.0]),
+                      (cloud.xyz - SPHERE_C) / np.linalg.norm(cloud.xyz - SPHERE_C, axis=1, keepdims=True))
+    cos = (cloud.normals * n_true).sum(1)
+    assert np.median(cos[on_plane]) > 0.999 and np.median(cos[on_sphere]) > 0.99
+    assert np.percentile(cos, 5) > 0.9
+    # colours come from the reference image: the two checker colours only (red channel 200 or 50)
+    assert set(np.unique(cloud.rgb[:, 0])) <= {50, 200} and len(np.unique(cloud.rgb[:, 0])) == 2
+
+
+def test_more_tolerant_settings_never_give_fewer_points():
+    items = analytic_inputs(noise={i: 0.002 for i in range(6)}, seed=1)
+    by_eta = [fuse_views(items, FuseConfig(eta=e, views=3), DEVICE).num_points for e in (0.05, 0.12, 0.5, 2.0, 8.0)]
+    assert all(a <= b for a, b in zip(by_eta, by_eta[1:])), by_eta
+    assert by_eta[-1] > 1.5 * by_eta[0], by_eta  # the setting matters on noisy maps
+    by_v = [fuse_views(items, FuseConfig(eta=0.5, views=v), DEVICE).num_points for v in (0, 1, 2, 3, 4, 5)]
+    assert all(a >= b for a, b in zip(by_v, by_v[1:])), by_v
+    assert by_v[0] > by_v[-1]
+    # V = 0 keeps every pixel with a depth
+    assert by_v[0] == sum(int((it.depth > 0).sum()) for it in items)
+
+
+def test_noisy_view_is_rejected_by_geometric_filter():
+    clean = fuse_views(analytic_inputs(), FuseConfig(eta=0.12, views=2), DEVICE)
+    noisy = fuse_views(analytic_inputs(noise={2: 0.05}), FuseConfig(eta=0.12, views=2), DEVICE)
+    c = {s.stem: s.geometric for s in clean.stats}
+    n = {s.stem: s.geometric for s in noisy.stats}
+    # 5 % depth noise (about 0.4-2 px of disparity here): most of that view's pixels are
+    # inconsistent with its neighbours (those kept are the ones whose noise happened to be tiny)
+    assert n["v02"] < 0.25 * c["v02"], (n["v02"], c["v02"])
+    # the other views lose at most the pixels that needed v02 as one of their two consistent views
+    for s in c:
+        if s != "v02":
+            assert n[s] > 0.85 * c[s], (s, n[s], c[s])
+    # and what the noisy view still contributes lies near the surface (the average with neighbours)
+    assert np.percentile(surface_distance(noisy.xyz.astype(np.float64)), 95) < 0.02
+
+
+def test_photometric_filter_drops_low_confidence():
+    items = analytic_inputs(4)
+    conf = np.ones((H, W), np.float32)
+    conf[:, : W // 2] = 0.1  # left half unconfident
+    items[0] = replace(items[0], conf=conf)
+    cloud = fuse_views(items, FuseConfig(prob=0.2, eta=0.12, views=1), DEVICE)
+    st = {s.stem: s for s in cloud.stats}
+    left_valid = int((items[0].depth[:, : W // 2] > 0).sum())
+    assert st["v00"].photometric == st["v00"].with_depth - left_valid
+    assert fuse_views(items, FuseConfig(prob=0.05, eta=0.12, views=1), DEVICE).stats[0].photometric == st["v00"].with_depth
+
+
+def test_depth_normals_plane_and_edges():
+    """A tilted plane: normals from the depth gradient equal the plane normal, facing the camera."""
+    K = torch.tensor([[50.0, 0, 20], [0, 50.0, 15], [0, 0, 1]])[None]
+    n_true = torch.tensor([0.3, -0.2, -1.0])
+    n_true = n_true / n_true.norm()
+    rays = torch.linalg.inv(K[0]) @ geometry.pixel_grid(30, 40)
+    depth = (-4.0 / (n_true @ rays)).reshape(30, 40)  # plane n.x = -4 (in front: n.x<0 side faces camera)
+    depth[10:14, 10:14] = 0  # a hole
+    xyz = geometry.unproject(depth[None, None], K)[0].reshape(3, 30, 40)
+    n = depth_normals(xyz, depth)
+    good = depth > 0
+    cos = (n.permute(1, 2, 0)[good] @ n_true)
+    assert cos.min() > 0.9999
+
+
+def test_ply_written_binary_with_all_properties(tmp_path):
+    import open3d as o3d
+
+    items = analytic_inputs(4)
+    cloud = fuse_views(items, FuseConfig(views=2), DEVICE)
+    path = write_ply(tmp_path / "fused.ply", cloud)
+    fmt, count, props = ply_header(path)
+    assert fmt.startswith("binary") and count == cloud.num_points
+    assert [p for p in props if p in PLY_PROPERTIES] == list(PLY_PROPERTIES)
+    back = o3d.t.io.read_point_cloud(str(path))
+    assert np.allclose(back.point.positions.numpy(), cloud.xyz, atol=1e-5)
+    assert np.array_equal(back.point.colors.numpy(), cloud.rgb)
+    assert not [p for p in tmp_path.iterdir() if p.name != "fused.ply"]  # no temporary left
+
+
+def test_files_roundtrip_and_missing_or_corrupt_file_errors(tmp_path):
+    items = analytic_inputs(4)
+    files = write_depth_dir(items, tmp_path / "depth")
+    a = fuse_views(items, FuseConfig(views=2), DEVICE)
+    b = fuse_views(files, FuseConfig(views=2), DEVICE)
+    assert a.num_points == b.num_points and np.allclose(a.xyz, b.xyz, atol=1e-6)
+    (tmp_path / "depth" / "v02.pfm").write_bytes(b"PF\n80 64\n-1\n garbage")
+    with pytest.raises(DepthFileError, match=r"v02\.pfm.*rerun `fastmvs depth`"):
+        fuse_views(files, FuseConfig(views=2), DEVICE)
+    (tmp_path / "depth" / "v02.pfm").unlink()
+    with pytest.raises(DepthFileError, match=r"v02\.pfm.*missing"):
+        fuse_views(files, FuseConfig(views=2), DEVICE)
+    write_pfm(tmp_path / "depth" / "v02.pfm", items[2].depth)
+    (tmp_path / "depth" / "v01_cam.txt").write_text("extrinsic\n1 0 0\n")
+    with pytest.raises(DepthFileError, match=r"v01_cam\.txt"):
+        fuse_views(files, FuseConfig(views=2), DEVICE)
+
+
+def test_bad_settings_refused():
+    items = analytic_inputs(3)
+    for cfg in (FuseConfig(eta=0), FuseConfig(prob=1.5), FuseConfig(views=-1), FuseConfig(check_views=0)):
+        with pytest.raises(FusionError):
+            fuse_views(items, cfg, DEVICE)
+
+
+def test_bounded_cache_gives_same_cloud():
+    items = analytic_inputs(6)
+    for it in items:  # only the next two views as neighbours, so a small cache must evict
+        i = int(it.stem[1:])
+        it.neighbours = [f"v{(i + k) % 6:02d}" for k in (1, 2)]
+    big = fuse_views(items, FuseConfig(views=1, cache_maps=16), DEVICE)
+    small = fuse_views(items, FuseConfig(views=1, cache_maps=1), DEVICE)
+    assert big.num_points == small.num_points and np.array_equal(big.xyz, small.xyz)
