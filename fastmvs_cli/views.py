@@ -1,0 +1,292 @@
+"""Source views and depth hypotheses per reference view.
+
+Source views (MVSNet's score): for views i, j and every sparse point p both observe,
+``theta = angle(C_i - p, C_j - p)`` in degrees and ``score(i, j) = sum_p exp(-(theta - theta0)^2
+/ (2 sigma^2))`` with ``sigma = sigma_low`` for ``theta <= theta0`` and ``sigma_high`` above.
+Computed for all pairs at once over the (view, point) observations (numpy, chunked over points).
+A view's sources are its best-scored views; views with score 0 are never chosen.
+
+Depth range (the rule, with defaults from :class:`~fastmvs_cli.config.ViewConfig`):
+1. z of the sparse points the view observes (z > 0), sorted.
+2. Separated tails are dropped: if the farthest (or nearest) points, at most ``tail_fraction``
+   of them, are separated from the rest by a gap in log-depth wider than both
+   ``log(tail_min_ratio)`` and ``tail_gap`` times the log-depth span of the central 80 %, they
+   are left out (a few far background points must not stretch a fixed set of D planes).
+3. ``depth_min = P(percentile_low) * margin_low`` and ``depth_max = P(percentile_high) *
+   margin_high`` of what is left (COLMAP: 1st/99th percentile x 0.75 / x 1.25; we use 1/99 and
+   0.9 / 1.1, which brackets DTU's objects like DTU's usual 425-935 mm).
+4. Views observing fewer than ``min_points`` points take the rule over the points of their best
+   neighbours (or, failing that, all points) that project into their image, with a warning.
+User overrides (``depth_min``, ``depth_max``, ``depth_interval``, ``num_depth``) replace any part.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from fastmvs_cli.config import ViewConfig
+from fastmvs_cli.errors import ViewError
+from fastmvs_cli.scene import Scene, View
+
+log = logging.getLogger("fastmvs")
+
+#: Pair entries (observation x observation of one point) handled at once by view_scores.
+_PAIR_CHUNK = 4_000_000
+
+
+@dataclass(frozen=True)
+class DepthRange:
+    """Depth hypotheses d_k = depth_min + k * depth_interval, k = 0 .. num_depth - 1."""
+
+    depth_min: float
+    depth_interval: float
+    num_depth: int
+    depth_max: float  # depth_min + (num_depth - 1) * depth_interval
+    origin: str = "points"  # 'points' (own sparse points), 'neighbours', 'fixed' (all given by the user)
+    num_points: int = 0  # sparse points the automatic part was computed from
+
+    def values(self) -> np.ndarray:
+        """[D] float64 hypotheses."""
+        return self.depth_min + self.depth_interval * np.arange(self.num_depth, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class ViewPlan:
+    """A reference view, its source views (best first, with their scores) and its depth hypotheses."""
+
+    ref: View
+    sources: list[tuple[View, float]]
+    depth: DepthRange
+
+    @property
+    def views(self) -> list[View]:
+        """Reference first, then the sources."""
+        return [self.ref] + [v for v, _ in self.sources]
+
+
+# --- source views --------------------------------------------------------------------------------
+
+
+def _observations(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """(view index [M], point index [M]) of every distinct observation, sorted by point."""
+    vi = np.concatenate([np.full(len(v.point3D_ids), k, dtype=np.int64) for k, v in enumerate(scene.views)])
+    ids = np.concatenate([v.point3D_ids for v in scene.views]).astype(np.int64)
+    pi = np.searchsorted(scene.point_ids, ids)
+    pi = np.clip(pi, 0, max(len(scene.point_ids) - 1, 0))
+    ok = scene.point_ids[pi] == ids if len(scene.point_ids) else np.zeros(len(ids), bool)
+    vi, pi = vi[ok], pi[ok]
+    key = np.unique(pi * len(scene.views) + vi)  # sorted by point, then view; duplicates gone
+    return key % len(scene.views), key // len(scene.views)
+
+
+def view_scores(scene: Scene, config: ViewConfig = ViewConfig()) -> np.ndarray:
+    """MVSNet view-selection scores [V, V] (symmetric, zero diagonal), index = position in scene.views."""
+    ck = ("scores", config.theta0, config.sigma_low, config.sigma_high)
+    if ck in scene._cache:
+        return scene._cache[ck]
+    V = len(scene.views)
+    centres = np.stack([v.centre for v in scene.views])  # [V, 3]
+    vi, pi = _observations(scene)  # [M]
+    rays = centres[vi] - scene.points_xyz[pi]  # [M, 3] point -> camera centre
+    rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+    counts = np.bincount(pi, minlength=len(scene.point_ids))  # [N] track lengths
+    starts = np.cumsum(counts) - counts  # [N] first observation of each point
+    # every observation a is paired with the later observations b of its point (a < b)
+    n_after = starts[pi] + counts[pi] - np.arange(len(pi)) - 1  # [M]
+    scores = np.zeros(V * V, dtype=np.float64)
+    lo = 0
+    cum = np.cumsum(n_after)
+    while lo < len(pi):
+        hi = int(np.searchsorted(cum, (cum[lo - 1] if lo else 0) + _PAIR_CHUNK, side="right"))
+        hi = max(hi, lo + 1)
+        na = n_after[lo:hi]
+        a = np.repeat(np.arange(lo, hi), na)  # [Q]
+        first = np.cumsum(na) - na
+        b = a + 1 + (np.arange(len(a)) - np.repeat(first, na))  # [Q]
+        cos = np.einsum("qk,qk->q", rays[a], rays[b])
+        theta = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        sigma = np.where(theta <= config.theta0, config.sigma_low, config.sigma_high)
+        w = np.exp(-((theta - config.theta0) ** 2) / (2.0 * sigma**2))
+        scores += np.bincount(vi[a] * V + vi[b], weights=w, minlength=V * V)
+        lo = hi
+    S = scores.reshape(V, V)
+    S = S + S.T
+    np.fill_diagonal(S, 0.0)
+    scene._cache[ck] = S
+    return S
+
+
+def select_sources(scene: Scene, ref: View, config: ViewConfig = ViewConfig(),
+                   sources: list[str | int] | None = None) -> list[tuple[View, float]]:
+    """The sources of ``ref``: explicit ones (in the given order) or the ``num_src`` best-scored (score > 0)."""
+    S = view_scores(scene, config)
+    i = scene.index(ref)
+    if sources:
+        out, seen = [], set()
+        for key in sources:
+            v = scene.view(key)
+            if v is ref:
+                raise ViewError(f"--sources: {v.name} is the reference view itself; give other views")
+            if v.image_id in seen:
+                continue
+            seen.add(v.image_id)
+            s = float(S[i, scene.index(v)])
+            if s <= 0:
+                log.warning("source %s shares no well-triangulated points with %s (score 0)", v.name, ref.name)
+            out.append((v, s))
+        return out
+    if config.num_src < 1:
+        raise ViewError(f"--num-src {config.num_src}: need at least one source view")
+    order = np.argsort(-S[i], kind="stable")
+    chosen = [int(j) for j in order[: config.num_src] if S[i, j] > 0 and j != i]
+    return [(scene.views[j], float(S[i, j])) for j in chosen]
+
+
+# --- depth ranges --------------------------------------------------------------------------------
+
+
+def view_depths(scene: Scene, view: View, point_index: np.ndarray | None = None,
+                in_image: bool = False) -> np.ndarray:
+    """z (> 0) in ``view`` of sparse points: those it observes, or the given point indices [K].
+
+    in_image: keep only points that project inside the view's network image.
+    """
+    if point_index is None:
+        point_index = np.searchsorted(scene.point_ids, view.point3D_ids)
+        point_index = point_index[point_index < len(scene.point_ids)]
+    X = scene.points_xyz[point_index]  # [K, 3]
+    T = view.cam_from_world
+    xc = X @ T[:3, :3].T + T[:3, 3]  # [K, 3]
+    z = xc[:, 2]
+    ok = z > 0
+    if in_image:
+        K = view.camera.K
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = K[0, 0] * xc[:, 0] / z + K[0, 1] * xc[:, 1] / z + K[0, 2]
+            v = K[1, 1] * xc[:, 1] / z + K[1, 2]
+        ok &= (u >= 0) & (u < view.camera.width) & (v >= 0) & (v < view.camera.height)
+    return z[ok]
+
+
+def trim_tails(z: np.ndarray, config: ViewConfig = ViewConfig()) -> np.ndarray:
+    """Sorted depths with separated near/far tails (at most tail_fraction each) removed. z: [K] -> [K']."""
+    z = np.sort(np.asarray(z, dtype=np.float64))
+    n = len(z)
+    max_tail = int(np.floor(config.tail_fraction * n))
+    if n < 4 or max_tail < 1:
+        return z
+    lz = np.log(z)
+    core = float(np.percentile(lz, 90) - np.percentile(lz, 10))
+    thr = max(config.tail_gap * core, float(np.log(config.tail_min_ratio)))
+    gaps = np.diff(lz)  # [n-1]; gap k lies between z[k] and z[k+1]
+    k = np.arange(n - 1)
+    far = np.flatnonzero((gaps > thr) & (n - 1 - k <= max_tail))  # points above gap k: n-1-k
+    near = np.flatnonzero((gaps > thr) & (k + 1 <= max_tail))  # points below gap k: k+1
+    hi = int(far[0]) + 1 if len(far) else n
+    lo = int(near[-1]) + 1 if len(near) else 0
+    return z[lo:hi]
+
+
+def robust_range(z: np.ndarray, config: ViewConfig = ViewConfig()) -> tuple[float, float]:
+    """(near, far) of a view from the depths of its sparse points (the module's rule, steps 2-3)."""
+    kept = trim_tails(z, config)
+    lo, hi = np.percentile(kept, [config.percentile_low, config.percentile_high])
+    return float(lo) * config.margin_low, float(hi) * config.margin_high
+
+
+def _neighbour_depths(scene: Scene, view: View, config: ViewConfig) -> np.ndarray:
+    """Depths in ``view`` of the points its best neighbours observe (projecting into its image)."""
+    S = view_scores(scene, config)
+    i = scene.index(view)
+    order = [int(j) for j in np.argsort(-S[i], kind="stable") if S[i, j] > 0 and j != i]
+    if not order:  # no shared points at all: nearest camera centres
+        d = np.linalg.norm(np.stack([v.centre for v in scene.views]) - view.centre, axis=1)
+        order = [int(j) for j in np.argsort(d) if j != i]
+    nb = order[: max(config.num_src, 1)]
+    ids = np.unique(np.concatenate([scene.views[j].point3D_ids for j in nb])) if nb else np.zeros(0, np.int64)
+    idx = np.searchsorted(scene.point_ids, ids)
+    idx = idx[idx < len(scene.point_ids)]
+    z = view_depths(scene, view, idx, in_image=True)
+    if len(z) < config.min_points:
+        z = view_depths(scene, view, np.arange(len(scene.point_ids)), in_image=True)
+    return z
+
+
+def depth_range(scene: Scene, view: View, config: ViewConfig = ViewConfig()) -> DepthRange:
+    """The depth hypotheses of a reference view (automatic range, then the user's overrides)."""
+    D = config.num_depth
+    if D < 8 or D % 8:
+        raise ViewError(f"--num-depth {D}: must be a positive multiple of 8 (e.g. 48 or 96)")
+    dmin, dmax, step = config.depth_min, config.depth_max, config.depth_interval
+    if step is not None and step <= 0:
+        raise ViewError(f"--depth-interval {step}: must be positive")
+    if step is not None and dmin is not None and dmax is not None:
+        raise ViewError("--depth-min, --depth-max and --depth-interval together over-determine the range with "
+                        "--num-depth; give at most two of them")
+    origin, npts = "fixed", 0
+    need_auto = not ((dmin is not None and (dmax is not None or step is not None))
+                     or (dmax is not None and step is not None))
+    if need_auto:
+        z = view_depths(scene, view)
+        origin = "points"
+        if len(z) < config.min_points:
+            log.warning("view %s observes only %d sparse points; taking its depth range from its neighbours",
+                        view.name, len(z))
+            z = _neighbour_depths(scene, view, config)
+            origin = "neighbours"
+            if len(z) < max(2, min(config.min_points, 3)):
+                raise ViewError(f"view {view.name}: too few sparse points in view to find a depth range; "
+                                "pass --depth-min and --depth-max")
+        npts = len(z)
+        auto_min, auto_max = robust_range(z, config)
+    if step is not None:
+        if dmin is None and dmax is not None:
+            dmin = dmax - (D - 1) * step
+        elif dmin is None:
+            dmin = auto_min
+        dmax = dmin + (D - 1) * step
+    else:
+        dmin = auto_min if dmin is None else dmin
+        dmax = auto_max if dmax is None else dmax
+    if not (np.isfinite(dmin) and np.isfinite(dmax)) or dmin <= 0:
+        raise ViewError(f"view {view.name}: depth range {dmin:g}..{dmax:g} is not positive; "
+                        "check --depth-min/--depth-max/--depth-interval")
+    if dmax <= dmin:
+        raise ViewError(f"view {view.name}: depth_max {dmax:g} is not above depth_min {dmin:g}; "
+                        "check --depth-min/--depth-max")
+    step = (dmax - dmin) / (D - 1)
+    return DepthRange(float(dmin), float(step), int(D), float(dmin + (D - 1) * step), origin, npts)
+
+
+# --- plans ---------------------------------------------------------------------------------------
+
+
+def plan_view(scene: Scene, ref: str | int | View, config: ViewConfig = ViewConfig(),
+              sources: list[str | int] | None = None, allow_no_sources: bool = False) -> ViewPlan:
+    """Sources and depth hypotheses of one reference view (by image id or name)."""
+    view = ref if isinstance(ref, View) else scene.view(ref)
+    src = select_sources(scene, view, config, sources)
+    if not src and not allow_no_sources:
+        raise ViewError(f"view {view.name} shares no sparse points with any other view, so it has no source "
+                        "views; pass --sources or skip this view")
+    return ViewPlan(view, src, depth_range(scene, view, config))
+
+
+def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources: bool = False) -> list[ViewPlan]:
+    """Plans of every registered view (views without any source are skipped with a warning,
+    or kept with an empty source list when ``allow_no_sources``)."""
+    plans = []
+    for v in scene.views:
+        p = plan_view(scene, v, config, allow_no_sources=True)
+        if not p.sources and not allow_no_sources:
+            log.warning("view %s has no source views (no shared sparse points); skipped", v.name)
+            continue
+        plans.append(p)
+    return plans
+
+
+__all__ = ["DepthRange", "ViewPlan", "view_scores", "select_sources", "view_depths", "trim_tails",
+           "robust_range", "depth_range", "plan_view", "plan_views"]
