@@ -45,9 +45,18 @@ class ViewConfig:
     percentile_high: float = 99.0
     """High percentile of the view's sparse point depths (COLMAP uses 99)."""
     margin_low: float = 0.9
-    """The near depth is percentile_low * margin_low."""
+    """The near depth is percentile_low * margin_low (COLMAP: 0.75; 0.9/1.1 brackets DTU like its 425-935 mm)."""
     margin_high: float = 1.1
-    """The far depth is percentile_high * margin_high."""
+    """The far depth is percentile_high * margin_high (COLMAP: 1.25)."""
+    tail_fraction: float = 0.1
+    """Before the percentiles, a near or far tail of at most this share of a view's points is dropped
+    when a gap in log-depth separates it from the rest (see tail_gap): a few far background points
+    seen by a view must not stretch its fixed D planes (dtu_scan65: up to 6 % of a view's points)."""
+    tail_gap: float = 1.0
+    """A tail is separated when the log-depth gap exceeds this times the log-depth span of the
+    central 80 % of the view's points (scale-free: wide scenes tolerate wider gaps) ..."""
+    tail_min_ratio: float = 1.2
+    """... and the far/near depth ratio across the gap exceeds this."""
     min_points: int = 10
     """Views observing fewer sparse points get their range from their neighbours (with a warning)."""
     theta0: float = 5.0
