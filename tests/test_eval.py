@@ -207,3 +207,179 @@ def test_pixels_in_same_image_are_the_pixel_centres(shape):
     K = np.array([[20.0, 0, 4.5], [0, 20.0, 3.5], [0, 0, 1]])
     uv = depth_map_pixels_in_image(K, shape, pinhole_img_from_cam(K))
     assert np.allclose(uv[2, 3], [3.5, 2.5]) and uv.shape == (*shape, 2)
+
+
+# --- run_eval on an exact scene: a sphere seen from a ring (no network, no renderer) -------------
+
+SPHERE_R = 1.0
+
+
+def sphere_depth(K: np.ndarray, cam_from_world: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Exact z-depth of the sphere (radius SPHERE_R at the origin) at the pixel centres; 0 = background."""
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64) + 0.5
+    d = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T  # camera rays with z = 1
+    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
+    C = -R.T @ t
+    wv = d @ R  # world directions (R^T d)
+    a = (wv ** 2).sum(-1)
+    b = wv @ C
+    disc = b ** 2 - a * (C @ C - SPHERE_R ** 2)
+    z = (-b - np.sqrt(np.maximum(disc, 0))) / a
+    return np.where(disc > 0, z, 0.0)
+
+
+def sphere_surface_points(n: int, seed: int, around: np.ndarray | None = None, max_deg: float = 180.0) -> np.ndarray:
+    """n points on the sphere, within max_deg of the direction ``around``."""
+    rng = np.random.default_rng(seed)
+    out = []
+    while sum(len(o) for o in out) < n:
+        p = rng.normal(size=(4 * n, 3))
+        p /= np.linalg.norm(p, axis=1, keepdims=True)
+        if around is not None:
+            p = p[p @ around >= np.cos(np.deg2rad(max_deg))]
+        out.append(p)
+    return np.concatenate(out)[:n] * SPHERE_R
+
+
+SPHERE_CAMERA = np.array([[300.0, 0, 161.0], [0, 295.0, 118.5], [0, 0, 1]])  # 320 x 240
+
+
+@pytest.fixture(scope="module")
+def sphere_project(tmp_path_factory):
+    """A COLMAP project of 8 cameras on a 60 degree arc around a sphere, with exact GT depth, mesh and points.
+
+    The sparse points lie on the cap within 30 degrees of the arc's middle, so every camera sees
+    every point (the builder has no occlusion test); the GT points are the part any camera sees.
+    """
+    import open3d as o3d
+    from colmap_builder import CameraSpec, ImageSpec, ring_poses, write_project
+    from fastmvs_cli.depth_io import write_pfm
+
+    root = tmp_path_factory.mktemp("sphere")
+    K = SPHERE_CAMERA
+    cam = CameraSpec(width=320, height=240, params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+    poses = ring_poses(8, arc_deg=60.0)
+    imgs = [ImageSpec(f"view_{k:02d}.png", 0, poses[k]) for k in range(8)]
+    middle = np.array([np.sin(np.deg2rad(30)), 0.0, -np.cos(np.deg2rad(30))])
+    write_project(root, [cam], imgs, sphere_surface_points(400, 3, middle, 30.0), min_track=3)
+    for k, T in enumerate(poses):
+        write_pfm(root / "gt" / "depth" / f"view_{k:02d}.pfm", sphere_depth(K, T, 240, 320).astype(np.float32))
+    mesh = o3d.geometry.TriangleMesh.create_sphere(radius=SPHERE_R, resolution=200)
+    o3d.io.write_triangle_mesh(str(root / "gt" / "mesh.ply"), mesh)
+    centres = np.stack([-T[:3, :3].T @ T[:3, 3] for T in poses])
+    gt = sphere_surface_points(80000, 4)
+    seen = ((gt @ centres.T) > 2.0).any(axis=1)  # p . C > r^2 is in front of the limb; 2: within 60 degrees
+    o3d.io.write_point_cloud(str(root / "gt" / "points.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(gt[seen])))
+    return root
+
+
+def write_estimates(project, workspace, scale: float = 1.0, views: int | None = None) -> None:
+    """Depth maps of the true sphere (times ``scale``) at half the network size, and their fused cloud."""
+    import open3d as o3d
+    from fastmvs_cli.depth_io import DepthCamera, write_cam_txt, write_pfm
+    from fastmvs_cli.scene import load_scene
+
+    scene = load_scene(project, workspace=workspace)
+    pts = []
+    for v in scene.views[:views]:
+        K = scale_intrinsics(v.camera.K, 0.5)
+        h, w = v.camera.height // 2, v.camera.width // 2
+        z = sphere_depth(K, v.cam_from_world, h, w) * scale
+        stem = v.name.rsplit(".", 1)[0]
+        write_pfm(workspace / "depth" / f"{stem}.pfm", z.astype(np.float32))
+        write_pfm(workspace / "depth" / f"{stem}.conf.pfm", np.ones((h, w), np.float32))
+        write_cam_txt(workspace / "depth" / f"{stem}_cam.txt", DepthCamera(v.cam_from_world, K, 2.5, 0.02, 96, 4.4))
+        vv, uu = np.nonzero(z > 0)
+        rays = np.c_[uu + 0.5, vv + 0.5, np.ones(len(uu))] @ np.linalg.inv(K).T * z[vv, uu, None]
+        pts.append((rays - v.cam_from_world[:3, 3]) @ v.cam_from_world[:3, :3])  # camera -> world
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(pts)))
+    o3d.io.write_point_cloud(str(workspace / "fused.ply"), pcd)
+
+
+def test_run_eval_true_estimates_score_perfectly(sphere_project, tmp_path):
+    from fastmvs_cli.config import EvalConfig
+    from fastmvs_cli.eval.run import report_rows, run_eval, write_report
+
+    ws = tmp_path / "ws"
+    write_estimates(sphere_project, ws)
+    rep = run_eval(sphere_project, workspace=ws, config=EvalConfig(thresholds=(0.005, 0.05)))
+    d = rep["depth_vs_gt"]
+    assert d["views"] == 8 and d["count"] > 8 * 3000  # the sphere covers ~ a quarter of each 160x96 map
+    assert d["completeness"] == 1.0 and d["median_rel"] < 1e-4 and d["within_rel"][0.005] == 1.0  # curved: ~1e-5
+    s = rep["depth_vs_sparse"]
+    assert s["count"] > 1000 and s["completeness"] == 1.0 and s["median_rel"] < 1e-4
+    assert s["within_rel"][0.005] > 0.99  # points at the limb fall back to the nearest pixel
+    c = rep["cloud_vs_gt"]
+    # accuracy against the mesh: its chords (1e-4) and float32 files; completeness: the depth-map
+    # pixels are ~0.02 apart on the surface
+    assert c["accuracy_median"] < 5e-4 and c["precision"][0.005] == 1.0 and c["completeness_median"] < 0.02
+    assert c["fscore"][0.05] > 0.99
+    assert rep["cloud_vs_sparse"]["recall"][0.05] == 1.0
+    out = write_report(rep, ws / "eval.json")
+    import json
+
+    back = json.loads(out.read_text())
+    assert back["depth_vs_gt"]["within_rel"]["0.005"] == 1.0 and back["thresholds"] == [0.005, 0.05]
+    assert any(r[1] == "completeness" and r[2] == "100.0 %" for r in report_rows(rep))
+
+
+def test_run_eval_sparse_and_dense_agree_on_a_known_error(sphere_project, tmp_path):
+    from fastmvs_cli.eval.run import run_eval
+
+    ws = tmp_path / "ws"
+    write_estimates(sphere_project, ws, scale=1.01, views=5)
+    rep = run_eval(sphere_project, workspace=ws)
+    d, s = rep["depth_vs_gt"], rep["depth_vs_sparse"]
+    assert d["views"] == 5 and s["views"] == 5
+    assert abs(d["median_rel"] - 0.01) < 1e-4 and abs(s["median_rel"] - 0.01) < 1e-4
+    assert d["within_rel"][0.005] == 0.0 and s["within_rel"][0.005] < 0.01
+    assert abs(d["median_abs"] - s["median_abs"]) < 0.1 * d["median_abs"]
+    # automatic thresholds from the median depth of the sparse points (3 .. 3.3 on this cap)
+    assert 3.0 < rep["median_sparse_depth"] < 3.3
+    assert rep["thresholds"] == list(auto_thresholds(rep["median_sparse_depth"], rep["settings"]["auto_threshold_fractions"]))
+
+
+def test_run_eval_masks_restrict_to_the_object(sphere_project, tmp_path):
+    import cv2
+    from fastmvs_cli.eval.run import run_eval
+
+    ws = tmp_path / "ws"
+    write_estimates(sphere_project, ws)
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for k in range(8):
+        m = np.zeros((240, 320), np.uint8)
+        m[:120] = 255  # the upper half of every image is 'the object': the upper half of the sphere
+        cv2.imwrite(str(masks / f"view_{k:02d}.png"), m)
+    full = run_eval(sphere_project, workspace=ws)
+    rep = run_eval(sphere_project, workspace=ws, mask_dir=masks)
+    d = rep["depth_vs_gt"]
+    ratio = d["reference_count"] / full["depth_vs_gt"]["reference_count"]
+    assert 0.4 < ratio < 0.6 and d["completeness"] == 1.0 and d["median_rel"] < 1e-4
+    assert 0.3 < rep["depth_vs_sparse"]["count"] / full["depth_vs_sparse"]["count"] < 0.7
+    c = rep["cloud_vs_gt"]  # both clouds cut to the visual hull: still complete and accurate
+    assert 0.3 < c["gt_points"] / full["cloud_vs_gt"]["gt_points"] < 0.7 and c["fscore"][0.05] > 0.99
+
+
+def test_run_eval_without_estimates_says_what_to_run(sphere_project, tmp_path):
+    from fastmvs_cli.eval.run import EvalError, run_eval
+
+    with pytest.raises(EvalError, match="fastmvs depth"):
+        run_eval(sphere_project, workspace=tmp_path / "empty")
+
+
+def test_eval_command_prints_a_table_and_writes_json(sphere_project, tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+    from fastmvs_cli.cli import app
+
+    ws = tmp_path / "ws"
+    write_estimates(sphere_project, ws, views=3)
+    res = CliRunner().invoke(app, ["eval", str(sphere_project), "--output", str(ws), "--thresholds", "0.01,0.05"])
+    assert res.exit_code == 0, res.output
+    assert "depth vs GT depth" in res.output and "within 0.5 %" in res.output and "P / R / F @ 0.05" in res.output
+    rep = json.loads((ws / "eval.json").read_text())
+    assert rep["thresholds"] == [0.01, 0.05] and rep["depth_vs_gt"]["views"] == 3
+    res = CliRunner().invoke(app, ["eval", str(sphere_project), "--output", str(ws), "--thresholds", "1,x"])
+    assert res.exit_code != 0 and "--thresholds" in (res.output + str(res.exception))
