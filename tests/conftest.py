@@ -1,0 +1,22 @@
+"""Shared pytest fixtures.
+
+``synthetic_scene``: one small exact synthetic COLMAP project per test session (8 views of an
+object on a table, 320 x 256, seed 0), rendered by ``fastmvs_cli.synthetic.make_scene``. Its image
+ids are deliberately non-contiguous and not in name order (as in dtu_scan65): match views by name
+or by ``scene.image_ids``, never by position + 1. Treat it as read-only (other tests share it).
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from fastmvs_cli.synthetic import SyntheticScene, make_scene
+
+#: Settings of the shared scene (tests may quote them).
+SYNTHETIC_FIXTURE = dict(kind="object", num_views=8, size=(320, 256), seed=0, shuffle_ids=True, texture_size=256)
+
+
+@pytest.fixture(scope="session")
+def synthetic_scene(tmp_path_factory) -> SyntheticScene:
+    """A small, clean, exact synthetic COLMAP project (read-only; shared by the whole session)."""
+    return make_scene(tmp_path_factory.mktemp("synthetic") / "object", **SYNTHETIC_FIXTURE)

@@ -1,0 +1,192 @@
+"""The synthetic data engine writes real, exact COLMAP projects (conventions checked end to end)."""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pycolmap
+import pytest
+import torch
+
+from fastmvs_cli import geometry as G
+from fastmvs_cli.depth_io import stem_of
+from fastmvs_cli.errors import FastMVSError
+from fastmvs_cli.synthetic import load_scene, make_scene
+
+
+def _observations(rec: pycolmap.Reconstruction):
+    """Every observation: (image name, K [3,3], cam_from_world [3,4], keypoint [2], xyz [3])."""
+    for im in rec.images.values():
+        K = rec.cameras[im.camera_id].calibration_matrix()
+        T = im.cam_from_world().matrix()
+        for p2 in im.points2D:
+            if p2.has_point3D():
+                yield im.name, K, T, np.asarray(p2.xy), rec.points3D[p2.point3D_id].xyz
+
+
+def test_model_reads_back(synthetic_scene):
+    s = synthetic_scene
+    rec = pycolmap.Reconstruction(str(s.sparse_dir))
+    assert rec.num_reg_images() == s.num_views == 8
+    assert rec.num_points3D() == len(s.point_ids) > 500
+    for cam in rec.cameras.values():
+        assert cam.model.name == "PINHOLE" and (cam.width, cam.height) == s.size
+    by_name = {im.name: im for im in rec.images.values()}
+    assert sorted(by_name) == s.names
+    for v, name in enumerate(s.names):
+        im = by_name[name]
+        assert im.image_id == s.image_ids[v]
+        np.testing.assert_allclose(im.cam_from_world().matrix(), s.cam_from_world[v, :3], atol=1e-12)
+        np.testing.assert_allclose(rec.cameras[im.camera_id].calibration_matrix(), s.K[v], atol=1e-12)
+        assert (s.images_dir / name).is_file() and s.image(name).shape == (s.size[1], s.size[0], 3)
+        assert s.depth(name).shape == (s.size[1], s.size[0])
+        assert (s.path / "gt" / "depth" / f"{stem_of(name)}.pfm").is_file()
+    # ids are not in name order (like dtu_scan65), and every track is long enough
+    assert s.image_ids != sorted(s.image_ids)
+    assert min(p.track.length() for p in rec.points3D.values()) >= 2
+    # the scene can be reopened from disk
+    again = load_scene(s.path)
+    assert again.names == s.names and again.image_ids == s.image_ids
+    np.testing.assert_allclose(again.K, s.K)
+    np.testing.assert_allclose(again.points_xyz, s.points_xyz, atol=1e-9)
+
+
+def test_points_project_onto_their_keypoints(synthetic_scene):
+    rec = pycolmap.Reconstruction(str(synthetic_scene.sparse_dir))
+    errs = []
+    for _, K, T, kp, xyz in _observations(rec):
+        x = T[:, :3] @ xyz + T[:, 3]
+        assert x[2] > 0
+        errs.append(np.abs((K @ x)[:2] / x[2] - kp).max())
+    assert len(errs) > 3000
+    assert max(errs) < 1e-3
+
+
+def test_gt_depth_at_keypoints_equals_point_depth(synthetic_scene):
+    s = synthetic_scene
+    rec = pycolmap.Reconstruction(str(s.sparse_dir))
+    depths = {n: s.depth(n) for n in s.names}
+    nearest, bilinear = [], []
+    for name, K, T, kp, xyz in _observations(rec):
+        z = (T[:, :3] @ xyz + T[:, 3])[2]
+        D = depths[name]
+        j, i = int(kp[0]), int(kp[1])  # the pixel containing the keypoint (centre at +0.5)
+        nearest.append(abs(D[i, j] - z) / z)
+        # bilinear between pixel centres
+        x, y = kp[0] - 0.5, kp[1] - 0.5
+        x0, y0 = int(np.clip(np.floor(x), 0, D.shape[1] - 2)), int(np.clip(np.floor(y), 0, D.shape[0] - 2))
+        fx, fy = x - x0, y - y0
+        patch = D[y0:y0 + 2, x0:x0 + 2].astype(np.float64)
+        if (patch > 0).all():
+            d = (patch[0, 0] * (1 - fx) + patch[0, 1] * fx) * (1 - fy) + (patch[1, 0] * (1 - fx) + patch[1, 1] * fx) * fy
+            bilinear.append(abs(d - z) / z)
+    nearest, bilinear = np.array(nearest), np.array(bilinear)
+    # nearest pixel: off by at most the depth change within half a pixel (and a few silhouette pixels)
+    assert np.mean(nearest < 1e-2) > 0.99 and np.median(nearest) < 2e-3
+    # interpolated between pixel centres: exact up to float32 and the surface curvature
+    assert np.median(bilinear) < 2e-5 and np.mean(bilinear < 1e-3) > 0.97
+
+
+def test_depth_maps_agree_across_views(synthetic_scene):
+    """unproject(GT depth of view a) moved into view b lands on b's GT depth where b sees the same surface."""
+    s = synthetic_scene
+    h, w = s.size[1], s.size[0]
+    for a, b in [(0, 1), (2, 3), (5, 6)]:
+        Da = torch.tensor(s.depth(s.names[a]), dtype=torch.float64)[None, None]  # [1, 1, H, W]
+        Db = torch.tensor(s.depth(s.names[b]), dtype=torch.float64)[None, None]
+        Ka, Kb = torch.tensor(s.K[a])[None], torch.tensor(s.K[b])[None]
+        b_from_a = G.relative_pose(torch.tensor(s.cam_from_world[b])[None], torch.tensor(s.cam_from_world[a])[None])
+        uv, z = G.project(G.transform(b_from_a, G.unproject(Da, Ka)), Kb)  # [1, 2, HW], [1, 1, HW]
+        sampled = G.sample(Db, uv.reshape(1, 2, h, w)).reshape(-1)
+        u, v = uv[0, 0], uv[0, 1]
+        valid = (Da.reshape(-1) > 0) & (u >= 1) & (u < w - 1) & (v >= 1) & (v < h - 1) & (sampled > 0)
+        rel = ((sampled - z[0, 0]) / z[0, 0]).abs()[valid]
+        assert valid.float().mean() > 0.4
+        # most of the overlap is mutually visible and agrees to float precision; the rest is occlusion
+        assert rel.median() < 1e-5, (a, b, rel.median())
+        assert (rel < 1e-3).float().mean() > 0.75
+        # a half-pixel error in the convention would show: shifting the projection by 0.5 px breaks agreement
+        shifted = G.sample(Db, (uv + 0.5).reshape(1, 2, h, w)).reshape(-1)
+        rel_shift = ((shifted - z[0, 0]) / z[0, 0]).abs()[valid & (shifted > 0)]
+        assert rel_shift.median() > 10 * rel.median()
+
+
+def test_dense_points_and_mesh(synthetic_scene):
+    s = synthetic_scene
+    mesh = o3d.io.read_triangle_mesh(str(s.mesh_path))
+    pcd = o3d.io.read_point_cloud(str(s.points_path))
+    assert len(mesh.triangles) > 100 and len(pcd.points) > 10000 and pcd.has_colors()
+    rs = o3d.t.geometry.RaycastingScene()
+    rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    pts = np.asarray(pcd.points, np.float32)
+    dist = rs.compute_distance(o3d.core.Tensor(pts)).numpy()
+    scale = np.median(np.linalg.norm(pts - G.camera_centre(s.cam_from_world[0]), axis=1))
+    # voxel averaging pulls points slightly off curved surfaces; they stay within a pixel footprint
+    assert np.quantile(dist, 0.99) < 5e-3 * scale
+
+
+def test_deterministic_and_options(tmp_path):
+    kw = dict(num_views=3, size=(96, 80), texture_size=64, dense_points=False)
+    a = make_scene(tmp_path / "a", seed=3, **kw)
+    b = make_scene(tmp_path / "b", seed=3, **kw)
+    c = make_scene(tmp_path / "c", seed=4, **kw)
+    assert np.array_equal(a.image(a.names[0]), b.image(b.names[0]))
+    assert np.array_equal(a.depth(a.names[1]), b.depth(b.names[1]))
+    assert not np.array_equal(a.depth(a.names[1]), c.depth(c.names[1]))
+    # degradations change the photos but never the geometry
+    d = make_scene(tmp_path / "d", seed=3, exposure_sigma=0.3, noise_sigma=3.0, blur_sigma=1.5, jpeg_quality=80, **kw)
+    assert d.names[0].endswith(".jpg") and (d.images_dir / d.names[0]).is_file()
+    assert np.array_equal(a.depth(a.names[1]), d.depth(d.names[1]))
+    assert np.abs(a.image(a.names[0]).astype(int) - d.image(d.names[0]).astype(int)).mean() > 1.0
+    with pytest.raises(FastMVSError, match="unknown synthetic scene option"):
+        make_scene(tmp_path / "e", no_such_option=1, **kw)
+    with pytest.raises(FastMVSError, match="kind"):
+        make_scene(tmp_path / "e", kind="moon", **kw)
+
+
+@pytest.mark.parametrize("kind", ["facade", "room"])
+def test_other_kinds(tmp_path, kind):
+    s = make_scene(tmp_path / kind, kind=kind, num_views=4, size=(160, 128), texture_size=128, dense_points=False)
+    rec = pycolmap.Reconstruction(str(s.sparse_dir))
+    assert rec.num_reg_images() == 4 and rec.num_points3D() > 100
+    for n in s.names:
+        D = s.depth(n)
+        assert (D > 0).mean() > 0.6  # mostly surfaces in view
+        assert np.all(np.isfinite(D)) and D.min() >= 0
+    img = s.image(s.names[0])
+    assert img.std() > 5  # not a blank image
+
+
+def test_untextured_and_glossy_materials(tmp_path):
+    kw = dict(num_views=2, size=(128, 96), texture_size=64, dense_points=False, seed=1)
+    flat = make_scene(tmp_path / "flat", untextured_fraction=1.0, shadows=False, light_jitter_deg=0.0, **kw)
+    rich = make_scene(tmp_path / "rich", untextured_fraction=0.0, texture_richness=1.0, shadows=False, **kw)
+
+    def texture_energy(s):
+        """Mean |Laplacian| of the photo inside surfaces (away from depth edges)."""
+        g = cv2.cvtColor(s.image(s.names[0]), cv2.COLOR_BGR2GRAY).astype(np.float32)
+        lap = np.abs(cv2.Laplacian(g, cv2.CV_32F))
+        d = s.depth(s.names[0])
+        inside = cv2.erode((d > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        smooth = np.abs(cv2.Laplacian(d, cv2.CV_32F)) < 1e-2 * d
+        return lap[inside & cv2.erode(smooth.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)].mean()
+
+    e_flat, e_rich = texture_energy(flat), texture_energy(rich)
+    assert e_flat < 2.0 and e_rich > 5 * e_flat + 1.0
+    dim = dict(untextured_fraction=1.0, shadows=False, light_jitter_deg=0.0, ambient=0.2, light_strength=(0.4, 0.4))
+    matte = make_scene(tmp_path / "matte", glossy_fraction=0.0, **dim, **kw)
+    glossy = make_scene(tmp_path / "glossy", glossy_fraction=1.0, **dim, **kw)
+    # the same scene, but highlights make glossy surfaces much brighter somewhere
+    assert np.array_equal(matte.depth(matte.names[0]), glossy.depth(glossy.names[0]))
+    assert int(glossy.image(glossy.names[0]).max()) > int(matte.image(matte.names[0]).max()) + 30
+
+
+def test_render_time_small_scene(tmp_path):
+    t = time.perf_counter()
+    s = make_scene(tmp_path / "timed", num_views=8, size=(320, 256), texture_size=256, seed=7)
+    elapsed = time.perf_counter() - t
+    # about 1 s on an idle 2-core machine; generous for a shared CI machine
+    assert elapsed < 10.0, s.timings
