@@ -132,7 +132,7 @@ class Scene:
     model_path: Path = Path()  # the model folder read (the user's)
     images_dir: Path = Path()  # the user's image folder
     cameras: dict[int, CameraInfo] = field(default_factory=dict)  # the user's cameras, by id
-    unregistered: list[str] = field(default_factory=list)  # names of images without a pose
+    unregistered: list[str] = field(default_factory=list)  # images without a pose (in the folder, not registered)
     points_rgb: np.ndarray | None = None  # [N, 3] uint8
     points_error: np.ndarray | None = None  # [N] float64 reprojection error (px)
     track_length: np.ndarray | None = None  # [N] int64
@@ -349,6 +349,18 @@ def _check_files(images_dir: Path, names: list[str], decode: bool = False) -> No
             raise ProjectError(f"{images_dir}: cannot read image(s) {shown} (corrupt or not an image); replace them")
 
 
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", ".jp2", ".pgm", ".ppm")
+
+
+def image_files(folder: Path) -> list[str]:
+    """Names (posix, relative to folder, subfolders included) of the image files in a folder."""
+    out = []
+    for dirpath, _, files in os.walk(folder):
+        rel = Path(dirpath).relative_to(folder)
+        out += [(rel / f).as_posix() for f in files if f.lower().endswith(IMAGE_SUFFIXES)]
+    return out
+
+
 def readable(path: Path) -> bool:
     """True when OpenCV can decode the image (JPEGs are decoded at 1/8 size: fast)."""
     return cv2.imread(str(path), cv2.IMREAD_REDUCED_GRAYSCALE_8) is not None
@@ -508,7 +520,8 @@ def load_scene(project: Path, images: Path | None = None, workspace: Path | None
     cameras = {cid: CameraInfo(cid, c.model.name, int(c.width), int(c.height), tuple(float(p) for p in c.params))
                for cid, c in rec.cameras.items()}
     reg_ids = {im.image_id for im in regs}
-    unregistered = sorted(im.name for im in rec.images.values() if im.image_id not in reg_ids)
+    unregistered = sorted({im.name for im in rec.images.values() if im.image_id not in reg_ids}
+                          | (set(image_files(images_dir)) - {im.name for im in rec.images.values()}))
     names = [im.name for im in regs]
     used_cams = {im.camera_id for im in regs}
     kinds = {cid: camera_kind(rec.cameras[cid]) for cid in used_cams}
