@@ -121,3 +121,96 @@ class DepthResult:
     paths: dict[str, Path]
     seconds: dict[str, float] = field(default_factory=dict)
     skipped: bool = False
+
+
+def image_tensor(scene, view, size: tuple[int, int] | None = None) -> tuple[torch.Tensor, np.ndarray]:
+    """A view's network image as raw BGR floats [3, H, W] and its K [3, 3].
+
+    ``size`` (W, H): views of another camera are resized to the reference's network size (K scaled
+    with them) so that all views of one forward pass stack into one tensor.
+    """
+    img = scene.load_image(view)  # [H, W, 3] uint8 BGR
+    K = view.camera.K
+    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+        sx, sy = size[0] / img.shape[1], size[1] / img.shape[0]
+        img = cv2.resize(img, tuple(size), interpolation=cv2.INTER_LINEAR)
+        K = scale_intrinsics(K, sx, sy)
+    return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float(), np.asarray(K, np.float64)
+
+
+class FeatureCache:
+    """Per-image feature maps, computed once per run and reused by every reference view that
+    uses that image (bounded: least recently used images are dropped first).
+
+    Only valid with running BatchNorm statistics (bn_mode 'eval'): with batch statistics the
+    features of an image depend on the other images of its batch, so the cache is not used.
+    """
+
+    def __init__(self, model, scene, device: torch.device, capacity: int = 12):
+        self.model, self.scene, self.device, self.capacity = model, scene, device, capacity
+        self._items: dict[tuple[int, tuple[int, int]], tuple] = {}
+        self.hits = self.misses = 0
+
+    @property
+    def usable(self) -> bool:
+        return self.model.settings.bn_mode == "eval"
+
+    def get(self, view, size: tuple[int, int]):
+        """(image [1, 3, H, W], FeatureSet of 1 view, K [3, 3]) for a view at network size ``size``."""
+        key = (view.image_id, tuple(size))
+        if key in self._items:
+            self.hits += 1
+            item = self._items.pop(key)
+        else:
+            self.misses += 1
+            img, K = image_tensor(self.scene, view, size)
+            img = img[None].to(self.device)
+            item = (img, self.model.extract_features(img[:, None]), K)
+        self._items[key] = item  # most recent last
+        while len(self._items) > self.capacity:
+            self._items.pop(next(iter(self._items)))
+        return item
+
+
+@torch.inference_mode()
+def infer_view(model, scene, plan, device: torch.device, cache: FeatureCache | None = None) -> dict[str, np.ndarray]:
+    """Run the network on one plan. -> maps [h, w] float32: refined_depth, confidence (both at half
+    the network size), coarse_depth, propagated_depth; plus 'seconds' per stage in model.stage_times."""
+    from fastmvs_cli.network.fastmvsnet import FeatureSet
+
+    if not plan.sources:
+        raise ViewError(f"view {plan.ref.name} has no source views; pass --sources or pick another view")
+    views = plan.views
+    size = plan.ref.camera.size
+    T = torch.from_numpy(np.stack([v.cam_from_world for v in views])).float()[None].to(device)  # [1, V, 4, 4]
+    dv = torch.from_numpy(plan.depth.values()).float()[None].to(device)  # [1, D]
+    t0 = time.perf_counter()
+    if cache is not None and cache.usable:
+        items = [cache.get(v, size) for v in views]
+        model.stage_times = {"features": time.perf_counter() - t0}
+        K = torch.from_numpy(np.stack([k for _, _, k in items])).float()[None].to(device)  # [1, V, 3, 3]
+        out = model.forward_from_features(items[0][0], FeatureSet.cat([f for _, f, _ in items]), K, T, dv)
+    else:
+        pairs = [image_tensor(scene, v, size) for v in views]
+        images = torch.stack([p[0] for p in pairs])[None].to(device)  # [1, V, 3, H, W]
+        K = torch.from_numpy(np.stack([p[1] for p in pairs])).float()[None].to(device)
+        out = model(images, K, T, dv)
+    keys = ("refined_depth", "confidence", "coarse_depth", "propagated_depth")
+    return {k: out[k][0, 0].float().cpu().numpy() for k in keys if k in out}
+
+
+def run_depth(scene, plan, model, workspace: Path, device: torch.device, save_stages: bool = False,
+              overwrite: bool = True, cache: FeatureCache | None = None) -> DepthResult:
+    """Depth and confidence of one reference view into ``workspace/depth/`` (skipped when valid
+    outputs exist and not ``overwrite``)."""
+    out_dir = Path(workspace) / "depth"
+    if not overwrite and outputs_valid(out_dir, plan.ref.name):
+        return DepthResult(plan.ref.name, depth_paths(out_dir, plan.ref.name), skipped=True)
+    t0 = time.perf_counter()
+    maps = infer_view(model, scene, plan, device, cache)
+    t1 = time.perf_counter()
+    paths = write_view_outputs(out_dir, plan, maps, save_stages)
+    seconds = dict(model.stage_times)
+    seconds.update(network=t1 - t0, write=time.perf_counter() - t1)
+    log.info("depth %s: %.2f s", plan.ref.name, t1 - t0)
+    return DepthResult(plan.ref.name, paths, seconds)
