@@ -1,0 +1,133 @@
+"""The whole job: scene -> views -> depth for every registered image -> fusion -> summary.
+
+Resumable: a view whose depth files already exist and are valid is skipped (unless
+``overwrite``); each file is written under a temporary name and renamed, so a run killed at any
+moment leaves only whole files, and the next run finishes the job. Fusion reads only files, so a
+resumed run gives the same PLY. Every image is a source of several reference views: its feature
+maps are computed once per run and kept in a bounded cache (:class:`fastmvs_cli.depth.FeatureCache`).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from fastmvs_cli import depth_io
+from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig, to_dict
+from fastmvs_cli.depth import FeatureCache, resolve_device, run_depth
+
+log = logging.getLogger("fastmvs")
+
+#: progress(stage, done, total, message): the CLI draws bars from it.
+Progress = Callable[[str, int, int, str], None]
+
+
+@dataclass
+class ReconstructResult:
+    """What a reconstruct run did (for the summary table and JSON)."""
+
+    workspace: Path
+    ply: Path
+    views: int
+    computed: int
+    skipped: int
+    points: int
+    seconds: dict[str, float] = field(default_factory=dict)  # stage -> seconds
+    seconds_per_view: float = 0.0  # depth stage, computed views only
+    device: str = "cpu"
+    fuse_totals: dict = field(default_factory=dict)
+    feature_cache: tuple[int, int] = (0, 0)  # (hits, misses)
+    undistorted: bool = False
+
+
+def run_reconstruct(project: Path, images: Path | None = None, workspace: Path | None = None,
+                    scene_config: SceneConfig = SceneConfig(), view_config: ViewConfig = ViewConfig(),
+                    network: NetworkConfig = NetworkConfig(), fuse_config: FuseConfig = FuseConfig(),
+                    config: ReconstructConfig = ReconstructConfig(),
+                    progress: Progress | None = None) -> ReconstructResult:
+    """Run every stage on a COLMAP project; returns counts and seconds per stage."""
+    from fastmvs_cli.fusion import run_fuse
+    from fastmvs_cli.scene import load_scene
+    from fastmvs_cli.views import plan_views
+    from fastmvs_cli.weights import load_model
+
+    tell = progress or (lambda *a: None)
+    seconds: dict[str, float] = {}
+    t = time.perf_counter()
+    tell("scene", 0, 1, "reading the project")
+    scene = load_scene(project, images=images, workspace=workspace, config=scene_config)
+    seconds["scene"] = time.perf_counter() - t
+    tell("scene", 1, 1, f"{len(scene.views)} views")
+
+    t = time.perf_counter()
+    plans = plan_views(scene, view_config)
+    seconds["views"] = time.perf_counter() - t
+    ws = Path(scene.workspace)
+    _write_settings(ws, scene_config, view_config, network, fuse_config, config)
+
+    out_dir = ws / "depth"
+    todo = [p for p in plans if config.overwrite or not _valid(out_dir, p.ref.name)]
+    skipped = len(plans) - len(todo)
+    t = time.perf_counter()
+    device = resolve_device(network.device)
+    cache = None
+    if todo:
+        model, _ = load_model(network.weights, device)
+        model.half_precision = bool(network.half and device.type == "cuda")
+        cache = FeatureCache(model, scene, device, config.feature_cache)
+    seconds["load_weights"] = time.perf_counter() - t
+    tell("depth", 0, len(todo), f"{skipped} views already done" if skipped else "")
+    t = time.perf_counter()
+    for k, plan in enumerate(todo):
+        run_depth(scene, plan, model, ws, device, save_stages=config.save_stages, overwrite=True, cache=cache)
+        tell("depth", k + 1, len(todo), plan.ref.name)
+    seconds["depth"] = time.perf_counter() - t
+    per_view = seconds["depth"] / len(todo) if todo else 0.0
+
+    t = time.perf_counter()
+    n_views = len(plans)
+    tell("fuse", 0, n_views, "")
+    done = [0]
+
+    def fuse_progress(stats) -> None:
+        done[0] += 1
+        tell("fuse", done[0], n_views, stats.stem if hasattr(stats, "stem") else "")
+
+    fused = run_fuse(scene, fuse_config, ws, device=device, view_config=view_config, progress=fuse_progress)
+    seconds["fuse"] = time.perf_counter() - t
+    res = ReconstructResult(ws, fused.path, len(plans), len(todo), skipped, int(fused.totals["geometric"]),
+                            seconds, per_view, str(device), fused.totals,
+                            (cache.hits, cache.misses) if cache else (0, 0), scene.undistorted)
+    _write_summary(ws, res)
+    return res
+
+
+def _valid(out_dir: Path, name: str) -> bool:
+    from fastmvs_cli.depth import outputs_valid
+
+    return outputs_valid(out_dir, name)
+
+
+def _write_settings(ws: Path, *configs) -> None:
+    """The resolved settings of this run, beside the outputs (so a result says how it was made)."""
+    names = ("scene", "views", "network", "fuse", "reconstruct")
+    data = {n: to_dict(c) for n, c in zip(names, configs)}
+    _write_json(ws / "settings.json", data)
+
+
+def _write_summary(ws: Path, res: ReconstructResult) -> None:
+    data = {k: (str(v) if isinstance(v, Path) else v) for k, v in res.__dict__.items()}
+    _write_json(ws / "reconstruct.json", data)
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = depth_io.atomic_path(path)
+    try:
+        tmp.write_text(json.dumps(data, indent=1, default=str))
+        depth_io.commit(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
