@@ -1,0 +1,228 @@
+"""fastmvs_cli.views: MVSNet source scores, source choice, depth ranges (hand-built, synthetic, DTU)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from colmap_builder import CameraSpec, ImageSpec, look_at, ring_poses, ring_project, sphere_points, write_project
+from fastmvs_cli.config import ViewConfig
+from fastmvs_cli.errors import ViewError
+from fastmvs_cli.scene import load_scene
+from fastmvs_cli.views import depth_range, plan_view, plan_views, trim_tails, view_depths, view_scores
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+DTU = SHARED / "data" / "dtu_scan65"
+
+
+def brute_force_scores(scene, cfg: ViewConfig) -> np.ndarray:
+    """The MVSNet score written as the plain double loop over pairs and shared points (test oracle)."""
+    V = len(scene.views)
+    S = np.zeros((V, V))
+    pos = {int(p): k for k, p in enumerate(scene.point_ids)}
+    for i in range(V):
+        for j in range(i + 1, V):
+            shared = set(scene.views[i].point3D_ids.tolist()) & set(scene.views[j].point3D_ids.tolist())
+            for p in shared:
+                X = scene.points_xyz[pos[p]]
+                a, b = scene.views[i].centre - X, scene.views[j].centre - X
+                cos = a @ b / np.linalg.norm(a) / np.linalg.norm(b)
+                theta = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+                sigma = cfg.sigma_low if theta <= cfg.theta0 else cfg.sigma_high
+                S[i, j] += np.exp(-((theta - cfg.theta0) ** 2) / (2 * sigma**2))
+            S[j, i] = S[i, j]
+    return S
+
+
+def arc_project(root: Path, angles_deg: list[float], n_points: int = 150, radius: float = 6.0):
+    """Cameras on a horizontal arc at the given azimuths, all looking at a small ball of points."""
+    imgs = []
+    for k, a in enumerate(angles_deg):
+        r = np.deg2rad(a)
+        c = np.array([radius * np.sin(r), 0.0, -radius * np.cos(r)])
+        imgs.append(ImageSpec(f"cam_{k}.png", 0, look_at(c, np.zeros(3)), image_id=10 + 3 * k))
+    write_project(root, [CameraSpec("PINHOLE", 320, 240, [600, 600, 160, 120])], imgs,
+                  sphere_points(n_points, radius=0.4, seed=3))
+    return load_scene(root)
+
+
+def test_scores_match_the_formula_and_rank_by_angle(tmp_path):
+    # reference at 0 deg; others at 5, 10, 20, 2 and 40 deg: expected order 5, 10, 20, 2, 40
+    angles = [0.0, 40.0, 10.0, 2.0, 20.0, 5.0]
+    scene = arc_project(tmp_path, angles)
+    cfg = ViewConfig()
+    S = view_scores(scene, cfg)
+    assert np.allclose(S, S.T) and np.all(np.diag(S) == 0)
+    assert np.allclose(S, brute_force_scores(scene, cfg), rtol=1e-10, atol=1e-10)
+    plan = plan_view(scene, "cam_0.png", ViewConfig(num_src=5))
+    got = [angles[int(v.name[4])] for v, _ in plan.sources]
+    assert got == [5.0, 10.0, 20.0, 2.0, 40.0]
+    scores = [s for _, s in plan.sources]
+    assert scores == sorted(scores, reverse=True) and scores[0] > 100
+    # the score is close to N * exp(...) of the separation angle (points near the centre)
+    n_shared = len(set(scene.views[0].point3D_ids) & set(scene.views[5].point3D_ids))
+    assert scores[0] > 0.8 * n_shared
+
+
+def test_scores_vectorised_and_chunked(tmp_path, monkeypatch):
+    import fastmvs_cli.views as views_mod
+
+    ring_project(tmp_path, n_views=12, n_points=1500)
+    scene = load_scene(tmp_path)
+    t = time.perf_counter()
+    S = view_scores(scene)
+    assert time.perf_counter() - t < 1.0
+    assert np.allclose(S, brute_force_scores(scene, ViewConfig()), rtol=1e-9, atol=1e-9)
+    # the same in many small chunks of point pairs
+    monkeypatch.setattr(views_mod, "_PAIR_CHUNK", 1000)
+    scene._cache.clear()
+    assert np.allclose(view_scores(scene), S, rtol=1e-12, atol=1e-12)
+
+
+def test_zero_score_views_never_chosen_and_explicit_sources(tmp_path):
+    # a ring of 6 plus one camera far away looking elsewhere: it shares no points
+    poses = ring_poses(6)
+    away = look_at(np.array([50.0, 0.0, 0.0]), np.array([100.0, 0.0, 0.0]))
+    imgs = [ImageSpec(f"r{k}.png", 0, poses[k]) for k in range(6)] + [ImageSpec("away.png", 0, away)]
+    pts = np.vstack([sphere_points(300), np.array([[100.0, 0.0, 0.0]]) + sphere_points(20, seed=5)])
+    write_project(tmp_path, [CameraSpec()], imgs, pts, min_track=1)
+    scene = load_scene(tmp_path)
+    S = view_scores(scene)
+    ia = scene.index("away.png")
+    assert np.all(S[ia] == 0)
+    for v in scene.views:
+        if v.name == "away.png":
+            continue
+        plan = plan_view(scene, v.name, ViewConfig(num_src=10))
+        assert "away.png" not in [s.name for s, _ in plan.sources]
+        assert all(sc > 0 for _, sc in plan.sources)
+    with pytest.raises(ViewError, match="no source"):
+        plan_view(scene, "away.png")
+    assert [p.ref.name for p in plan_views(scene)] == sorted(f"r{k}.png" for k in range(6))
+    # explicit sources: by id and by name, in the given order, duplicates dropped
+    r3 = scene.view("r3.png")
+    plan = plan_view(scene, "r0.png", sources=[str(r3.image_id), "r1.png", "r3.png"])
+    assert [s.name for s, _ in plan.sources] == ["r3.png", "r1.png"]
+    with pytest.raises(ViewError, match="reference view itself"):
+        plan_view(scene, "r0.png", sources=["r0.png"])
+    with pytest.raises(ViewError):
+        plan_view(scene, "r0.png", sources=["nope.png"])
+
+
+def test_synthetic_sources_are_true_neighbours_and_range_brackets_depth(synthetic_scene, tmp_path):
+    syn = synthetic_scene
+    scene = load_scene(syn.path, workspace=tmp_path / "ws")
+    C = np.stack([v.centre for v in scene.views])
+    for plan in plan_views(scene):
+        i = scene.index(plan.ref)
+        # true neighbours: smallest angle between the viewing directions at the scene centre
+        d = np.linalg.norm(C - C[i], axis=1)
+        nearest = [int(j) for j in np.argsort(d) if j != i][:5]
+        assert scene.index(plan.sources[0][0]) in nearest[:2]
+        assert all(scene.index(s) in nearest for s, _ in plan.sources)
+        gt = syn.depth(plan.ref.name)
+        z = gt[gt > 0]
+        r = plan.depth
+        inside = np.mean((z >= r.depth_min) & (z <= r.depth_max))
+        assert inside > 0.97, (plan.ref.name, inside, r)
+        # and not wastefully wide: within 1.6x the span of the true depths
+        assert r.depth_max - r.depth_min < 1.6 * (np.percentile(z, 99) - np.percentile(z, 1))
+
+
+def test_far_background_points_do_not_stretch_the_range(tmp_path):
+    # object points at depth ~3.6..4.4 and 5 % of points on a far wall at depth ~20
+    poses = ring_poses(5, arc_deg=40)
+    near = sphere_points(380, radius=0.4, seed=1)
+    c0 = -poses[0][:3, :3].T @ poses[0][:3, 3]
+    far = -c0 / np.linalg.norm(c0) * 16 + np.random.default_rng(2).normal(scale=0.3, size=(20, 3))
+    imgs = [ImageSpec(f"v{k}.png", 0, poses[k]) for k in range(5)]
+    write_project(tmp_path, [CameraSpec("PINHOLE", 320, 240, [300, 300, 160, 120])], imgs, np.vstack([near, far]))
+    scene = load_scene(tmp_path)
+    v = scene.view("v0.png")
+    z = view_depths(scene, v)
+    assert z.max() > 15  # the far points are observed
+    r = depth_range(scene, v)
+    assert r.depth_max < 5.0 and r.depth_min > 3.0
+    kept = trim_tails(z)
+    assert kept.max() < 5 and len(kept) >= 0.9 * len(z)
+    # a wide but continuous spread is not trimmed
+    spread = np.linspace(2.0, 30.0, 500)
+    assert len(trim_tails(spread)) == 500
+
+
+def test_few_points_take_the_range_from_neighbours(tmp_path, caplog):
+    cam = CameraSpec("PINHOLE", 320, 240, [300, 300, 160, 120])
+    ring_project(tmp_path, n_views=8, camera=cam)
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(tmp_path / "sparse" / "0"))
+    # strip all but 4 observations of one image
+    im = rec.images[3]
+    obs = im.get_observation_point2D_idxs()
+    for idx in obs[4:]:
+        rec.delete_observation(3, idx)
+    rec.write_binary(str(tmp_path / "sparse" / "0"))
+    scene = load_scene(tmp_path)
+    v = scene.view(3)
+    assert len(v.point3D_ids) == 4
+    with caplog.at_level(logging.WARNING, logger="fastmvs"):
+        r = depth_range(scene, v)
+    assert "neighbours" in caplog.text and r.origin == "neighbours"
+    true_z = view_depths(scene, v, np.arange(len(scene.point_ids)), in_image=True)
+    assert r.depth_min < np.percentile(true_z, 2) and r.depth_max > np.percentile(true_z, 98)
+
+
+def test_depth_overrides(tmp_path):
+    ring_project(tmp_path, n_views=4)
+    scene = load_scene(tmp_path)
+    v = scene.views[0]
+    auto = depth_range(scene, v)
+    assert auto.num_depth == 96 and auto.origin == "points"
+    assert np.isclose(auto.values()[-1], auto.depth_max) and len(auto.values()) == 96
+    r = depth_range(scene, v, ViewConfig(depth_min=2.0, depth_max=6.0, num_depth=48))
+    assert (r.depth_min, r.depth_max, r.num_depth, r.origin) == (2.0, 6.0, 48, "fixed")
+    assert np.isclose(r.depth_interval, 4.0 / 47)
+    r = depth_range(scene, v, ViewConfig(depth_min=2.0, depth_interval=0.05, num_depth=32))
+    assert np.isclose(r.depth_max, 2.0 + 31 * 0.05)
+    r = depth_range(scene, v, ViewConfig(depth_interval=0.01))
+    assert r.depth_min == auto.depth_min and np.isclose(r.depth_max, auto.depth_min + 95 * 0.01)
+    r = depth_range(scene, v, ViewConfig(depth_max=9.0))
+    assert r.depth_min == auto.depth_min and r.depth_max == 9.0
+    for bad in (ViewConfig(num_depth=50), ViewConfig(num_depth=0), ViewConfig(depth_min=5.0, depth_max=4.0),
+                ViewConfig(depth_min=1.0, depth_max=2.0, depth_interval=0.1), ViewConfig(depth_interval=-1.0),
+                ViewConfig(depth_min=-1.0, depth_max=2.0)):
+        with pytest.raises(ViewError):
+            depth_range(scene, v, bad)
+
+
+def test_dtu_ring_neighbours_and_depth_ranges():
+    if not DTU.exists():
+        pytest.skip(f"{DTU} not present (shared data lives beside the repository)")
+    scene = load_scene(DTU)
+    t = time.perf_counter()
+    plans = plan_views(scene)
+    assert time.perf_counter() - t < 2.0
+    assert len(plans) == 49
+    C = np.stack([v.centre for v in scene.views])
+    for p in plans:
+        i = scene.index(p.ref)
+        nearest = [int(j) for j in np.argsort(np.linalg.norm(C - C[i], axis=1)) if j != i][:8]
+        assert len(p.sources) == 4
+        assert all(scene.index(s) in nearest for s, _ in p.sources), p.ref.name
+        r = p.depth
+        assert 350 < r.depth_min < r.depth_max < 1100, (p.ref.name, r)
+        z = view_depths(scene, p.ref)
+        assert np.mean((z >= r.depth_min) & (z <= r.depth_max)) > 0.9
+    # the reference network's golden sources for 000010 (shared/golden/README.md), as a set
+    p10 = plan_view(scene, "000010.jpg")
+    assert {s.name for s, _ in p10.sources} == {"000012.jpg", "000009.jpg", "000000.jpg", "000013.jpg"}
+    # views that see the far background (1300-2000 mm) keep a range near the object's
+    for name in ("000037.jpg", "000038.jpg", "000039.jpg"):
+        z = view_depths(scene, scene.view(name))
+        assert z.max() > 1800
+        r = plan_view(scene, name).depth
+        assert r.depth_max < 800
