@@ -16,7 +16,7 @@ from rich.console import Console
 
 from fastmvs_cli import __version__
 from fastmvs_cli.errors import FastMVSError
-from fastmvs_cli.config import DEFAULT_WORKSPACE_NAME, SceneConfig, ViewConfig, replace_some
+from fastmvs_cli.config import DEFAULT_WORKSPACE_NAME, FuseConfig, SceneConfig, ViewConfig, replace_some
 
 app = typer.Typer(
     name="fastmvs",
@@ -90,70 +90,83 @@ def _root(
 
 # --- fuse / export (fusion of the depth maps; COLMAP dense workspace) ---------------------------
 
-def _fuse_config(eta, views, prob, check_views):
-    from fastmvs_cli.config import FuseConfig, replace_some
+_FUSE = FuseConfig()  # defaults for the help texts (never repeated as literals)
+FUSE_DEVICE_OPT = typer.Option("auto", "--device", help="'auto' (CUDA when present), 'cpu' or 'cuda[:k]'.")
+PROB_OPT = typer.Option(None, "--prob", help="Photometric filter: drop pixels with confidence below this.",
+                        show_default=str(_FUSE.prob))
+CHECK_VIEWS_OPT = typer.Option(None, "--check-views", help="Check the K best-scored views instead of each view's sources.",
+                               show_default="the view's --num-src sources")
 
+
+def fuse_config(eta: Optional[float], views: Optional[int], prob: Optional[float],
+                check_views: Optional[int]) -> FuseConfig:
+    """FuseConfig from the fusion options (None leaves the default)."""
     return replace_some(FuseConfig(), eta=eta, views=views, prob=prob, check_views=check_views)
-
-
-
-def _fd():
-    """FuseConfig defaults, for help texts (never repeated as literals)."""
-    from fastmvs_cli.config import FuseConfig
-
-    return FuseConfig()
 
 
 @app.command("fuse")
 def fuse_cmd(
     project: Path = PROJECT_ARG,
-    eta: Optional[float] = typer.Option(None, "--eta", help="Max disparity discrepancy in pixels.", show_default=str(_fd().eta)),
-    views: Optional[int] = typer.Option(None, "--views", help="Consistent neighbours needed per pixel.", show_default=str(_fd().views)),
-    prob: Optional[float] = typer.Option(None, "--prob", help="Drop pixels with confidence below this.", show_default=str(_fd().prob)),
-    check_views: Optional[int] = typer.Option(None, "--check-views", help="Check the K best-scored views instead of each view's sources."),
-    output: Optional[Path] = typer.Option(None, "--output", "-o", help="Workspace with depth/.", show_default="PROJECT/fastmvs"),
-    images: Optional[Path] = typer.Option(None, "--images", help="Image folder, when PROJECT is a model folder."),
-    colmap_workspace: Optional[Path] = typer.Option(None, "--colmap-workspace", help="Also export a COLMAP dense workspace there."),
-    device: str = typer.Option("auto", "--device", help="'auto', 'cpu' or 'cuda[:k]'."),
+    eta: Optional[float] = typer.Option(None, "--eta", help="Geometric filter: max disparity discrepancy in pixels.",
+                                        show_default=str(_FUSE.eta)),
+    views: Optional[int] = typer.Option(None, "--views", help="Geometric filter: consistent neighbours needed per pixel.",
+                                        show_default=str(_FUSE.views)),
+    prob: Optional[float] = PROB_OPT,
+    check_views: Optional[int] = CHECK_VIEWS_OPT,
+    images: Optional[Path] = IMAGES_OPT,
+    output: Optional[Path] = OUTPUT_OPT,
+    max_size: int = MAX_SIZE_OPT,
+    upscale: bool = UPSCALE_OPT,
+    num_src: int = NUM_SRC_OPT,
+    colmap_workspace: Optional[Path] = typer.Option(None, "--colmap-workspace", help="Also export the depth maps there as a COLMAP dense workspace."),
+    device: str = FUSE_DEVICE_OPT,
 ) -> None:
-    """Fuse the depth maps of DIR/depth/ into DIR/fused.ply (photometric + geometric filter)."""
+    """Fuse the depth maps of DIR/depth/ into DIR/fused.ply (photometric + geometric filter).
+
+    Use the --max-size/--upscale/--num-src the depth maps were made with."""
     from fastmvs_cli.fusion import run_fuse
     from fastmvs_cli.scene import load_scene
 
-    cfg = _fuse_config(eta, views, prob, check_views)
-    scene = load_scene(project, images=images, workspace=output)
-    res = run_fuse(scene, cfg, scene.workspace, device=device)
+    cfg = fuse_config(eta, views, prob, check_views)
+    vcfg = replace_some(ViewConfig(), num_src=num_src)
+    scene = load_scene(project, images=images, workspace=output, config=scene_config(max_size, upscale))
+    res = run_fuse(scene, cfg, scene.workspace, device=device, view_config=vcfg)
     t = res.totals
-    console.print(f"views {len(res.cloud_stats)}: {t['with_depth']:,} pixels with depth, "
-                  f"photometric (conf >= {cfg.prob}) kept {t['photometric']:,}, "
-                  f"geometric (eta {cfg.eta}, >= {cfg.views} views) kept {t['geometric']:,}")
-    console.print(f"{t['geometric']:,} points in {res.seconds:.1f} s -> {res.path}")
+    console.print(f"{len(res.cloud_stats)} views: {t['with_depth']:,} pixels with depth; photometric filter "
+                  f"(conf >= {cfg.prob}) kept {t['photometric']:,}; geometric filter (eta {cfg.eta} px, "
+                  f">= {cfg.views} views) kept {t['geometric']:,}", highlight=False)
+    console.print(f"{t['geometric']:,} points in {res.seconds:.1f} s -> {res.path}", highlight=False)
     if colmap_workspace is not None:
         from fastmvs_cli.export import run_export
 
-        out = run_export(scene, cfg, scene.workspace, colmap_workspace, device=device)
-        console.print(f"COLMAP workspace -> {out}")
+        out = run_export(scene, cfg, scene.workspace, colmap_workspace, view_config=vcfg, device=device)
+        console.print(f"COLMAP workspace -> {out}", highlight=False)
 
 
 @app.command("export")
 def export_cmd(
     project: Path = PROJECT_ARG,
-    prob: Optional[float] = typer.Option(None, "--prob", help="Zero pixels with confidence below this.", show_default=str(_fd().prob)),
-    check_views: Optional[int] = typer.Option(None, "--check-views", help="Source lists of the K best-scored views."),
-    output: Optional[Path] = typer.Option(None, "--output", "-o", help="Workspace with depth/.", show_default="PROJECT/fastmvs"),
-    images: Optional[Path] = typer.Option(None, "--images", help="Image folder, when PROJECT is a model folder."),
-    to: Optional[Path] = typer.Option(None, "--to", help="COLMAP workspace folder.", show_default="DIR/colmap"),
-    device: str = typer.Option("auto", "--device", help="'auto', 'cpu' or 'cuda[:k]'."),
+    to: Optional[Path] = typer.Option(None, "--to", help="COLMAP workspace folder to write.", show_default="DIR/colmap"),
+    prob: Optional[float] = PROB_OPT,
+    check_views: Optional[int] = CHECK_VIEWS_OPT,
+    images: Optional[Path] = IMAGES_OPT,
+    output: Optional[Path] = OUTPUT_OPT,
+    max_size: int = MAX_SIZE_OPT,
+    upscale: bool = UPSCALE_OPT,
+    num_src: int = NUM_SRC_OPT,
+    device: str = FUSE_DEVICE_OPT,
 ) -> None:
-    """Write DIR/depth/ as a COLMAP dense workspace (pycolmap.stereo_fusion / colmap stereo_fusion can fuse it)."""
+    """Write DIR/depth/ as a COLMAP dense workspace that `colmap stereo_fusion` / pycolmap.stereo_fusion can fuse."""
     from fastmvs_cli.export import run_export
     from fastmvs_cli.scene import load_scene
 
-    cfg = _fuse_config(None, None, prob, check_views)
-    scene = load_scene(project, images=images, workspace=output)
-    out = run_export(scene, cfg, scene.workspace, to, device=device)
-    console.print(f"COLMAP workspace ({len(scene.views)} views) -> {out}")
-    console.print(f"fuse it with: colmap stereo_fusion --workspace_path {out} --output_path {out}/fused.ply")
+    cfg = fuse_config(None, None, prob, check_views)
+    scene = load_scene(project, images=images, workspace=output, config=scene_config(max_size, upscale))
+    out = run_export(scene, cfg, scene.workspace, to, view_config=replace_some(ViewConfig(), num_src=num_src),
+                     device=device)
+    console.print(f"COLMAP workspace ({len(scene.views)} views) -> {out}", highlight=False)
+    console.print(f"fuse it with: colmap stereo_fusion --workspace_path {out} --output_path {out}/fused.ply",
+                  highlight=False)
 
 
 # --- user errors under any runner ----------------------------------------------------------------
@@ -214,6 +227,141 @@ def info(
     if json_file is not None:
         write_json(json_file, report)
         console.print(f"wrote {json_file}", highlight=False)
+
+
+# --- depth ---------------------------------------------------------------------------------------
+
+DEVICE_OPT = typer.Option("auto", "--device", help="'auto' (CUDA when present), 'cpu' or 'cuda[:k]'.")
+WEIGHTS_OPT = typer.Option(None, "--weights", help="Weights: the official Fast-MVSNet checkpoint (.pth) or ours "
+                           "(.safetensors + .json).", show_default="the project's weights/")
+HALF_OPT = typer.Option(False, "--half/--no-half", help="Half precision on CUDA (feature nets and regulariser).")
+
+
+def load_network(weights: Optional[Path], device_name: str, half: bool = False):
+    """(model, settings, device) for the CLI's --weights/--device/--half options."""
+    from fastmvs_cli.depth import resolve_device
+    from fastmvs_cli.weights import load_model
+
+    device = resolve_device(device_name)
+    model, settings = load_model(weights, device)
+    model.half_precision = bool(half and device.type == "cuda")
+    return model, settings, device
+
+
+@app.command()
+def depth(
+    project: Path = PROJECT_ARG,
+    view: str = typer.Option(..., "--view", help="Reference view: image id or image name."),
+    images: Optional[Path] = IMAGES_OPT,
+    output: Optional[Path] = OUTPUT_OPT,
+    weights: Optional[Path] = WEIGHTS_OPT,
+    device: str = DEVICE_OPT,
+    half: bool = HALF_OPT,
+    save_stages: bool = typer.Option(False, "--save-stages", help="Also write the coarse and propagated depth maps."),
+    max_size: int = MAX_SIZE_OPT,
+    upscale: bool = UPSCALE_OPT,
+    num_src: int = NUM_SRC_OPT,
+    sources: Optional[str] = SOURCES_OPT,
+    num_depth: int = NUM_DEPTH_OPT,
+    depth_min: Optional[float] = DEPTH_MIN_OPT,
+    depth_max: Optional[float] = DEPTH_MAX_OPT,
+    depth_interval: Optional[float] = DEPTH_INTERVAL_OPT,
+) -> None:
+    """Depth and confidence of one reference view into DIR/depth/ (<stem>.pfm, .conf.pfm, _cam.txt, .png)."""
+    import time
+
+    from fastmvs_cli.depth import run_depth
+    from fastmvs_cli.scene import load_scene
+    from fastmvs_cli.views import plan_view
+
+    t0 = time.perf_counter()
+    scene = load_scene(project, images=images, workspace=output, config=scene_config(max_size, upscale))
+    if scene.undistorted:
+        err_console.print(f"[yellow]note:[/] non-pinhole cameras: using the images undistorted by pycolmap in "
+                          f"{scene.workspace / 'undistorted'}", highlight=False, soft_wrap=True)
+    plan = plan_view(scene, view, view_config(num_src, num_depth, depth_min, depth_max, depth_interval),
+                     sources=view_keys(sources))
+    model, settings, dev = load_network(weights, device, half)
+    res = run_depth(scene, plan, model, scene.workspace, dev, save_stages=save_stages)
+    r = plan.depth
+    console.print(f"view {plan.ref.name} (id {plan.ref.image_id}), sources "
+                  f"{', '.join(v.name for v, _ in plan.sources)}; depth {r.depth_min:.4g}..{r.depth_max:.4g} "
+                  f"in {r.num_depth} planes; {res.seconds['network']:.2f} s network, "
+                  f"{time.perf_counter() - t0:.2f} s total on {dev}", highlight=False)
+    console.print(f"wrote {res.paths['depth']} (+ .conf.pfm, _cam.txt, .png)", highlight=False)
+
+
+# --- reconstruct -----------------------------------------------------------------------------------
+
+
+def _progress_bars():
+    """One rich Progress for the CLI and a callback (stage, done, total, message) that drives it."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    bars = Progress(TextColumn("[bold]{task.fields[stage]:<6}"), BarColumn(), MofNCompleteColumn(),
+                    TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.description}"),
+                    console=console, transient=False)
+    tasks: dict[str, int] = {}
+
+    def tell(stage: str, done: int, total: int, message: str) -> None:
+        if stage not in tasks:
+            tasks[stage] = bars.add_task(message, total=max(total, 1), stage=stage)
+        bars.update(tasks[stage], completed=done if total else 1, total=max(total, 1), description=message)
+
+    return bars, tell
+
+
+@app.command()
+def reconstruct(
+    project: Path = PROJECT_ARG,
+    images: Optional[Path] = IMAGES_OPT,
+    output: Optional[Path] = OUTPUT_OPT,
+    weights: Optional[Path] = WEIGHTS_OPT,
+    device: str = DEVICE_OPT,
+    half: bool = HALF_OPT,
+    overwrite: bool = typer.Option(False, "--overwrite", help="Recompute views whose depth files already exist."),
+    save_stages: bool = typer.Option(False, "--save-stages", help="Also write the coarse and propagated depth maps."),
+    max_size: int = MAX_SIZE_OPT,
+    upscale: bool = UPSCALE_OPT,
+    num_src: int = NUM_SRC_OPT,
+    num_depth: int = NUM_DEPTH_OPT,
+    depth_min: Optional[float] = DEPTH_MIN_OPT,
+    depth_max: Optional[float] = DEPTH_MAX_OPT,
+    depth_interval: Optional[float] = DEPTH_INTERVAL_OPT,
+    eta: Optional[float] = typer.Option(None, "--eta", help="Fusion: max disparity discrepancy in pixels.", show_default=str(_fd().eta)),
+    views: Optional[int] = typer.Option(None, "--views", help="Fusion: consistent neighbours needed per pixel.", show_default=str(_fd().views)),
+    prob: Optional[float] = typer.Option(None, "--prob", help="Fusion: drop pixels with confidence below this.", show_default=str(_fd().prob)),
+    check_views: Optional[int] = typer.Option(None, "--check-views", help="Fusion: check the K best-scored views."),
+) -> None:
+    """Everything: depth for every registered image (resumable), fusion into DIR/fused.ply, and a summary."""
+    from rich.table import Table
+
+    from fastmvs_cli.config import NetworkConfig, ReconstructConfig
+    from fastmvs_cli.reconstruct import run_reconstruct
+
+    bars, tell = _progress_bars()
+    with bars:
+        res = run_reconstruct(
+            project, images, output, scene_config(max_size, upscale),
+            view_config(num_src, num_depth, depth_min, depth_max, depth_interval),
+            replace_some(NetworkConfig(), device=device, half=half, weights=str(weights) if weights else None),
+            _fuse_config(eta, views, prob, check_views),
+            replace_some(ReconstructConfig(), overwrite=overwrite, save_stages=save_stages), progress=tell)
+    table = Table(title=f"fastmvs reconstruct: {res.workspace}", title_justify="left")
+    table.add_column("stage")
+    table.add_column("seconds", justify="right")
+    table.add_column("details")
+    s = res.seconds
+    table.add_row("scene + views", f"{s['scene'] + s['views']:.1f}",
+                  f"{res.views} views" + (" (undistorted by pycolmap)" if res.undistorted else ""))
+    table.add_row("weights", f"{s['load_weights']:.1f}", f"device {res.device}")
+    table.add_row("depth", f"{s['depth']:.1f}", f"{res.computed} computed ({res.seconds_per_view:.2f} s/view), "
+                  f"{res.skipped} already done")
+    t = res.fuse_totals
+    table.add_row("fuse", f"{s['fuse']:.1f}", f"{t.get('with_depth', 0):,} px -> photometric {t.get('photometric', 0):,}"
+                  f" -> geometric {t.get('geometric', 0):,}")
+    table.add_row("total", f"{sum(s.values()):.1f}", f"{res.points:,} points -> {res.ply}")
+    console.print(table)
 
 
 # --- eval ------------------------------------------------------------------------------------------

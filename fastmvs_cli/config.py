@@ -79,6 +79,47 @@ class NetworkConfig:
     """Weights file; None: the project's own default weights in weights/."""
 
 
+#: Architecture tag written into our weights' JSON; a file with another tag is refused.
+FASTMVSNET_ARCH = "fastmvsnet-v1"
+
+#: The project's default weights (safetensors + JSON of ModelSettings beside it), at the repo root.
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "fastmvsnet.safetensors"
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    """What a set of Fast-MVSNet weights needs to run as trained (saved as JSON beside them)."""
+
+    arch: str = FASTMVSNET_ARCH
+    """Architecture tag; must equal FASTMVSNET_ARCH."""
+    input_norm: str = "raw"
+    """'raw': BGR 0-255 floats as they are; 'per_image': each image and channel to zero mean, unit std."""
+    bn_mode: str = "eval"
+    """BatchNorm at test time: 'eval' (running statistics) or 'train' (statistics of the batch)."""
+    train_num_depth: int = 48
+    """Number of depth hypotheses the weights were trained with (informative)."""
+    source: str = "fastmvs"
+    """Where the weights came from ('official' for the authors' checkpoint)."""
+
+
+#: Best settings for the authors' checkpoint (shared/golden/README.md): eval-mode BN, raw 0-255 BGR.
+OFFICIAL_SETTINGS = ModelSettings(input_norm="raw", bn_mode="eval", train_num_depth=48, source="official")
+
+
+@dataclass(frozen=True)
+class NetworkTuning:
+    """Memory/speed knobs of the network's implementation (results do not depend on them)."""
+
+    cost_depth_chunk: int = 16
+    """Depth hypotheses warped at once while accumulating the cost-volume variance."""
+    gn_row_chunk: int = 120
+    """Rows of the 1/2-resolution map handled at once in the Gauss-Newton step."""
+    bn_eps: float = 1e-5
+    """BatchNorm epsilon (PyTorch's default, as in the official checkpoint)."""
+    gn_eps: float = 1e-6
+    """Added to J^T J in the Gauss-Newton step."""
+
+
 @dataclass(frozen=True)
 class FuseConfig:
     """Depth-map fusion (photometric and geometric filters of the paper)."""
@@ -93,34 +134,6 @@ class FuseConfig:
     """Neighbours checked per view; None: the view's selected sources."""
     cache_maps: int = 8
     """Depth maps kept in memory at once (LRU); raised to the neighbour count + 1 when smaller."""
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """Scores of depth maps and clouds against ground truth (``fastmvs eval``)."""
-
-    rel_thresholds: tuple[float, ...] = (0.005, 0.01, 0.02)
-    """Relative depth errors |d - d_true| / d_true counted as 'within' (0.5 %, 1 %, 2 %)."""
-    thresholds: tuple[float, ...] | None = None
-    """Absolute thresholds in scene units (depth errors, cloud precision/recall/F-score);
-    None: auto_threshold_fractions of the median true depth, rounded to one significant digit."""
-    auto_threshold_fractions: tuple[float, ...] = (0.0015, 0.003, 0.015)
-    """Fractions of the median true depth used when ``thresholds`` is None (DTU, ~650 mm: 1, 2, 10 mm)."""
-    min_track: int = 3
-    """Sparse-point metric: only points observed in at least this many images."""
-    min_confidence: float | None = None
-    """Only depth pixels whose confidence is at least this (None: every valid pixel)."""
-    edge_tolerance: float = 0.05
-    """Bilinear depth samples are trusted only where the four neighbours' depths agree within this
-    relative spread; ground truth beyond it (depth edges) is left out, estimates fall back to nearest."""
-    mesh_samples: int = 1_000_000
-    """Points sampled uniformly on a ground-truth mesh for completeness when no GT cloud is given."""
-    gt_folder: str = "gt"
-    """Ground-truth folder looked for in the project: depth/<stem>.pfm, mesh.ply, points.ply."""
-    mask_folder: str = "masks"
-    """Object-mask folder looked for in the project (one image per view; non-zero = object)."""
-    mask_point_ids_file: str = "points3D_ids_inside_all_masks.txt"
-    """Optional file (project or mask folder's parent) listing the sparse point ids on the object."""
 
 
 @dataclass(frozen=True)
@@ -187,6 +200,124 @@ class SyntheticConfig:
     """Colour (linear RGB 0..1) of pixels where no surface is hit (depth 0)."""
 
 
+@dataclass(frozen=True)
+class EvalConfig:
+    """Scores of depth maps and clouds against ground truth (``fastmvs eval``)."""
+
+    rel_thresholds: tuple[float, ...] = (0.005, 0.01, 0.02)
+    """Relative depth errors |d - d_true| / d_true counted as 'within' (0.5 %, 1 %, 2 %)."""
+    thresholds: tuple[float, ...] | None = None
+    """Absolute thresholds in scene units (depth errors, cloud precision/recall/F-score);
+    None: auto_threshold_fractions of the median true depth, rounded to one significant digit."""
+    auto_threshold_fractions: tuple[float, ...] = (0.0015, 0.003, 0.015)
+    """Fractions of the median true depth used when ``thresholds`` is None (DTU, ~650 mm: 1, 2, 10 mm)."""
+    min_track: int = 3
+    """Sparse-point metric: only points observed in at least this many images."""
+    min_confidence: float | None = None
+    """Only depth pixels whose confidence is at least this (None: every valid pixel)."""
+    edge_tolerance: float = 0.05
+    """Bilinear depth samples are trusted only where the four neighbours' depths agree within this
+    relative spread; ground truth beyond it (depth edges) is left out, estimates fall back to nearest."""
+    mesh_samples: int = 1_000_000
+    """Points sampled uniformly on a ground-truth mesh for completeness when no GT cloud is given."""
+    gt_folder: str = "gt"
+    """Ground-truth folder looked for in the project: depth/<stem>.pfm, mesh.ply, points.ply."""
+    mask_folder: str = "masks"
+    """Object-mask folder looked for in the project (one image per view; non-zero = object)."""
+    mask_point_ids_file: str = "points3D_ids_inside_all_masks.txt"
+    """Optional file (project or mask folder's parent) listing the sparse point ids on the object."""
+    mask_vote: float = 0.9
+    """Clouds and sparse points: a point is on the object when it falls in the masks of at least this
+    share of the views that see it in frame (1: exact visual hull; DTU's masks are a little tight:
+    1.0 keeps 4,005 of the 5,251 listed scan65 points, 0.9 keeps 5,132 and 10 others)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training of Fast-MVSNet (``fastmvs train``): data, loss, schedule, checkpoints."""
+
+    width: int = 320
+    """Training input width (multiple of 64; the paper used 640)."""
+    height: int = 256
+    """Training input height (multiple of 64; the paper used 512)."""
+    num_views: int = 3
+    """Views per sample: the reference and num_views - 1 sources (paper: 3)."""
+    num_depth: int = 48
+    """Depth hypotheses D for training (paper: 48; multiple of 8)."""
+    batch_size: int = 1
+    """Samples per forward pass."""
+    accumulate: int = 1
+    """Forward passes whose gradients are summed before one optimizer step (effective batch)."""
+    lr: float = 5e-4
+    """RMSprop learning rate (paper: 5e-4)."""
+    rmsprop_alpha: float = 0.9
+    """RMSprop smoothing constant (paper: 0.9)."""
+    weight_decay: float = 1e-3
+    """L2 weight decay, applied to convolution weights only (not BatchNorm, not biases)."""
+    lr_decay: float = 0.9
+    """Learning rate factor applied every ``lr_decay_epochs`` epochs (paper: 0.9)."""
+    lr_decay_epochs: int = 2
+    """Epochs between learning-rate decays (paper: 2)."""
+    epoch_samples: int | None = None
+    """Samples per epoch (the schedule's unit); None: one pass over the training views."""
+    epochs: int = 16
+    """Training length in epochs, unless ``max_steps`` ends it first."""
+    stage1_epochs: float = 4.0
+    """First stage: cost volume + propagation only (loss on the propagated depth), then end to end."""
+    max_steps: int | None = None
+    """Stop after this many optimizer steps (None: after ``epochs``)."""
+    loss_lambda: float = 1.0
+    """Weight of the refined-depth term against the propagated-depth term (paper: 1)."""
+    checkpoint_minutes: float = 5.0
+    """Write a resumable checkpoint at least this often (wall-clock minutes), and at the end."""
+    log_every: int = 10
+    """Optimizer steps between lines of the JSONL log (averages over those steps)."""
+    seed: int = 0
+    """Seed of the data order, the augmentations and the initial weights."""
+    device: str = "auto"
+    """'auto' (CUDA when present), 'cpu' or 'cuda[:k]'."""
+    workers: int = 0
+    """DataLoader worker processes (0: load in the training process)."""
+    threads: int | None = None
+    """CPU threads for torch (None: torch's default)."""
+    input_norm: str = "per_image"
+    """Input normalisation the weights are trained with (ModelSettings.input_norm)."""
+    source_pool: int = 4
+    """Sources are drawn at random among this many best-scored views (1: always the best)."""
+    range_low: tuple[float, float] = (0.80, 0.95)
+    """Near depth = a low percentile of the GT depth times a factor drawn in this range."""
+    range_high: tuple[float, float] = (1.05, 1.25)
+    """Far depth = a high percentile of the GT depth times a factor drawn in this range."""
+    range_percentiles: tuple[float, float] = (1.0, 99.0)
+    """GT-depth percentiles the depth range is built on (as COLMAP/views do for sparse points)."""
+    scale_jitter: float = 0.25
+    """Images are resized by up to (1 + this) times the smallest covering scale, then randomly cropped."""
+    exposure_jitter: float = 0.3
+    """Per-view photometric augmentation: gain = exp(U(-a, a)) and gamma = exp(U(-a/2, a/2))."""
+    noise_sigma: float = 2.0
+    """Per-view Gaussian noise std (8-bit levels) drawn in 0 .. this."""
+    min_valid_fraction: float = 0.05
+    """Samples whose valid GT covers less than this share of the 1/4 grid are replaced."""
+    dtu_interval_scale: float = 4.24
+    """MVSNet DTU layout: the cameras' interval (2.5 mm for 192 planes) times this for D=48 (MVSNet: 4.24)."""
+    dtu_exclude_scans: tuple[int, ...] = (65,)
+    """DTU scans never trained on (scan65 is this project's real test scene)."""
+    dtu_lights: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6)
+    """DTU light indices used (one light for all views of a sample, as MVSNet)."""
+
+
+@dataclass(frozen=True)
+class ReconstructConfig:
+    """The whole-project run (``fastmvs reconstruct``)."""
+
+    overwrite: bool = False
+    """Recompute views whose depth files already exist and are valid."""
+    save_stages: bool = False
+    """Also write each view's coarse and propagated depth maps."""
+    feature_cache: int = 12
+    """Images whose feature maps are kept in memory at once (each image is a source of several views)."""
+
+
 def to_dict(cfg: Any) -> dict[str, Any]:
     """JSON-ready dict of a config dataclass (paths as strings)."""
     out = asdict(cfg)
@@ -208,9 +339,15 @@ __all__ = [
     "SceneConfig",
     "ViewConfig",
     "NetworkConfig",
+    "FASTMVSNET_ARCH",
+    "DEFAULT_WEIGHTS",
+    "ModelSettings",
+    "OFFICIAL_SETTINGS",
+    "NetworkTuning",
     "FuseConfig",
-    "SyntheticConfig",
     "EvalConfig",
+    "SyntheticConfig",
+    "TrainConfig",
     "to_dict",
     "replace_some",
     "field",
