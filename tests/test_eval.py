@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from fastmvs_cli.eval.cloud import evaluate_cloud, mesh_distances, nearest_distances, sample_mesh
-from fastmvs_cli.eval.masks import MaskIndex, read_point_ids, visual_hull
+from fastmvs_cli.eval.masks import MaskIndex, read_mask, read_point_ids, visual_hull
 from fastmvs_cli.eval.metrics import (
     DepthPairs, auto_thresholds, dense_pairs, depth_map_pixels_in_image, pinhole_img_from_cam,
     sample_depth, sparse_pairs, summarize,
@@ -186,6 +188,8 @@ def test_visual_hull_keeps_points_inside_every_mask():
     # origin inside both; x=0.7 outside the front mask; z=0.7 outside the side mask; y=0.7 outside
     # both; (0,0,-20) is seen by no camera; (0,0,10) is in the front frame only, inside its mask
     assert visual_hull(pts, views).tolist() == [True, False, False, False, False, True]
+    # a vote: inside the masks of half the views that see it is enough at min_share 0.5
+    assert visual_hull(pts, views, min_share=0.5).tolist() == [True, True, True, False, False, True]
 
 
 def test_mask_lookup_by_stem_colmap_name_and_number(tmp_path):
@@ -383,3 +387,96 @@ def test_eval_command_prints_a_table_and_writes_json(sphere_project, tmp_path):
     assert rep["thresholds"] == [0.01, 0.05] and rep["depth_vs_gt"]["views"] == 3
     res = CliRunner().invoke(app, ["eval", str(sphere_project), "--output", str(ws), "--thresholds", "1,x"])
     assert res.exit_code != 0 and "--thresholds" in (res.output + str(res.exception))
+
+
+# --- a rendered synthetic scene (conftest's session fixture): the sparse metric agrees with the dense one
+
+
+def mesh_depth_maps(project, workspace, perturb=None) -> None:
+    """Depth maps by ray casting the GT mesh at each depth map's own pixel centres (independent of the
+    GT depth files and of eval's resampling); ``perturb(z, u, v) -> z`` changes them in a known way."""
+    import open3d as o3d
+    from fastmvs_cli.depth_io import DepthCamera, stem_of, write_cam_txt, write_pfm
+    from fastmvs_cli.scene import load_scene
+
+    mesh = o3d.io.read_triangle_mesh(str(project / "gt" / "mesh.ply"))
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    for v in load_scene(project, workspace=workspace).views:
+        K = scale_intrinsics(v.camera.K, 0.5)
+        h, w = v.camera.height // 2, v.camera.width // 2
+        vv, uu = np.mgrid[0:h, 0:w].astype(np.float64) + 0.5
+        d_cam = np.stack([uu, vv, np.ones_like(uu)], -1) @ np.linalg.inv(K).T  # z = 1
+        R, t = v.cam_from_world[:3, :3], v.cam_from_world[:3, 3]
+        d_world = d_cam @ R
+        origin = np.broadcast_to(-R.T @ t, d_world.shape)
+        hit = rc.cast_rays(o3d.core.Tensor(np.concatenate([origin, d_world], -1).astype(np.float32)))
+        z = hit["t_hit"].numpy().astype(np.float64)  # ray parameter along a z = 1 direction: the depth
+        z[~np.isfinite(z)] = 0.0
+        if perturb is not None:
+            z = np.where(z > 0, perturb(z, uu, vv), 0.0)
+        stem = stem_of(v.name)
+        write_pfm(workspace / "depth" / f"{stem}.pfm", z.astype(np.float32))
+        write_cam_txt(workspace / "depth" / f"{stem}_cam.txt", DepthCamera(v.cam_from_world, K, 1.0, 0.1, 96, 10.5))
+
+
+def test_synthetic_true_depth_scores_perfectly_dense_and_sparse(synthetic_scene, tmp_path):
+    from fastmvs_cli.eval.run import run_eval
+
+    ws = tmp_path / "ws"
+    mesh_depth_maps(synthetic_scene.path, ws)
+    rep = run_eval(synthetic_scene.path, workspace=ws)
+    d, s = rep["depth_vs_gt"], rep["depth_vs_sparse"]
+    assert d["views"] == 8 and d["count"] > 8 * 10000
+    # measured: median 5e-8 (float32 files), 99.99 % within 0.5 %; sparse 99.9 % (a few points at edges)
+    assert d["completeness"] > 0.999 and d["median_rel"] < 1e-5 and d["within_rel"][0.005] > 0.995
+    assert s["count"] > 1000 and s["completeness"] > 0.99 and s["median_rel"] < 1e-5 and s["within_rel"][0.01] > 0.98
+
+
+def test_synthetic_sparse_metric_agrees_with_dense(synthetic_scene, tmp_path):
+    """A known depth error scores the same on the sparse points as on all pixels."""
+    from fastmvs_cli.eval.run import run_eval
+
+    ws = tmp_path / "ws"
+    mesh_depth_maps(synthetic_scene.path, ws, perturb=lambda z, u, v: z * 1.01)
+    rep = run_eval(synthetic_scene.path, workspace=ws)
+    d, s = rep["depth_vs_gt"], rep["depth_vs_sparse"]
+    assert abs(d["median_rel"] - 0.01) < 2e-4 and abs(s["median_rel"] - 0.01) < 2e-4
+    assert d["within_rel"][0.005] < 0.01 and s["within_rel"][0.005] < 0.02
+    assert d["within_rel"][0.02] > 0.99 and s["within_rel"][0.02] > 0.98
+    # an error that varies quickly over the image (1 % +- 1 %, period 16 depth-map pixels), so that
+    # points and pixels sample the same error distribution wherever the surface and its texture are
+    ws2 = tmp_path / "ws2"
+    mesh_depth_maps(synthetic_scene.path, ws2,
+                    perturb=lambda z, u, v: z * (1.01 + 0.01 * np.sin(2 * np.pi * u / 16) * np.sin(2 * np.pi * v / 16)))
+    rep = run_eval(synthetic_scene.path, workspace=ws2)
+    d, s = rep["depth_vs_gt"], rep["depth_vs_sparse"]
+    # measured: median 0.964 % vs 1.001 %, within 0.5 %: 18.8 % vs 17.9 %, within 1 %: 50.0 % vs 49.9 %
+    assert 0.008 < d["median_rel"] < 0.012 and abs(d["median_rel"] - s["median_rel"]) < 0.001
+    assert 0.1 < d["within_rel"][0.005] < 0.3 and abs(d["within_rel"][0.005] - s["within_rel"][0.005]) < 0.03
+    assert abs(d["within_rel"][0.01] - s["within_rel"][0.01]) < 0.03
+
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+
+
+@pytest.mark.shared
+def test_dtu_masks_match_images_and_their_hull_matches_the_listed_points(tmp_path):
+    """scan65's masks (000.png <-> 000000.jpg, original frame) keep the listed object points and drop the rest."""
+    from fastmvs_cli.eval.run import _colmap_camera, _img_from_cam
+    from fastmvs_cli.scene import load_scene
+
+    project = SHARED / "data" / "dtu_scan65"
+    if not (project / "masks").is_dir():
+        pytest.skip(f"{project}/masks not found (../shared beside the repository holds the test data)")
+    scene = load_scene(project, workspace=tmp_path / "ws")
+    idx = MaskIndex(project / "masks")
+    views = []
+    for v in scene.views:
+        cam = _colmap_camera(scene.cameras[v.camera_id])
+        views.append((v.cam_from_world, _img_from_cam(cam), read_mask(idx.find(v.name), (cam.height, cam.width))))
+    listed = np.isin(scene.point_ids, read_point_ids(project / "points3D_ids_inside_all_masks.txt"))
+    inside = visual_hull(scene.points_xyz, views, min_share=0.9)
+    # measured: 5,132 of the 5,251 listed points inside, 10 of the 4,084 others
+    assert (inside & listed).sum() > 0.95 * listed.sum()
+    assert (inside & ~listed).sum() < 0.01 * (~listed).sum()

@@ -81,16 +81,18 @@ def read_point_ids(path: Path) -> np.ndarray:
 
 
 def visual_hull(xyz_world: np.ndarray, views: Sequence[tuple[np.ndarray, Callable[[np.ndarray], np.ndarray], np.ndarray]],
-                chunk: int = 1 << 20) -> np.ndarray:
-    """Which points lie inside every mask that sees them. xyz_world: [N, 3] -> bool [N].
+                min_share: float = 1.0, chunk: int = 1 << 20) -> np.ndarray:
+    """Which points lie inside the masks that see them. xyz_world: [N, 3] -> bool [N].
 
     views: (cam_from_world [4, 4], img_from_cam (camera points [n, 3] -> pixels [n, 2]),
     mask bool [H, W]) per masked image. A point is inside when at least one view sees it in its
-    frame (in front of the camera) and every view that sees it in its frame has it in the mask.
+    frame (in front of the camera) and it falls in the mask of at least ``min_share`` of the views
+    that see it in frame (1.0: the exact visual hull; a little less tolerates masks drawn slightly
+    tighter than the object).
     """
     n = len(xyz_world)
-    inside = np.ones(n, dtype=bool)
-    seen = np.zeros(n, dtype=bool)
+    seen = np.zeros(n, dtype=np.int64)
+    hits = np.zeros(n, dtype=np.int64)
     for cam_from_world, img_from_cam, mask in views:
         H, W = mask.shape
         for s in range(0, n, chunk):
@@ -104,6 +106,6 @@ def visual_hull(xyz_world: np.ndarray, views: Sequence[tuple[np.ndarray, Callabl
             frame = front & (x >= 0) & (x < W) & (y >= 0) & (y < H)
             hit = np.zeros(len(p), dtype=bool)
             hit[frame] = mask[y[frame], x[frame]]
-            seen[s:s + chunk] |= frame
-            inside[s:s + chunk] &= ~frame | hit
-    return inside & seen
+            seen[s:s + chunk] += frame
+            hits[s:s + chunk] += hit
+    return (seen > 0) & (hits >= min_share * seen - 1e-9)

@@ -8,6 +8,9 @@ Inputs found automatically (each section is skipped when its inputs are absent):
   always the project's own sparse points (track length >= ``min_track``);
 - masks: ``PROJECT/masks`` or ``--mask-dir`` (original image frame), and the optional list of
   object point ids (``points3D_ids_inside_all_masks.txt``) in the project or beside the masks.
+  Depth maps are scored on the pixels inside their own view's mask; sparse points are those of
+  the list, or else those inside the masks' visual hull (with the ``mask_vote`` tolerance), and
+  both clouds are cut to that hull.
 
 Sections of the report: ``depth_vs_gt``, ``depth_vs_sparse`` (:func:`~.metrics.summarize` dicts
 pooled over views, with ``per_view``), ``cloud_vs_gt`` (:func:`~.cloud.cloud_scores`) and
@@ -117,31 +120,44 @@ def run_eval(project: Path = Path("."), workspace: Path | None = None, gt: Path 
     gt_paths = _find_gt(project, gt, config)
     masks, ids_file = _find_masks(project, mask_dir, config) if use_masks else (None, None)
 
-    # sparse points usable as truth: long enough tracks (and on the object when the id list is given)
-    track = scene.track_length if scene.track_length is not None else _track_lengths(scene)
-    good = track >= config.min_track
-    if masks is not None and ids_file is not None:
-        good &= np.isin(scene.point_ids, read_point_ids(ids_file))
-    good_ids = scene.point_ids[good]
-    xyz_of = dict(zip(scene.point_ids.tolist(), range(len(scene.point_ids))))
-
     orig_cams = {cid: _colmap_camera(info) for cid, info in scene.cameras.items()}
-    depth_dir = ws / DEPTH_DIR
-    dense_parts: dict[str, DepthPairs] = {}
-    sparse_parts: dict[str, DepthPairs] = {}
+    view_masks: dict[str, np.ndarray] = {}  # original-frame object masks by image name
     masked_views = []  # (cam_from_world, img_from_cam, mask) for the visual hull
-    missing_gt, missing_mask = [], []
-
-    for view in scene.views:
-        cam0 = orig_cams.get(view.camera_id)
-        mask = None
-        if masks is not None:
+    missing_mask = []
+    if masks is not None:
+        for view in scene.views:
+            cam0 = orig_cams[view.camera_id]
             mp = masks.find(view.name)
             if mp is None:
                 missing_mask.append(view.name)
-            else:
-                mask = read_mask(mp, (cam0.height, cam0.width))
-                masked_views.append((view.cam_from_world, _img_from_cam(cam0), mask))
+                continue
+            view_masks[view.name] = read_mask(mp, (cam0.height, cam0.width))
+            masked_views.append((view.cam_from_world, _img_from_cam(cam0), view_masks[view.name]))
+        if not view_masks:
+            raise EvalError(f"{masks.folder}: no mask matches any image name (e.g. {scene.views[0].name}); name masks "
+                            "after their images (<stem>.png, <name>.png or the image's number)")
+        if missing_mask:
+            log.warning("no mask for %d view(s) (e.g. %s); they are not restricted", len(missing_mask), missing_mask[0])
+
+    # sparse points usable as truth: long enough tracks, and on the object when there are masks
+    # (the listed ids when the project has the list, else the points inside the masks' visual hull)
+    track = scene.track_length if scene.track_length is not None else _track_lengths(scene)
+    good = track >= config.min_track
+    if ids_file is not None:
+        good &= np.isin(scene.point_ids, read_point_ids(ids_file))
+    elif masked_views:
+        good &= visual_hull(scene.points_xyz, masked_views, config.mask_vote)
+    good_ids = scene.point_ids[good]
+    xyz_of = dict(zip(scene.point_ids.tolist(), range(len(scene.point_ids))))
+
+    depth_dir = ws / DEPTH_DIR
+    dense_parts: dict[str, DepthPairs] = {}
+    sparse_parts: dict[str, DepthPairs] = {}
+    missing_gt = []
+
+    for view in scene.views:
+        cam0 = orig_cams[view.camera_id]
+        mask = view_masks.get(view.name)
         stem = stem_of(view.name)
         if not (depth_dir / f"{stem}.pfm").is_file():
             continue
@@ -175,22 +191,11 @@ def run_eval(project: Path = Path("."), workspace: Path | None = None, gt: Path 
         ids = view.point3D_ids[np.isin(view.point3D_ids, good_ids)]
         if len(ids):
             xyz = scene.points_xyz[[xyz_of[int(i)] for i in ids]]
-            if mask is not None and ids_file is None:  # keep points whose projection is on the object
-                p = xyz @ view.cam_from_world[:3, :3].T + view.cam_from_world[:3, 3]
-                on = np.zeros(len(p), bool)
-                front = p[:, 2] > 0
-                on[front] = sample_mask(mask, _img_from_cam(cam0)(p[front]))
-                xyz = xyz[on]
             sparse_parts[view.name] = sparse_pairs(depth, cam.K, cam.cam_from_world, xyz, conf,
                                                    config.min_confidence, config.edge_tolerance)[0]
 
     if missing_gt:
         log.warning("no ground-truth depth for %d view(s) (e.g. %s); they are left out", len(missing_gt), missing_gt[0])
-    if masks is not None and len(missing_mask) == len(scene.views):
-        raise EvalError(f"{masks.folder}: no mask matches any image name (e.g. {scene.views[0].name}); name masks "
-                        "after their images (<stem>.png, <name>.png or the image's number)")
-    if missing_mask:
-        log.warning("no mask for %d view(s) (e.g. %s); they are not restricted", len(missing_mask), missing_mask[0])
 
     fused = ws / FUSED_NAME
     has_cloud_gt = gt_paths["mesh"] is not None or gt_paths["points"] is not None
@@ -226,17 +231,15 @@ def run_eval(project: Path = Path("."), workspace: Path | None = None, gt: Path 
     if fused.is_file():
         pred = cloud_mod.read_points(fused)
         if masked_views:
-            pred = pred[visual_hull(pred, masked_views)]
+            pred = pred[visual_hull(pred, masked_views, config.mask_vote)]
         if has_cloud_gt:
             mesh = cloud_mod.read_mesh(gt_paths["mesh"]) if gt_paths["mesh"] is not None else None
             gt_xyz = (cloud_mod.read_points(gt_paths["points"]) if gt_paths["points"] is not None
                       else cloud_mod.sample_mesh(*mesh, config.mesh_samples))
             if masked_views:
-                gt_xyz = gt_xyz[visual_hull(gt_xyz, masked_views)]
+                gt_xyz = gt_xyz[visual_hull(gt_xyz, masked_views, config.mask_vote)]
             report["cloud_vs_gt"] = cloud_mod.evaluate_cloud(pred, gt_xyz, thresholds, mesh)
         sp = scene.points_xyz[good]
-        if masked_views and ids_file is None:
-            sp = sp[visual_hull(sp, masked_views)]
         d = cloud_mod.nearest_distances(sp, pred)
         report["cloud_vs_sparse"] = {
             "sparse_points": int(d.size), "pred_points": int(len(pred)),
