@@ -1,0 +1,307 @@
+"""Training loop: RMSprop with the paper's schedule, two stages, accumulation, exact resume.
+
+- Optimizer: RMSprop (lr 5e-4, alpha 0.9); weight decay 1e-3 on convolution weights only.
+- Schedule: lr x 0.9 every 2 epochs (an epoch is ``epoch_samples`` samples, default one pass over
+  the training views), evaluated per optimizer step from the number of samples seen.
+- Stages: while ``epoch < stage1_epochs`` the loss is the propagated-depth term only (cost volume
+  and propagation learn first); then propagated + lambda * refined (end to end).
+- Checkpoint ``OUT/checkpoint.pt`` (model, optimizer, scheduler, step, samples seen, RNG states,
+  wall time), written atomically at least every ``checkpoint_minutes`` and at the end (also on
+  SIGTERM / Ctrl-C). Because sample k's data depends only on (seed, k) (dataset.py), resuming from
+  a checkpoint reproduces the run exactly.
+- Log ``OUT/train_log.jsonl``: one JSON object per ``log_every`` steps (averages over them) plus
+  ``event`` lines (start, resume, checkpoint, stage, export).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Callable
+
+import torch
+import torch.nn as nn
+from torch.utils.data import DataLoader
+
+from fastmvs_cli.config import ModelSettings, TrainConfig, to_dict
+from fastmvs_cli.train.dataset import StreamSampler
+from fastmvs_cli.train.loss import fastmvs_loss
+
+log = logging.getLogger("fastmvs")
+
+CHECKPOINT_FORMAT = "fastmvs-train-v1"
+CHECKPOINT_NAME = "checkpoint.pt"
+LOG_NAME = "train_log.jsonl"
+WEIGHTS_NAME = "fastmvsnet.safetensors"
+
+_CONV = (nn.Conv1d, nn.Conv2d, nn.Conv3d, nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d)
+
+
+def param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
+    """Two optimizer groups: convolution weights (with weight decay) and everything else (none)."""
+    decay, other, seen = [], [], set()
+    for m in model.modules():
+        for name, p in m.named_parameters(recurse=False):
+            if id(p) in seen or not p.requires_grad:
+                continue
+            seen.add(id(p))
+            (decay if isinstance(m, _CONV) and name == "weight" else other).append(p)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": other, "weight_decay": 0.0}]
+
+
+def model_settings(config: TrainConfig) -> ModelSettings:
+    """The ModelSettings that weights trained with ``config`` must run with."""
+    return ModelSettings(input_norm=config.input_norm, bn_mode="eval", train_num_depth=config.num_depth,
+                         source="fastmvs")
+
+
+def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+@dataclass
+class StepResult:
+    """What one optimizer step did (floats; averaged over the accumulated passes)."""
+
+    step: int
+    epoch: float
+    stage: int
+    lr: float
+    parts: dict[str, float]
+    seconds: float
+    samples: int
+    skipped: bool = False
+
+
+@dataclass
+class TrainState:
+    step: int = 0
+    """Optimizer steps done."""
+    samples: int = 0
+    """Stream index of the next sample (samples consumed so far)."""
+    wall_s: float = 0.0
+    """Training wall time over all sessions (seconds)."""
+    history: list = field(default_factory=list)
+
+
+class Trainer:
+    """Trains ``model`` on ``dataset`` (stream-addressed, see dataset.py) into ``out_dir``."""
+
+    def __init__(self, model: nn.Module, dataset, config: TrainConfig, out_dir: Path,
+                 device: torch.device | str = "cpu"):
+        self.model = model
+        self.dataset = dataset
+        self.config = config
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.device = torch.device(device)
+        self.model.to(self.device)
+        self.optimizer = torch.optim.RMSprop(param_groups(model, config.weight_decay), lr=config.lr,
+                                             alpha=config.rmsprop_alpha)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self.lr_factor)
+        self.state = TrainState()
+        self._batches = None
+        self._stop = False
+        self._last_ckpt = time.monotonic()
+
+    # -- schedule ----------------------------------------------------------------------------------
+    @property
+    def samples_per_step(self) -> int:
+        return self.config.batch_size * self.config.accumulate
+
+    @property
+    def epoch_samples(self) -> int:
+        return self.config.epoch_samples or len(self.dataset)
+
+    def epoch_at(self, step: int) -> float:
+        """Epochs completed (fractional) after ``step`` optimizer steps."""
+        return step * self.samples_per_step / self.epoch_samples
+
+    def lr_factor(self, step: int) -> float:
+        """LambdaLR factor: lr_decay ** floor(epoch / lr_decay_epochs)."""
+        return self.config.lr_decay ** math.floor(self.epoch_at(step) / self.config.lr_decay_epochs)
+
+    def stage_at(self, step: int) -> int:
+        return 1 if self.epoch_at(step) < self.config.stage1_epochs else 2
+
+    @property
+    def total_steps(self) -> int:
+        by_epochs = math.ceil(self.config.epochs * self.epoch_samples / self.samples_per_step)
+        return min(by_epochs, self.config.max_steps) if self.config.max_steps is not None else by_epochs
+
+    # -- data --------------------------------------------------------------------------------------
+    def _next_batch(self) -> dict[str, torch.Tensor]:
+        if self._batches is None:
+            loader = DataLoader(self.dataset, batch_size=self.config.batch_size,
+                                sampler=StreamSampler(self.state.samples, 2 ** 62),
+                                num_workers=self.config.workers, pin_memory=self.device.type == "cuda",
+                                persistent_workers=False)
+            self._batches = iter(loader)
+        batch = next(self._batches)
+        self.state.samples += self.config.batch_size
+        return batch
+
+    # -- one step ----------------------------------------------------------------------------------
+    def train_step(self) -> StepResult:
+        """One optimizer step over ``accumulate`` batches."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        stage = self.stage_at(self.state.step)
+        epoch = self.epoch_at(self.state.step)
+        lr = self.optimizer.param_groups[0]["lr"]
+        self.model.train()
+        self.optimizer.zero_grad(set_to_none=True)
+        sums: dict[str, float] = {}
+        finite = True
+        for _ in range(cfg.accumulate):
+            batch = _to(self._next_batch(), self.device)
+            out = self.model(batch["images"], batch["K"], batch["cam_from_world"], batch["depth_values"])
+            loss, parts = fastmvs_loss(out, batch["depth_gt"], batch["depth_values"], stage, cfg.loss_lambda)
+            if not torch.isfinite(loss):
+                finite = False
+                continue
+            (loss / cfg.accumulate).backward()
+            for k, v in parts.items():
+                sums[k] = sums.get(k, 0.0) + v / cfg.accumulate
+        grads_ok = finite and all(p.grad is None or bool(torch.isfinite(p.grad).all())
+                                  for g in self.optimizer.param_groups for p in g["params"])
+        if grads_ok:
+            self.optimizer.step()
+        else:
+            log.warning("step %d: non-finite loss or gradient; update skipped", self.state.step)
+            self.optimizer.zero_grad(set_to_none=True)
+        self.state.step += 1
+        self.scheduler.step()
+        return StepResult(self.state.step, epoch, stage, lr, sums, time.perf_counter() - t0,
+                          self.samples_per_step, skipped=not grads_ok)
+
+    # -- checkpoints -------------------------------------------------------------------------------
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.out_dir / CHECKPOINT_NAME
+
+    def save_checkpoint(self, path: Path | None = None) -> Path:
+        path = Path(path or self.checkpoint_path)
+        ckpt = {
+            "format": CHECKPOINT_FORMAT,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "step": self.state.step,
+            "samples": self.state.samples,
+            "wall_s": self.state.wall_s,
+            "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+            "config": json.dumps(to_dict(self.config)),
+        }
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        torch.save(ckpt, tmp)
+        os.replace(tmp, path)
+        self._last_ckpt = time.monotonic()
+        self.log_event("checkpoint", path=str(path))
+        return path
+
+    def load_checkpoint(self, path: Path | None = None) -> None:
+        from fastmvs_cli.train.dataset import TrainDataError
+
+        path = Path(path or self.checkpoint_path)
+        try:
+            ckpt = torch.load(path, map_location=self.device, weights_only=True)
+        except Exception as exc:  # corrupt or foreign file
+            raise TrainDataError(f"{path}: not a readable training checkpoint ({exc}); delete it or "
+                                 "start without --resume") from None
+        if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+            raise TrainDataError(f"{path}: not a fastmvs training checkpoint; delete it or start without --resume")
+        self.model.load_state_dict(ckpt["model"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        self.state = TrainState(step=int(ckpt["step"]), samples=int(ckpt["samples"]), wall_s=float(ckpt["wall_s"]))
+        torch.set_rng_state(ckpt["torch_rng"].cpu())
+        if torch.cuda.is_available() and ckpt.get("cuda_rng"):
+            torch.cuda.set_rng_state_all([s.cpu() for s in ckpt["cuda_rng"]])
+        old = json.loads(ckpt.get("config", "{}"))
+        changed = {k: (old.get(k), v) for k, v in to_dict(self.config).items()
+                   if k in old and json.dumps(old[k]) != json.dumps(v)}
+        if changed:
+            log.warning("resuming with changed settings: %s", ", ".join(f"{k}: {a} -> {b}" for k, (a, b) in changed.items()))
+        self._batches = None
+        self.log_event("resume", path=str(path), step=self.state.step, changed=sorted(changed))
+
+    # -- log ---------------------------------------------------------------------------------------
+    def log_line(self, record: dict) -> None:
+        record = {"time": datetime.now(timezone.utc).isoformat(timespec="seconds"), **record}
+        with open(self.out_dir / LOG_NAME, "a") as f:
+            f.write(json.dumps(record) + "\n")
+
+    def log_event(self, event: str, **info) -> None:
+        self.log_line({"event": event, "step": self.state.step, **info})
+
+    # -- loop --------------------------------------------------------------------------------------
+    def request_stop(self) -> None:
+        """Finish the current step, checkpoint and return from :meth:`run`."""
+        self._stop = True
+
+    def run(self, on_step: Callable[[StepResult, "Trainer"], None] | None = None) -> TrainState:
+        """Train until ``total_steps`` (or a stop request), checkpointing as configured."""
+        cfg = self.config
+        handlers = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                handlers[sig] = signal.signal(sig, lambda *_: self.request_stop())
+        self.log_event("start", total_steps=self.total_steps, config=to_dict(cfg), device=str(self.device),
+                       threads=torch.get_num_threads(), train_views=len(self.dataset))
+        window: list[StepResult] = []
+        stage = self.stage_at(self.state.step)
+        try:
+            while self.state.step < self.total_steps and not self._stop:
+                t0 = time.perf_counter()
+                res = self.train_step()
+                self.state.wall_s += time.perf_counter() - t0
+                window.append(res)
+                if res.stage != stage:
+                    stage = res.stage
+                    self.log_event("stage", stage=stage)
+                if len(window) >= cfg.log_every or self.state.step >= self.total_steps:
+                    self.log_line(summarise(window, self.state))
+                    window = []
+                if on_step is not None:
+                    on_step(res, self)
+                if time.monotonic() - self._last_ckpt >= cfg.checkpoint_minutes * 60:
+                    self.save_checkpoint()
+        finally:
+            if window:
+                self.log_line(summarise(window, self.state))
+            self.save_checkpoint()
+            for sig, h in handlers.items():
+                signal.signal(sig, h)
+        return self.state
+
+    # -- weights -----------------------------------------------------------------------------------
+    def export(self, path: Path | None = None) -> Path:
+        """Save the model as project weights (safetensors + JSON settings, fastmvs_cli.weights)."""
+        from fastmvs_cli.weights import save_weights
+
+        path = Path(path or self.out_dir / WEIGHTS_NAME)
+        self.model.eval()
+        saved = save_weights(self.model, model_settings(self.config), path)
+        self.log_event("export", path=str(path))
+        return Path(saved) if saved is not None else path
+
+
+def summarise(window: list[StepResult], state: TrainState) -> dict:
+    """One JSONL record: averages of the steps in ``window``."""
+    keys = sorted({k for r in window for k in r.parts})
+    parts = {k: sum(r.parts.get(k, 0.0) for r in window) / max(1, sum(k in r.parts for r in window)) for k in keys}
+    secs = sum(r.seconds for r in window)
+    return {"step": state.step, "epoch": round(window[-1].epoch, 4), "stage": window[-1].stage,
+            "lr": window[-1].lr, **{k: round(v, 5) for k, v in parts.items()},
+            "step_s": round(secs / len(window), 4), "samples_per_s": round(sum(r.samples for r in window) / secs, 4),
+            "skipped": sum(r.skipped for r in window), "samples": state.samples, "wall_s": round(state.wall_s, 1)}
