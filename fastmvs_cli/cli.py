@@ -104,6 +104,14 @@ def fuse_config(eta: Optional[float], views: Optional[int], prob: Optional[float
     return replace_some(FuseConfig(), eta=eta, views=views, prob=prob, check_views=check_views)
 
 
+_fuse_config = fuse_config  # earlier names, used by the reconstruct command
+
+
+def _fd() -> FuseConfig:
+    """FuseConfig defaults (for help texts)."""
+    return _FUSE
+
+
 @app.command("fuse")
 def fuse_cmd(
     project: Path = PROJECT_ARG,

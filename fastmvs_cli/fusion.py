@@ -461,18 +461,14 @@ def write_json(path: Path, data: dict) -> None:
 
 
 def neighbour_stems(scene, config: FuseConfig, view_config: ViewConfig = ViewConfig()) -> dict[str, list[str]]:
-    """Neighbours per view stem: the planned sources, or the ``check_views`` best-scored views."""
-    from fastmvs_cli import views as views_mod
+    """Neighbours per view stem: the view's selected sources (``view_config.num_src`` best MVSNet
+    scores, as the depth stage picks them), or the ``config.check_views`` best-scored views."""
+    from dataclasses import replace
 
-    if config.check_views is None:
-        plans = views_mod.plan_views(scene, view_config)
-        return {stem_of(p.ref.name): [stem_of(v.name) for v, _ in p.sources] for p in plans}
-    scores = np.asarray(views_mod.view_scores(scene, view_config))
-    out = {}
-    for i, v in enumerate(scene.views):
-        order = [j for j in np.argsort(-scores[i], kind="stable") if j != i and scores[i, j] > 0]
-        out[stem_of(v.name)] = [stem_of(scene.views[j].name) for j in order[:config.check_views]]
-    return out
+    from fastmvs_cli.views import select_sources
+
+    vc = view_config if config.check_views is None else replace(view_config, num_src=config.check_views)
+    return {stem_of(v.name): [stem_of(s.name) for s, _ in select_sources(scene, v, vc)] for v in scene.views}
 
 
 def scene_inputs(scene, depth_dir: Path, neighbours: dict[str, list[str]]) -> list[FuseInput]:

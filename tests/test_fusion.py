@@ -47,9 +47,9 @@ def ring_cameras(n: int = 6, radius: float = 5.0, height: float = 2.0, spread_de
     return K, np.stack(poses)
 
 
-def raycast(K: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
-    """Exact z-depth [H, W] float32 of plane + sphere at every pixel centre (0: no surface)."""
-    rays = (np.linalg.inv(K) @ geometry.pixel_grid(H, W, dtype=torch.float64).numpy())  # [3, HW], z = 1
+def raycast(K: np.ndarray, cam_from_world: np.ndarray, h: int = H, w: int = W) -> np.ndarray:
+    """Exact z-depth [h, w] float32 of plane + sphere at every pixel centre (0: no surface)."""
+    rays = (np.linalg.inv(K) @ geometry.pixel_grid(h, w, dtype=torch.float64).numpy())  # [3, hw], z = 1
     R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
     c = R @ SPHERE_C + t  # sphere centre, camera frame
     a = (rays ** 2).sum(0)
@@ -66,7 +66,7 @@ def raycast(K: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
     s_plane = np.where(s_plane > 0, s_plane, np.inf)
     s = np.minimum(s_sphere, s_plane)
     s = np.where(s < 40.0, s, 0.0)  # far plane: nothing beyond (leaves invalid pixels above the horizon)
-    return s.reshape(H, W).astype(np.float32)
+    return s.reshape(h, w).astype(np.float32)
 
 
 def surface_distance(xyz: np.ndarray) -> np.ndarray:
@@ -76,16 +76,28 @@ def surface_distance(xyz: np.ndarray) -> np.ndarray:
     return np.minimum(d_plane, d_sphere)
 
 
-def texture(K: np.ndarray, cam_from_world: np.ndarray, depth: np.ndarray) -> np.ndarray:
-    """BGR uint8 [2H, 2W, 3] image: a world-space checkerboard (an image larger than the depth map)."""
+def checker(xyz: np.ndarray) -> np.ndarray:
+    """0/1 checkerboard of world points [N, 3] (cells of 0.5; offset so the plane is not on a cell face)."""
+    return np.floor((xyz + 0.123) * 2).sum(1) % 2
+
+
+def checker_red(chk: np.ndarray) -> np.ndarray:
+    """Red value (RGB) of the texture for checker values."""
+    return 200 - 150 * chk
+
+
+def texture(K: np.ndarray, cam_from_world: np.ndarray, depth: np.ndarray, upsample: int = 2) -> np.ndarray:
+    """BGR uint8 [upsample*h, upsample*w, 3] image: a world-space checkerboard (pixel-replicated,
+    so an image larger than the depth map resizes back to the same two colours)."""
+    h, w = depth.shape
     xyz = geometry.unproject(torch.from_numpy(depth.astype(np.float64))[None, None],
                              torch.from_numpy(K)[None])[0].numpy()
     R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
     xw = (R.T @ (xyz - t[:, None])).T
-    chk = ((np.floor(xw[:, 0] * 2) + np.floor(xw[:, 1] * 2) + np.floor(xw[:, 2] * 2)) % 2).reshape(H, W)
-    img = np.stack([60 + 150 * chk, 100 + 0 * chk, 200 - 150 * chk], -1).astype(np.uint8)
+    chk = checker(xw).reshape(h, w)
+    img = np.stack([60 + 150 * chk, 100 + 0 * chk, checker_red(chk)], -1).astype(np.uint8)
     img[depth <= 0] = 0
-    return np.repeat(np.repeat(img, 2, 0), 2, 1)
+    return np.repeat(np.repeat(img, upsample, 0), upsample, 1)
 
 
 def analytic_inputs(n: int = 6, noise: dict[int, float] | None = None, seed: int = 0):
@@ -262,3 +274,151 @@ def test_bounded_cache_gives_same_cloud():
     big = fuse_views(items, FuseConfig(views=1, cache_maps=16), DEVICE)
     small = fuse_views(items, FuseConfig(views=1, cache_maps=1), DEVICE)
     assert big.num_points == small.num_points and np.array_equal(big.xyz, small.xyz)
+
+
+# --------------------------------------------------------------------------------------------
+# the same analytic scene as a real COLMAP project (network size = image size, depth maps at half)
+
+IMG_H, IMG_W = 128, 192  # multiples of 64: the scene loader keeps this size
+
+
+def analytic_project(root: Path, n: int = 6, n_points: int = 500):
+    """COLMAP project of the analytic scene + its workspace depth/ folder (GT maps at half size).
+
+    Returns (scene, workspace)."""
+    from colmap_builder import CameraSpec, ImageSpec, write_project
+
+    from fastmvs_cli.scene import load_scene
+
+    K_img = np.array([[140.0, 0, IMG_W / 2], [0, 140.0, IMG_H / 2], [0, 0, 1]])
+    _, poses = ring_cameras(n)
+    names = [f"img/v{i:02d}.png" for i in range(n)]  # a subfolder: stems become img__v00
+    # sparse points: surface points seen unoccluded by the first camera, on a coarse grid
+    d0 = raycast(K_img, poses[0], IMG_H, IMG_W)
+    xyz = geometry.unproject(torch.from_numpy(d0.astype(np.float64))[None, None], torch.from_numpy(K_img)[None])[0]
+    pick = np.flatnonzero(d0.reshape(-1) > 0)
+    pick = np.random.default_rng(0).choice(pick, size=min(n_points, pick.size), replace=False)
+    xw = geometry.transform(torch.linalg.inv(torch.from_numpy(poses[0]))[None], xyz[:, pick][None])[0].T.numpy()
+    cams = [CameraSpec("PINHOLE", IMG_W, IMG_H, [140.0, 140.0, IMG_W / 2, IMG_H / 2])]
+    write_project(root, cams, [ImageSpec(names[i], 0, poses[i]) for i in range(n)], xw, write_images=False)
+    for i in range(n):
+        img_path = root / "images" / names[i]
+        img_path.parent.mkdir(parents=True, exist_ok=True)
+        import cv2
+
+        cv2.imwrite(str(img_path), texture(K_img, poses[i], raycast(K_img, poses[i], IMG_H, IMG_W), 1))
+    scene = load_scene(root)
+    ws = Path(scene.workspace)
+    for v in scene.views:
+        assert (v.camera.width, v.camera.height) == (IMG_W, IMG_H)
+        K_d = geometry.scale_intrinsics(v.camera.K, 0.5)
+        d = raycast(K_d, v.cam_from_world, IMG_H // 2, IMG_W // 2)
+        from fastmvs_cli.depth_io import stem_of
+
+        stem = stem_of(v.name)
+        write_pfm(ws / "depth" / f"{stem}.pfm", d)
+        write_pfm(ws / "depth" / f"{stem}.conf.pfm", np.ones_like(d))
+        write_cam_txt(ws / "depth" / f"{stem}_cam.txt", DepthCamera(v.cam_from_world, K_d, 1.0, 0.1, 96, 10.5))
+    return scene, ws
+
+
+def test_run_fuse_on_project_writes_ply_and_counts(tmp_path):
+    import open3d as o3d
+
+    from fastmvs_cli.fusion import run_fuse
+
+    scene, ws = analytic_project(tmp_path / "proj")
+    res = run_fuse(scene, FuseConfig(views=2), device=DEVICE)
+    assert res.path == ws / "fused.ply" and res.json_path.is_file()
+    assert [s.neighbours for s in res.cloud_stats] == [4] * 6  # ViewConfig.num_src sources each
+    cloud = o3d.t.io.read_point_cloud(str(res.path))
+    xyz = cloud.point.positions.numpy().astype(np.float64)
+    assert xyz.shape[0] == res.totals["geometric"] > 0.5 * res.totals["with_depth"]
+    assert np.percentile(surface_distance(xyz), 99) < 0.05 * 5.0 / 70.0
+    # colours: the checkerboard's colour at each point (a blend of both on its edges: 2x resize)
+    red = cloud.point.colors.numpy()[:, 0].astype(float)
+    near = np.linalg.norm(xyz, axis=1) < 3  # far away on the grazing plane, cells are below one pixel
+    err = np.abs(red - checker_red(checker(xyz)))[near]
+    assert (err <= 75).mean() > 0.97 and (err == 0).mean() > 0.5, np.histogram(err, [0, 1, 38, 76, 113, 151])
+    # --check-views: more neighbours checked -> never fewer points at the same V
+    more = run_fuse(scene, FuseConfig(views=2, check_views=5), device=DEVICE)
+    assert [s.neighbours for s in more.cloud_stats] == [5] * 6
+    assert more.totals["geometric"] >= res.totals["geometric"]
+
+
+def test_cli_fuse_and_missing_file_error(tmp_path, monkeypatch, capsys):
+    import json
+    import sys
+    from types import SimpleNamespace
+
+    from fastmvs_cli.cli import main
+
+    scene, ws = analytic_project(tmp_path / "proj")
+    monkeypatch.chdir(tmp_path / "proj")  # PROJECT defaults to the current folder
+
+    def run(*args):
+        """The console script in-process: exit code, stdout, stderr."""
+        monkeypatch.setattr(sys, "argv", ["fastmvs", *args])
+        try:
+            main()
+            code = 0
+        except SystemExit as exc:
+            code = exc.code
+        out = capsys.readouterr()
+        return SimpleNamespace(returncode=code, stdout=out.out, stderr=out.err)
+
+    r = run("fuse", "--eta", "0.12", "--views", "2", "--device", "cpu")
+    assert r.returncode == 0, r.stderr
+    assert "photometric" in r.stdout and "geometric" in r.stdout and "fused.ply" in r.stdout
+    info = json.loads((ws / "fused.json").read_text())
+    assert info["config"]["views"] == 2 and info["points"] == info["totals"]["geometric"] > 0
+    # a missing confidence map: one clear line, exit 2, and the old PLY is left as it was
+    before = (ws / "fused.ply").read_bytes()
+    (ws / "depth" / "img__v03.conf.pfm").unlink()
+    r = run("fuse", "--views", "3", "--device", "cpu")
+    assert r.returncode == 2
+    assert "img__v03.conf.pfm" in r.stderr and "fastmvs depth" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert (ws / "fused.ply").read_bytes() == before
+    assert not [p.name for p in ws.iterdir() if p.name.startswith(".fused")]
+    # no PLY at all when there was none: nothing half-written
+    (ws / "fused.ply").unlink()
+    r = run("fuse", "--device", "cpu")
+    assert r.returncode == 2 and not (ws / "fused.ply").exists()
+
+
+def test_export_is_fused_by_pycolmap_near_our_cloud(tmp_path):
+    import open3d as o3d
+    import pycolmap
+
+    from fastmvs_cli.export import EXPORT_MARKER, colmap_fuse, run_export
+    from fastmvs_cli.fusion import run_fuse
+
+    scene, ws = analytic_project(tmp_path / "proj")
+    ours = run_fuse(scene, FuseConfig(views=2), device=DEVICE)
+    out = run_export(scene, FuseConfig(), device=DEVICE)
+    assert (out / EXPORT_MARKER).is_file() and out == ws / "colmap"
+    name = scene.views[0].name
+    dm = pycolmap.DepthMap()
+    dm.read(str(out / "stereo" / "depth_maps" / f"{name}.geometric.bin"))
+    from fastmvs_cli.depth_io import read_pfm, stem_of
+
+    assert np.array_equal(dm.to_array(), read_pfm(ws / "depth" / f"{stem_of(name)}.pfm"))
+    rec = pycolmap.Reconstruction(str(out / "sparse"))
+    assert rec.num_reg_images() == 6 and rec.num_points3D() > 100
+    cam = rec.cameras[rec.find_image_with_name(name).camera_id]
+    assert (cam.width, cam.height) == (IMG_W // 2, IMG_H // 2)
+    assert np.allclose(cam.params, [70, 70, IMG_W / 4 - 0.5, IMG_H / 4 - 0.5])  # COLMAP MVS pixel centres
+    xyz, rgb = colmap_fuse(out, out / "fused.ply", {"min_num_pixels": 3})
+    assert xyz.shape[0] > 100
+    footprint = 5.0 / 70.0
+    d_surf = surface_distance(xyz)
+    assert np.median(d_surf) < 0.01 * footprint and np.percentile(d_surf, 90) < 0.1 * footprint
+    ours_pc = o3d.io.read_point_cloud(str(ours.path))
+    theirs = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    d_ours = np.asarray(theirs.compute_point_cloud_distance(ours_pc))
+    assert np.percentile(d_ours, 90) < 0.5 * footprint, np.percentile(d_ours, [50, 90])
+    # exporting again replaces the earlier export; a foreign folder is refused
+    assert run_export(scene, FuseConfig(), device=DEVICE) == out
+    (tmp_path / "foreign").mkdir()
+    with pytest.raises(FusionError, match="not an earlier fastmvs export"):
+        run_export(scene, FuseConfig(), out_dir=tmp_path / "foreign", device=DEVICE)
