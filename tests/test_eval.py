@@ -134,7 +134,8 @@ def test_pairs_pool_over_views():
 
 def test_auto_thresholds_give_dtu_millimetres():
     assert auto_thresholds(650.0, (0.0015, 0.003, 0.015)) == (1.0, 2.0, 10.0)
-    assert auto_thresholds(0.55, (0.0015, 0.003, 0.015)) == (0.0008, 0.002, 0.008)
+    assert auto_thresholds(0.55, (0.0015, 0.003, 0.015)) == (0.001, 0.002, 0.01)  # temple, metres
+    assert auto_thresholds(4.6, (0.0015, 0.003, 0.015)) == (0.005, 0.01, 0.05)
 
 
 def _square(size: float = 1.0):

@@ -198,13 +198,16 @@ def summarize(pairs: DepthPairs, rel_thresholds: Sequence[float], abs_thresholds
     return out
 
 
-def round_significant(x: float, digits: int = 1) -> float:
-    """x rounded to ``digits`` significant digits (0.000825 -> 0.0008, 9.75 -> 10)."""
-    if not np.isfinite(x) or x == 0:
+def round_nice(x: float) -> float:
+    """The nearest (in ratio) number of the 1-2-5 series: 0.000825 -> 0.001, 1.95 -> 2, 9.75 -> 10, 0.0069 -> 0.005."""
+    if not np.isfinite(x) or x <= 0:
         return float(x)
-    return float(round(x, -int(math.floor(math.log10(abs(x)))) + digits - 1))
+    e = math.floor(math.log10(x))
+    cands = [m * 10.0 ** k for k in (e - 1, e, e + 1) for m in (1, 2, 5)]
+    best = min(cands, key=lambda c: abs(math.log(x / c)))
+    return float(f"{best:.12g}")
 
 
 def auto_thresholds(median_depth: float, fractions: Sequence[float]) -> tuple[float, ...]:
-    """Absolute thresholds as fractions of the median true depth, one significant digit each."""
-    return tuple(round_significant(median_depth * f) for f in fractions)
+    """Absolute thresholds as fractions of the median true depth, each rounded to the 1-2-5 series."""
+    return tuple(round_nice(median_depth * f) for f in fractions)
