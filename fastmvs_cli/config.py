@@ -208,7 +208,7 @@ class EvalConfig:
     """Relative depth errors |d - d_true| / d_true counted as 'within' (0.5 %, 1 %, 2 %)."""
     thresholds: tuple[float, ...] | None = None
     """Absolute thresholds in scene units (depth errors, cloud precision/recall/F-score);
-    None: auto_threshold_fractions of the median true depth, rounded to one significant digit."""
+    None: auto_threshold_fractions of the median true depth, rounded to the 1-2-5 series."""
     auto_threshold_fractions: tuple[float, ...] = (0.0015, 0.003, 0.015)
     """Fractions of the median true depth used when ``thresholds`` is None (DTU, ~650 mm: 1, 2, 10 mm)."""
     min_track: int = 3
