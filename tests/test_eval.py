@@ -333,7 +333,9 @@ def test_run_eval_sparse_and_dense_agree_on_a_known_error(sphere_project, tmp_pa
 
     ws = tmp_path / "ws"
     write_estimates(sphere_project, ws, scale=1.01, views=5)
-    rep = run_eval(sphere_project, workspace=ws)
+    from fastmvs_cli.scene import load_scene
+
+    rep = run_eval(sphere_project, scene=load_scene(sphere_project, workspace=ws))  # an already loaded scene
     d, s = rep["depth_vs_gt"], rep["depth_vs_sparse"]
     assert d["views"] == 5 and s["views"] == 5
     assert abs(d["median_rel"] - 0.01) < 1e-4 and abs(s["median_rel"] - 0.01) < 1e-4

@@ -105,17 +105,20 @@ def _find_masks(project: Path, mask_dir: Path | None, config: EvalConfig) -> tup
 
 def run_eval(project: Path = Path("."), workspace: Path | None = None, gt: Path | None = None,
              mask_dir: Path | None = None, config: EvalConfig = EvalConfig(), images: Path | None = None,
-             scene_config: SceneConfig = SceneConfig(), use_masks: bool = True) -> dict[str, Any]:
+             scene_config: SceneConfig = SceneConfig(), use_masks: bool = True, scene=None) -> dict[str, Any]:
     """Evaluate a workspace (default PROJECT/fastmvs) against the ground truth found. -> report dict.
 
     gt: ground-truth folder (default PROJECT/gt) or one .ply (cloud or mesh); mask_dir: object
     masks (default PROJECT/masks when it exists; ``use_masks=False`` ignores masks). The report is
     JSON-ready (see :func:`write_report`); sections whose inputs are absent are left out.
+    ``scene``: an already loaded :class:`fastmvs_cli.scene.Scene` of this project (then ``images``,
+    ``workspace`` and ``scene_config`` are not used).
     """
     from fastmvs_cli.scene import load_scene
 
     project = Path(project)
-    scene = load_scene(project, images=images, workspace=workspace, config=scene_config)
+    if scene is None:
+        scene = load_scene(project, images=images, workspace=workspace, config=scene_config)
     ws = scene.workspace
     gt_paths = _find_gt(project, gt, config)
     masks, ids_file = _find_masks(project, mask_dir, config) if use_masks else (None, None)
