@@ -97,3 +97,23 @@ def camera_centre(cam_from_world: ArrayLike) -> ArrayLike:
 def relative_pose(dst_from_world: torch.Tensor, src_from_world: torch.Tensor) -> torch.Tensor:
     """dst_from_src = dst_from_world @ inv(src_from_world). [B, 4, 4] each -> [B, 4, 4]."""
     return dst_from_world @ torch.linalg.inv(src_from_world)
+
+
+def transform_inverse(a_from_b: torch.Tensor, xyz_a: torch.Tensor) -> torch.Tensor:
+    """Apply the inverse of 4x4 transforms: xyz_b = R^-1 (xyz_a - t). a_from_b: [B, 4, 4], xyz_a: [B, 3, N] -> [B, 3, N].
+
+    Uses the true inverse of R (not R^T): calibrated rotations (DTU) are orthonormal only to a few
+    1e-7, and the reference Fast-MVSNet inverts them; this keeps float32 results close to it.
+    """
+    return torch.linalg.inv(a_from_b[:, :3, :3]) @ (xyz_a - a_from_b[:, :3, 3:4])
+
+
+def project_normalized(xyz_cam: torch.Tensor, K: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """Perspective projection dividing by z first: uv = (K @ (x/z, y/z, 1))[:2].
+
+    The same values as :func:`project` up to float rounding, in the reference network's order.
+    xyz_cam: [B, 3, N], K: [B, 3, 3] -> uv [B, 2, N].
+    """
+    z = xyz_cam[:, 2:3].clamp(min=eps)
+    n = torch.cat([xyz_cam[:, :2] / z, torch.ones_like(z)], 1)
+    return (K @ n)[:, :2]

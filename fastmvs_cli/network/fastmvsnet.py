@@ -1,0 +1,248 @@
+"""Fast-MVSNet (Yu & Gao, CVPR 2020) composed from its stages.
+
+Camera convention (fastmvs_cli/geometry.py): ``cam_from_world`` world->camera 4x4, pixel centres at
++0.5, depth = z, grid_sample with align_corners=False and u / W * 2 - 1. Intrinsics are given at the
+input resolution; the cost volume uses K/4 (all of fx, fy, cx, cy and the skew scaled by 1/4) and
+the Gauss-Newton step K/2, as the reference network does.
+
+Stages (input H x W, V views with the reference first, D hypotheses):
+
+1. features: ``coarse_img_conv`` -> [B, V, 32, H/4, W/4]; ``flow_img_conv`` conv1/conv2 for step 5.
+2. sparse cost volume on the 1/8 grid -> [B, 32, D, H/8, W/8] (cost_volume.py).
+3. regulariser -> prob_volume = softmax(-cost) over D; coarse_depth = soft argmax [B, 1, H/8, W/8];
+   coarse_prob_lowres = 2-bin confidence; coarse_prob = bilinear x2 [B, 1, H/4, W/4].
+4. propagation: coarse_depth nearest x2 -> weighted 3x3 sum with learned weights [B, 1, H/4, W/4].
+5. Gauss-Newton: propagated depth nearest x2 -> one GN step -> refined_depth [B, 1, H/2, W/2].
+
+``confidence`` is coarse_prob bilinearly upsampled x2 (align_corners=False) to the refined
+resolution, the same interpolation the network uses from 1/8 to 1/4.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from fastmvs_cli.config import ModelSettings, NetworkTuning
+from fastmvs_cli.errors import ViewError
+from fastmvs_cli.geometry import scale_intrinsics
+from fastmvs_cli.network.cost_volume import variance_cost_volume
+from fastmvs_cli.network.features import FeatureNet
+from fastmvs_cli.network.gauss_newton import gauss_newton_step, gn_feature_map
+from fastmvs_cli.network.layers import set_batch_stats
+from fastmvs_cli.network.propagation import PropagationNet, propagate, soft_argmax, two_bin_confidence
+from fastmvs_cli.network.regularizer import CostRegularizer
+
+
+@dataclass
+class FeatureSet:
+    """Per-image feature maps, computed once and reusable for several reference views.
+
+    coarse: [B, V, 32, H/4, W/4] (cost volume); gn_conv1: [B, V, 16, H/2, W/2] and
+    gn_conv2: [B, V, 32, H/4, W/4] (Gauss-Newton features, conv2 not yet resized).
+    """
+
+    coarse: torch.Tensor
+    gn_conv1: torch.Tensor
+    gn_conv2: torch.Tensor
+
+    @property
+    def num_views(self) -> int:
+        return self.coarse.shape[1]
+
+    def select(self, index: list[int]) -> "FeatureSet":
+        """The views at ``index`` (in that order), e.g. [ref, src1, src2, ...]."""
+        idx = torch.as_tensor(index, device=self.coarse.device)
+        return FeatureSet(*(t.index_select(1, idx) for t in (self.coarse, self.gn_conv1, self.gn_conv2)))
+
+    @staticmethod
+    def cat(sets: list["FeatureSet"]) -> "FeatureSet":
+        """Concatenate along the view axis (e.g. cached single-image sets -> one [B, V, ...] set)."""
+        return FeatureSet(*(torch.cat([getattr(s, k) for s in sets], 1) for k in ("coarse", "gn_conv1", "gn_conv2")))
+
+    def to(self, *args, **kwargs) -> "FeatureSet":
+        return FeatureSet(*(t.to(*args, **kwargs) for t in (self.coarse, self.gn_conv1, self.gn_conv2)))
+
+
+class FastMVSNet(nn.Module):
+    """The network. Parameter names follow the official checkpoint (without ``module.``), except
+    that the checkpoint's ``upnet`` is ``propagation`` here (see fastmvs_cli/weights.py)."""
+
+    def __init__(self, settings: ModelSettings = ModelSettings(), tuning: NetworkTuning = NetworkTuning()):
+        super().__init__()
+        eps = tuning.bn_eps
+        self.coarse_img_conv = FeatureNet(eps)
+        self.coarse_vol_conv = CostRegularizer(32, eps)
+        self.propagation = PropagationNet(eps)
+        self.flow_img_conv = FeatureNet(eps)
+        self.tuning = tuning
+        self.half_precision = False
+        """On CUDA: run the feature nets and the regulariser in float16 (variance, softmax and GN stay float32)."""
+        self.settings = settings
+        self.apply_settings(settings)
+        self.stage_times: dict[str, float] = {}
+        """Seconds per stage of the last forward (extract_features, cost_volume, regularizer,
+        propagation, gauss_newton); on CUDA only when record_times is set (it synchronises)."""
+        self.record_times = False
+
+    @contextlib.contextmanager
+    def _stage(self, name: str, device: torch.device):
+        sync = device.type == "cuda" and self.record_times
+        if sync:
+            torch.cuda.synchronize(device)
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            if sync:
+                torch.cuda.synchronize(device)
+            self.stage_times[name] = self.stage_times.get(name, 0.0) + time.perf_counter() - t0
+
+    # -- settings ----------------------------------------------------------------------------------
+    def apply_settings(self, settings: ModelSettings) -> None:
+        """Set input normalisation and BatchNorm mode from ``settings``."""
+        if settings.input_norm not in ("raw", "per_image"):
+            raise ValueError(f"unknown input_norm {settings.input_norm!r}")
+        if settings.bn_mode not in ("eval", "train"):
+            raise ValueError(f"unknown bn_mode {settings.bn_mode!r}")
+        self.settings = settings
+        set_batch_stats(self, settings.bn_mode == "train")
+
+    def normalize(self, images: torch.Tensor) -> torch.Tensor:
+        """Raw BGR 0-255 images [..., 3, H, W] -> network input per settings.input_norm.
+
+        'per_image': each image and channel to zero mean and unit standard deviation (population
+        std over H x W, + 1e-8), as MVSNet-style data loaders do.
+        """
+        images = images.float()
+        if self.settings.input_norm == "raw":
+            return images
+        mean = images.mean(dim=(-2, -1), keepdim=True)
+        std = images.var(dim=(-2, -1), keepdim=True, unbiased=False).sqrt()
+        return (images - mean) / (std + 1e-8)
+
+    def _autocast(self, device: torch.device):
+        if self.half_precision and device.type == "cuda":
+            return torch.autocast("cuda", dtype=torch.float16)
+        return contextlib.nullcontext()
+
+    # -- stages ------------------------------------------------------------------------------------
+    def extract_features(self, images: torch.Tensor) -> FeatureSet:
+        """images: [B, V, 3, H, W] raw BGR 0-255 -> FeatureSet of every view.
+
+        With running BatchNorm statistics the images go through one at a time (lower peak memory,
+        same result); with batch statistics (bn_mode 'train', or training) all B*V images form one
+        batch, as in the reference.
+        """
+        b, v, _, h, w = images.shape
+        flat = images.reshape(b * v, 3, h, w)
+        one_by_one = not self.training and self.settings.bn_mode == "eval"
+        groups = [flat[i:i + 1] for i in range(b * v)] if one_by_one else [flat]
+        coarse, g1, g2 = [], [], []
+        with self._autocast(images.device):
+            for x in groups:
+                x = self.normalize(x)
+                coarse.append(self.coarse_img_conv(x, need_conv1=False)[1].float())
+                c1, c2 = self.flow_img_conv(x)
+                g1.append(c1.float())
+                g2.append(c2.float())
+        def unflat(ts):
+            t = torch.cat(ts, 0) if len(ts) > 1 else ts[0]
+            return t.view(b, v, *t.shape[1:])
+        return FeatureSet(unflat(coarse), unflat(g1), unflat(g2))
+
+    def forward(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
+                depth_values: torch.Tensor) -> dict[str, torch.Tensor]:
+        """images: [B, V, 3, H, W] raw BGR 0-255 floats, reference first; K: [B, V, 3, 3] at input
+        resolution; cam_from_world: [B, V, 4, 4]; depth_values: [B, D] evenly spaced, increasing.
+
+        Returns (B leading everywhere): prob_volume [B, D, H/8, W/8], coarse_depth and
+        coarse_prob_lowres [B, 1, H/8, W/8], coarse_prob and coarse_depth_up [B, 1, H/4, W/4],
+        prop_logits and prop_weights [B, 9, H/4, W/4], propagated_depth [B, 1, H/4, W/4],
+        refined_depth and confidence [B, 1, H/2, W/2].
+        """
+        check_inputs(images, K, cam_from_world, depth_values)
+        self.stage_times = {}
+        with self._stage("features", images.device):
+            features = self.extract_features(images)
+        return self.forward_from_features(images[:, 0], features, K, cam_from_world, depth_values)
+
+    def forward_from_features(self, ref_images: torch.Tensor, features: FeatureSet, K: torch.Tensor,
+                              cam_from_world: torch.Tensor, depth_values: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Like forward, from precomputed features. ref_images: [B, 3, H, W] raw (for the propagation
+        net); features: FeatureSet with V views, reference first; other arguments as in forward."""
+        b, _, h, w = ref_images.shape
+        v = features.num_views
+        if K.shape[:2] != (b, v) or cam_from_world.shape[:2] != (b, v):
+            raise ValueError(f"K {tuple(K.shape)} / cam_from_world {tuple(cam_from_world.shape)} do not match "
+                             f"{v} views of batch {b}")
+        if v < 2:
+            raise ViewError("Fast-MVSNet needs at least one source view besides the reference")
+        K = K.float()
+        cam_from_world = cam_from_world.float()
+        depth_values = depth_values.float()
+        out: dict[str, torch.Tensor] = {}
+        dev = ref_images.device
+
+        # 2. sparse cost volume, 3. regularisation and soft argmax (1/8 grid)
+        with self._stage("cost_volume", dev):
+            cost = variance_cost_volume(features.coarse[:, 0], features.coarse[:, 1:], scale_intrinsics(K, 0.25),
+                                        cam_from_world, depth_values, self.tuning.cost_depth_chunk)
+        with self._stage("regularizer", dev), self._autocast(dev):
+            reg = self.coarse_vol_conv(cost)
+            del cost
+            prob = torch.softmax(-reg.float().squeeze(1), dim=1)      # [B, D, h8, w8]
+            del reg
+        coarse_depth = soft_argmax(prob, depth_values)                 # [B, 1, h8, w8]
+        conf_low = two_bin_confidence(prob, coarse_depth, depth_values)
+        out.update(prob_volume=prob, coarse_depth=coarse_depth, coarse_prob_lowres=conf_low)
+        out["coarse_prob"] = F.interpolate(conf_low, scale_factor=2, mode="bilinear", align_corners=False)
+        depth_up = F.interpolate(coarse_depth, scale_factor=2, mode="nearest")
+        out["coarse_depth_up"] = depth_up
+
+        # 4. learned propagation (1/4)
+        with self._stage("propagation", dev):
+            with self._autocast(dev):
+                logits = self.propagation(self.normalize(ref_images)).float()
+            weights = torch.softmax(logits, dim=1)
+            propagated = propagate(depth_up, weights)
+        out.update(prop_logits=logits, prop_weights=weights)
+        out["propagated_depth"] = propagated
+
+        # 5. Gauss-Newton refinement (1/2)
+        with self._stage("gauss_newton", dev):
+            ref_feat = gn_feature_map(features.gn_conv1[:, 0], features.gn_conv2[:, 0])
+            src = [(lambda i=i: gn_feature_map(features.gn_conv1[:, i], features.gn_conv2[:, i])) for i in range(1, v)]
+            depth_half = F.interpolate(propagated, scale_factor=2, mode="nearest")
+            out["refined_depth"] = gauss_newton_step(depth_half, ref_feat, src, scale_intrinsics(K, 0.5),
+                                                     cam_from_world, self.tuning.gn_row_chunk, self.tuning.gn_eps)
+        out["confidence"] = F.interpolate(out["coarse_prob"], scale_factor=2, mode="bilinear", align_corners=False)
+        return out
+
+
+def check_inputs(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
+                 depth_values: torch.Tensor) -> None:
+    """Shape checks at the public entry point (user-facing errors where the cause is the input)."""
+    if images.dim() != 5 or images.shape[2] != 3:
+        raise ValueError(f"images must be [B, V, 3, H, W], got {tuple(images.shape)}")
+    b, v, _, h, w = images.shape
+    if tuple(K.shape) != (b, v, 3, 3):
+        raise ValueError(f"K must be [B, V, 3, 3] = [{b}, {v}, 3, 3], got {tuple(K.shape)}")
+    if tuple(cam_from_world.shape) != (b, v, 4, 4):
+        raise ValueError(f"cam_from_world must be [{b}, {v}, 4, 4], got {tuple(cam_from_world.shape)}")
+    if depth_values.dim() != 2 or depth_values.shape[0] != b:
+        raise ValueError(f"depth_values must be [B, D] with B = {b}, got {tuple(depth_values.shape)}")
+    if h % 64 or w % 64:
+        raise ViewError(f"network images must be multiples of 64 pixels, got {w}x{h}; "
+                        "crop or resize them (SceneConfig.multiple)")
+    d = depth_values.shape[1]
+    if d < 8 or d % 8:
+        raise ViewError(f"the number of depth hypotheses must be a positive multiple of 8, got {d}; use --num-depth")
+    steps = depth_values[:, 1:] - depth_values[:, :-1]
+    if not bool((steps > 0).all()):
+        raise ViewError("depth hypotheses must increase; check --depth-min / --depth-interval")
