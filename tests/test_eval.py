@@ -483,3 +483,37 @@ def test_dtu_masks_match_images_and_their_hull_matches_the_listed_points(tmp_pat
     # measured: 5,132 of the 5,251 listed points inside, 10 of the 4,084 others
     assert (inside & listed).sum() > 0.95 * listed.sum()
     assert (inside & ~listed).sum() < 0.01 * (~listed).sum()
+
+
+@pytest.mark.shared
+def test_golden_depth_of_dtu_view_10_scores_like_the_measured_reference(tmp_path):
+    """The reference network's refined depth of 000010 (1280x960 input) against the triangulated points.
+
+    shared/golden/README.md measured 0.428 mm median, 83.4 % within 1 mm and 96.1 % within 2 mm
+    over all 49 views; one view must land close (we measure 0.444 mm, 81.5 %, 96.9 %).
+    """
+    from fastmvs_cli.config import EvalConfig
+    from fastmvs_cli.depth_io import DepthCamera, write_cam_txt, write_pfm
+    from fastmvs_cli.eval.run import run_eval
+    from fastmvs_cli.scene import load_scene
+
+    golden = SHARED / "golden" / "ref010_full_raw_bneval_1280x960_ac1.npz"
+    project = SHARED / "data" / "dtu_scan65"
+    if not golden.is_file() or not project.is_dir():
+        pytest.skip(f"{golden} or {project} not found (../shared beside the repository holds them)")
+    ws = tmp_path / "ws"
+    scene = load_scene(project, workspace=ws)
+    view = scene.view("000010.jpg")
+    assert (view.camera.width, view.camera.height) == (1280, 960)
+    depth = np.load(golden)["refined_depth"]  # [480, 640] mm, read in place (never copied into the repo)
+    write_pfm(ws / "depth" / "000010.pfm", depth)
+    write_cam_txt(ws / "depth" / "000010_cam.txt",
+                  DepthCamera(view.cam_from_world, scale_intrinsics(view.camera.K, 0.5), 425.0, 5.325, 96, 930.9))
+    rep = run_eval(project, scene=scene, config=EvalConfig(thresholds=(1.0, 2.0, 10.0)), use_masks=False)
+    s = rep["depth_vs_sparse"]
+    assert s["views"] == 1 and s["count"] > 1000 and s["completeness"] > 0.99
+    assert 0.35 < s["median_abs"] < 0.55
+    assert 0.75 < s["within_abs"][1.0] < 0.9 and s["within_abs"][2.0] > 0.93 and s["beyond_abs"] < 0.01
+    # on the object only: the listed points inside every mask, a subset of those seen
+    rep = run_eval(project, scene=scene, config=EvalConfig(thresholds=(1.0, 2.0, 10.0)))
+    assert rep["mask_point_ids"] is not None and 300 < rep["depth_vs_sparse"]["count"] < s["count"]

@@ -302,8 +302,8 @@ def write_report(report: dict[str, Any], path: Path) -> Path:
     return path
 
 
-def _pct(x: float) -> str:
-    return "-" if x is None or not math.isfinite(x) else f"{100 * x:.1f} %"
+def _pct(x: float, digits: int = 1) -> str:
+    return "-" if x is None or not math.isfinite(x) else f"{100 * x:.{digits}f} %"
 
 
 def _num(x: float) -> str:
@@ -321,7 +321,7 @@ def report_rows(report: dict[str, Any]) -> list[tuple[str, str, str]]:
         rows.append((title, f"views / {unit} compared", f"{s['views']} / {s['count']}"))
         rows.append((title, "completeness" if key == "depth_vs_gt" else "points with an estimate", _pct(s["completeness"])))
         rows.append((title, "mean / median abs error", f"{_num(s['mean_abs'])} / {_num(s['median_abs'])}"))
-        rows.append((title, "median relative error", _pct(s["median_rel"])))
+        rows.append((title, "median relative error", _pct(s["median_rel"], 3)))
         for t, v in s["within_rel"].items():
             rows.append((title, f"within {100 * t:g} %", _pct(v)))
         for t, v in s["within_abs"].items():
