@@ -65,6 +65,10 @@ class ViewConfig:
     """Score width (degrees) below theta0."""
     sigma_high: float = 10.0
     """Score width (degrees) above theta0."""
+    min_score: float = 1.0
+    """Sources need at least this score (about one shared point seen at theta0): a view at the same
+    position (theta = 0, e.g. templeSparseRing's first and eleventh) scores ~0 and adds nothing.
+    Views scoring 0 are never chosen; if no view reaches min_score, any with a score > 0 are used."""
 
 
 @dataclass(frozen=True)
