@@ -304,7 +304,8 @@ def _read_reconstruction(model: Path):
         rec.read(str(model))
     except Exception as exc:  # pycolmap raises ValueError/RuntimeError with its own check text
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ProjectError(f"{model}: cannot read the COLMAP model ({first}); re-export it from COLMAP") from None
+        raise ProjectError(f"{model}: cannot read the COLMAP model: a file is corrupt, truncated or unsupported "
+                           f"(pycolmap: {first}); re-export it from COLMAP") from None
     return rec
 
 

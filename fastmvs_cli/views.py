@@ -4,7 +4,8 @@ Source views (MVSNet's score): for views i, j and every sparse point p both obse
 ``theta = angle(C_i - p, C_j - p)`` in degrees and ``score(i, j) = sum_p exp(-(theta - theta0)^2
 / (2 sigma^2))`` with ``sigma = sigma_low`` for ``theta <= theta0`` and ``sigma_high`` above.
 Computed for all pairs at once over the (view, point) observations (numpy, chunked over points).
-A view's sources are its best-scored views; views with score 0 are never chosen.
+A view's sources are its best-scored views with a score of at least ``min_score`` (about one
+point at the ideal angle; a view at the same position scores ~0); score 0 is never chosen.
 
 Depth range (the rule, with defaults from :class:`~fastmvs_cli.config.ViewConfig`):
 1. z of the sparse points the view observes (z > 0), sorted.
@@ -106,8 +107,10 @@ def view_scores(scene: Scene, config: ViewConfig = ViewConfig()) -> np.ndarray:
         a = np.repeat(np.arange(lo, hi), na)  # [Q]
         first = np.cumsum(na) - na
         b = a + 1 + (np.arange(len(a)) - np.repeat(first, na))  # [Q]
-        cos = np.einsum("qk,qk->q", rays[a], rays[b])
-        theta = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        ra, rb = rays[a], rays[b]
+        cos = np.einsum("qk,qk->q", ra, rb)
+        sin = np.linalg.norm(np.cross(ra, rb), axis=1)
+        theta = np.degrees(np.arctan2(sin, cos))  # accurate for small angles too (arccos is not)
         sigma = np.where(theta <= config.theta0, config.sigma_low, config.sigma_high)
         w = np.exp(-((theta - config.theta0) ** 2) / (2.0 * sigma**2))
         scores += np.bincount(vi[a] * V + vi[b], weights=w, minlength=V * V)
@@ -140,9 +143,13 @@ def select_sources(scene: Scene, ref: View, config: ViewConfig = ViewConfig(),
         return out
     if config.num_src < 1:
         raise ViewError(f"--num-src {config.num_src}: need at least one source view")
-    order = np.argsort(-S[i], kind="stable")
-    chosen = [int(j) for j in order[: config.num_src] if S[i, j] > 0 and j != i]
-    return [(scene.views[j], float(S[i, j])) for j in chosen]
+    order = [int(j) for j in np.argsort(-S[i], kind="stable") if j != i and S[i, j] > 0]
+    good = [j for j in order if S[i, j] >= config.min_score]
+    if not good and order:
+        log.warning("view %s: no source reaches the score %g; using views with smaller scores",
+                    ref.name, config.min_score)
+        good = order
+    return [(scene.views[j], float(S[i, j])) for j in good[: config.num_src]]
 
 
 # --- depth ranges --------------------------------------------------------------------------------

@@ -51,16 +51,19 @@ def arc_project(root: Path, angles_deg: list[float], n_points: int = 150, radius
 
 
 def test_scores_match_the_formula_and_rank_by_angle(tmp_path):
-    # reference at 0 deg; others at 5, 10, 20, 2 and 40 deg: expected order 5, 10, 20, 2, 40
-    angles = [0.0, 40.0, 10.0, 2.0, 20.0, 5.0]
+    # reference at 0 deg; others at 5, 10, 20, 2 and 30 deg: expected order 5, 10, 20, 30, 2
+    # (exp(-25^2/200) > exp(-3^2/2));
+    # a second camera at 0 deg (no baseline) scores ~0 and is not a source
+    angles = [0.0, 30.0, 10.0, 2.0, 20.0, 5.0, 0.0]
     scene = arc_project(tmp_path, angles)
     cfg = ViewConfig()
     S = view_scores(scene, cfg)
     assert np.allclose(S, S.T) and np.all(np.diag(S) == 0)
-    assert np.allclose(S, brute_force_scores(scene, cfg), rtol=1e-10, atol=1e-10)
-    plan = plan_view(scene, "cam_0.png", ViewConfig(num_src=5))
+    assert np.allclose(S, brute_force_scores(scene, cfg), rtol=1e-6, atol=1e-9)  # arccos loses digits near 0 deg
+    plan = plan_view(scene, "cam_0.png", ViewConfig(num_src=6))
     got = [angles[int(v.name[4])] for v, _ in plan.sources]
-    assert got == [5.0, 10.0, 20.0, 2.0, 40.0]
+    assert got == [5.0, 10.0, 20.0, 30.0, 2.0]
+    assert 0 < S[0, 6] < 0.01  # the duplicate camera
     scores = [s for _, s in plan.sources]
     assert scores == sorted(scores, reverse=True) and scores[0] > 100
     # the score is close to N * exp(...) of the separation angle (points near the centre)
