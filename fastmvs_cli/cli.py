@@ -372,6 +372,35 @@ def reconstruct(
     console.print(table)
 
 
+# --- demo ------------------------------------------------------------------------------------------
+
+
+@app.command()
+def demo(
+    folder: Path = typer.Argument(Path("demo"), help="Folder for the demo's project and results."),
+    weights: Optional[Path] = WEIGHTS_OPT,
+    device: str = DEVICE_OPT,
+) -> None:
+    """Render a synthetic COLMAP project, reconstruct it with the default weights, and score it against its ground truth."""
+    from fastmvs_cli.config import NetworkConfig
+    from fastmvs_cli.demo import run_demo
+
+    bars, tell = _progress_bars()
+    with bars:
+        res = run_demo(folder, network=replace_some(NetworkConfig(), device=device,
+                                                     weights=str(weights) if weights else None), progress=tell)
+    rep = res.report
+    console.print(f"[bold]demo[/] {res.reconstruct.views} views, {res.reconstruct.points:,} points, "
+                  f"depth {res.reconstruct.seconds_per_view:.2f} s/view, total {sum(res.seconds.values()):.1f} s")
+    from fastmvs_cli.eval.run import report_rows
+
+    for section, metric, value in report_rows(rep):
+        console.print(f"  {section:<22} {metric:<28} {value}", highlight=False)
+    console.print(f"project     {res.project}\npoint cloud {res.ply}\ncloud view  {res.cloud_png}\n"
+                  f"depth maps  {res.workspace / 'depth'} ({len(res.depth_pngs)} PNG previews)\n"
+                  f"eval        {res.eval_json}", highlight=False)
+
+
 # --- eval ------------------------------------------------------------------------------------------
 
 
@@ -433,6 +462,96 @@ def eval_cmd(
     console.print(note, highlight=False)
     path = write_report(report, json_file if json_file is not None else Path(report["workspace"]) / REPORT_NAME)
     console.print(f"wrote {path}", highlight=False)
+
+
+# --- train ---------------------------------------------------------------------------------------
+
+from fastmvs_cli.config import TrainConfig  # noqa: E402  (this section's defaults)
+
+
+def _train_size(text: str) -> tuple[int, int]:
+    from fastmvs_cli.errors import FastMVSError
+
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise FastMVSError(f"--size {text!r}: give WIDTHxHEIGHT, e.g. 320x256") from None
+    if w % 64 or h % 64 or w <= 0 or h <= 0:
+        raise FastMVSError(f"--size {text}: both sides must be positive multiples of 64 (e.g. 320x256, 640x512)")
+    return w, h
+
+
+@app.command()
+def train(
+    out: Path = typer.Option(Path("runs/train"), "--out", "-o", help="Run folder: checkpoint.pt, train_log.jsonl, "
+                             "fastmvsnet.safetensors (+ .json)."),
+    synthetic: Optional[Path] = typer.Option(None, "--synthetic", help="Folder of synthetic scenes (make_scene "
+                                             "layout); with --generate also where new scenes are rendered."),
+    generate: int = typer.Option(0, "--generate", help="Render this many training scenes (seeds from 100000) into "
+                                 "--synthetic on first use, then reuse them."),
+    dtu: Optional[Path] = typer.Option(None, "--dtu", help="MVSNet-format DTU training folder (Cameras/, Rectified/, "
+                                       "Depths/); scan65 is always left out."),
+    size: str = typer.Option(f"{TrainConfig.width}x{TrainConfig.height}", "--size", help="Training input WIDTHxHEIGHT."),
+    views: int = typer.Option(TrainConfig.num_views, "--views", help="Views per sample (reference + sources)."),
+    num_depth: int = typer.Option(TrainConfig.num_depth, "--num-depth", help="Depth hypotheses (multiple of 8)."),
+    batch_size: int = typer.Option(TrainConfig.batch_size, "--batch-size", help="Samples per forward pass."),
+    accumulate: int = typer.Option(TrainConfig.accumulate, "--accumulate", help="Forward passes per optimizer step."),
+    lr: float = typer.Option(TrainConfig.lr, "--lr", help="RMSprop learning rate."),
+    epochs: int = typer.Option(TrainConfig.epochs, "--epochs", help="Training length in epochs."),
+    epoch_samples: Optional[int] = typer.Option(None, "--epoch-samples", help="Samples per epoch (the schedule's "
+                                                "unit).", show_default="one pass over the training views"),
+    stage1_epochs: float = typer.Option(TrainConfig.stage1_epochs, "--stage1-epochs", help="Epochs of the first "
+                                        "stage (cost volume + propagation) before end-to-end training."),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Stop after this many optimizer steps."),
+    checkpoint_minutes: float = typer.Option(TrainConfig.checkpoint_minutes, "--checkpoint-minutes",
+                                             help="Write a resumable checkpoint at least this often."),
+    resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue from OUT/checkpoint.pt when it exists."),
+    export: Optional[Path] = typer.Option(None, "--export", help="Also write the final weights here "
+                                          "(e.g. weights/fastmvsnet.safetensors)."),
+    device: str = DEVICE_OPT,
+    threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads for torch (1 is fastest on a busy "
+                                          "machine).", show_default="torch's default"),
+    workers: int = typer.Option(TrainConfig.workers, "--workers", help="Data-loading worker processes."),
+    seed: int = typer.Option(TrainConfig.seed, "--seed", help="Seed of the data order, augmentation and init."),
+) -> None:
+    """Train Fast-MVSNet weights (paper loss and schedule) on synthetic scenes and/or DTU; resumable."""
+    import time
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from fastmvs_cli.train.trainer import TrainSources, run_train
+
+    w, h = _train_size(size)
+    cfg = replace_some(TrainConfig(), width=w, height=h, num_views=views, num_depth=num_depth, batch_size=batch_size,
+                       accumulate=accumulate, lr=lr, epochs=epochs, epoch_samples=epoch_samples,
+                       stage1_epochs=stage1_epochs, max_steps=max_steps, checkpoint_minutes=checkpoint_minutes,
+                       device=device, threads=threads, workers=workers, seed=seed)
+    sources = TrainSources(synthetic=synthetic, generate=generate, dtu=dtu)
+    bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("eta"),
+                   TimeRemainingColumn(), TextColumn("{task.description}"), console=console, transient=False)
+    task = {}
+    recent: list[float] = []
+
+    def on_start(trainer) -> None:
+        st = trainer.state
+        console.print(f"{len(trainer.dataset)} training views, {trainer.total_steps} steps of "
+                      f"{trainer.samples_per_step} samples on {trainer.device}"
+                      + (f"; resumed at step {st.step}" if st.step else ""), highlight=False)
+        task["id"] = bar.add_task("", total=trainer.total_steps, completed=st.step)
+
+    def on_step(res, trainer) -> None:
+        recent.append(res.parts.get("loss", float("nan")))
+        del recent[:-20]
+        bar.update(task["id"], completed=res.step,
+                   description=f"stage {res.stage}  loss {sum(recent) / len(recent):.3f}  lr {res.lr:.2e}  "
+                               f"{res.samples / res.seconds:.2f} samples/s")
+
+    t0 = time.perf_counter()
+    with bar:
+        trainer, path = run_train(cfg, sources, out, resume=resume, export=export, on_start=on_start, on_step=on_step)
+    console.print(f"step {trainer.state.step} after {trainer.state.wall_s / 60:.1f} min of training "
+                  f"({(time.perf_counter() - t0) / 60:.1f} min this run); weights {path}"
+                  + (f" and {export}" if export else ""), highlight=False)
 
 
 def main() -> None:

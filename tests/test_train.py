@@ -201,3 +201,42 @@ def test_lr_schedule_and_stages():
     t.config, t.dataset = cfg, range(10)
     assert t.lr_factor(9) == 1.0 and t.lr_factor(10) == pytest.approx(0.9) and t.lr_factor(20) == pytest.approx(0.81)
     assert t.stage_at(19) == 1 and t.stage_at(20) == 2
+
+
+def test_train_command_writes_weights_that_depth_loads(scene_dir, tmp_path):
+    from typer.testing import CliRunner
+
+    from fastmvs_cli.cli import app
+    from fastmvs_cli.weights import load_model
+
+    data = tmp_path / "scenes"
+    data.mkdir()
+    (data / "scene_a").symlink_to(scene_dir, target_is_directory=True)
+    out = tmp_path / "run"
+    runner = CliRunner()
+    args = ["train", "--synthetic", str(data), "--out", str(out), "--size", "128x128", "--max-steps", "2",
+            "--threads", "1", "--device", "cpu", "--stage1-epochs", "0"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    weights = out / "fastmvsnet.safetensors"
+    assert weights.is_file() and (out / "fastmvsnet.json").is_file() and (out / "checkpoint.pt").is_file()
+    model, settings = load_model(weights, "cpu")
+    assert settings.input_norm == "per_image" and settings.source == "fastmvs" and settings.train_num_depth == 48
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in ckpt["model"].items())
+    # a second call resumes (2 steps done of 2: nothing more to do) and keeps the step count
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0 and "resumed at step 2" in res.output, res.output
+    # and `fastmvs depth` runs with them
+    res = runner.invoke(app, ["depth", str(scene_dir), "--view", "view_01.png", "--weights", str(weights),
+                              "--output", str(tmp_path / "ws"), "--num-src", "2", "--device", "cpu",
+                              "--depth-min", "2.5", "--depth-max", "4.5", "--num-depth", "48"])
+    assert res.exit_code == 0, res.output
+    d = depth_io_read(tmp_path / "ws" / "depth" / "view_01.pfm")
+    assert d.shape == (96, 128) and np.isfinite(d).all()
+
+
+def depth_io_read(path):
+    from fastmvs_cli.depth_io import read_pfm
+
+    return read_pfm(path)

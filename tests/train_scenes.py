@@ -81,13 +81,34 @@ def write_synthetic(root: Path, size=(256, 192), n: int = 4, seed: int = 0) -> P
                           params=np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]))
     rec.add_camera_with_trivial_rig(cam)
     (root / "images").mkdir(parents=True, exist_ok=True)
-    for k, T in enumerate(default_poses(n)):
-        name = f"view_{k:02d}.png"
+    poses = default_poses(n)
+    depths = []
+    for k, T in enumerate(poses):
         img, depth = render(K, T, h, w, seed)
-        cv2.imwrite(str(root / "images" / name), img)
+        cv2.imwrite(str(root / "images" / f"view_{k:02d}.png"), img)
         depth_io.write_pfm(root / "gt" / "depth" / f"view_{k:02d}.pfm", depth)
-        im = pycolmap.Image(name=name, keypoints=np.zeros((0, 2)), camera_id=1, image_id=k + 1)
+        depths.append(depth)
+    # sparse points: a pixel grid of view 0 on the true surface, observed where visible
+    ii, jj = np.mgrid[4:h:12, 4:w:12]
+    z = depths[0][ii, jj].ravel()
+    uv1 = np.stack([jj.ravel() + 0.5, ii.ravel() + 0.5, np.ones(z.size)])
+    R0, t0 = poses[0][:3, :3], poses[0][:3, 3:]
+    xyz = (R0.T @ ((np.linalg.inv(K) @ uv1) * z - t0)).T  # [P, 3]
+    tracks: dict[int, list] = {}
+    for k, T in enumerate(poses):
+        pc = xyz @ T[:3, :3].T + T[:3, 3]
+        uv = (pc @ K.T)[:, :2] / pc[:, 2:]
+        u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+        ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        ok[ok] &= np.abs(depths[k][v[ok], u[ok]] - pc[ok, 2]) < 1e-3 * pc[ok, 2]
+        idx = np.flatnonzero(ok)
+        im = pycolmap.Image(name=f"view_{k:02d}.png", keypoints=uv[idx], camera_id=1, image_id=k + 1)
         rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(T[:3, :4]))
+        for j, p in enumerate(idx):
+            tracks.setdefault(int(p), []).append(pycolmap.TrackElement(k + 1, j))
+    for p, els in tracks.items():
+        if len(els) >= 2:
+            rec.add_point3D(xyz[p], pycolmap.Track(els), np.array([128, 128, 128], np.uint8))
     (root / "sparse" / "0").mkdir(parents=True, exist_ok=True)
     rec.write_binary(str(root / "sparse" / "0"))
     return root

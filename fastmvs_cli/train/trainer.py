@@ -305,3 +305,99 @@ def summarise(window: list[StepResult], state: TrainState) -> dict:
             "lr": window[-1].lr, **{k: round(v, 5) for k, v in parts.items()},
             "step_s": round(secs / len(window), 4), "samples_per_s": round(sum(r.samples for r in window) / secs, 4),
             "skipped": sum(r.skipped for r in window), "samples": state.samples, "wall_s": round(state.wall_s, 1)}
+
+
+# ------------------------------------------------------------------------------------------------
+# The whole command
+
+
+@dataclass
+class TrainSources:
+    """Where the training samples come from (any combination)."""
+
+    synthetic: Path | None = None
+    """Folder of synthetic scenes (scene_<seed>/ as written by make_scene); with ``generate`` also the cache."""
+    generate: int = 0
+    """Training scenes (seeds TRAIN_SEED_START, ...) to render into ``synthetic`` on first use."""
+    dtu: Path | None = None
+    """MVSNet-format DTU training folder (Cameras/, Rectified/, Depths/)."""
+    scene_views: int = 10
+    """Views per generated synthetic scene."""
+    scene_size: tuple[int, int] = (640, 512)
+    """Size (W, H) of generated synthetic scenes."""
+
+
+def build_dataset(sources: TrainSources, config: TrainConfig):
+    """The training dataset (:class:`~fastmvs_cli.train.dataset.MVSTrainDataset`) of ``sources``.
+
+    With ``generate`` N, the training seeds TRAIN_SEED_START .. + N - 1 are read from (or rendered
+    into, on first use) ``synthetic``/scene_<seed>; any other scene folders there are used as well.
+    """
+    from functools import partial
+
+    from fastmvs_cli.train.dataset import (MVSTrainDataset, SyntheticScenes, TrainDataError, load_dtu_training,
+                                           load_synthetic_scene, synthetic_scene_dirs)
+    from fastmvs_cli.train.variety import TRAIN_SEED_START, scene_dir
+
+    scenes, lazy = [], None
+    if sources.synthetic is not None:
+        root = Path(sources.synthetic)
+        lazy_dirs: set[Path] = set()
+        if sources.generate > 0:
+            seeds = list(range(TRAIN_SEED_START, TRAIN_SEED_START + sources.generate))
+            maker = partial(_make_scene, views=sources.scene_views, size=sources.scene_size)
+            lazy = SyntheticScenes(root, seeds, sources.scene_views, maker)
+            lazy_dirs = {scene_dir(root, s).name for s in seeds}
+            root.mkdir(parents=True, exist_ok=True)
+            others = [d for d in root.iterdir() if d.name not in lazy_dirs and (d / "gt" / "depth").is_dir()
+                      and (d / "sparse").is_dir()]
+        else:
+            others = synthetic_scene_dirs(root)
+        scenes += [load_synthetic_scene(d) for d in sorted(others)]
+    if sources.dtu is not None:
+        scenes += load_dtu_training(sources.dtu, config)
+    if not scenes and lazy is None:
+        raise TrainDataError("no training data: give --synthetic DIR (with --generate N to render scenes) and/or --dtu DIR")
+    return MVSTrainDataset(scenes, config, lazy=lazy, lights=config.dtu_lights)
+
+
+def _make_scene(out_dir: Path, seed: int, views: int, size: tuple[int, int]):
+    from fastmvs_cli.train.variety import make_training_scene
+
+    return make_training_scene(out_dir, seed, views, size)
+
+
+def run_train(config: TrainConfig, sources: TrainSources, out_dir: Path, resume: bool = True,
+              export: Path | None = None, on_start: Callable[["Trainer"], None] | None = None,
+              on_step: Callable[[StepResult, "Trainer"], None] | None = None) -> tuple[Trainer, Path]:
+    """Train (resuming from ``out_dir/checkpoint.pt`` when present and ``resume``), then write the
+    weights to ``out_dir/fastmvsnet.safetensors`` (and to ``export`` too when given).
+
+    -> (trainer, weights path).
+    """
+    from fastmvs_cli.depth import resolve_device
+    from fastmvs_cli.network import FastMVSNet
+    from fastmvs_cli.train.dataset import TrainDataError
+
+    if config.input_norm not in ("raw", "per_image"):
+        raise TrainDataError(f"input_norm {config.input_norm!r}: use raw or per_image")
+    if config.num_views < 2:
+        raise TrainDataError(f"--views {config.num_views}: training needs the reference and at least one source")
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    device = resolve_device(config.device)
+    dataset = build_dataset(sources, config)
+    torch.manual_seed(config.seed)
+    model = FastMVSNet(model_settings(config))
+    out_dir = Path(out_dir)
+    trainer = Trainer(model, dataset, config, out_dir, device)
+    if resume and trainer.checkpoint_path.is_file():
+        trainer.load_checkpoint()
+        log.info("resumed from %s at step %d", trainer.checkpoint_path, trainer.state.step)
+    if on_start is not None:
+        on_start(trainer)
+    trainer.run(on_step)
+    path = trainer.export()
+    if export is not None:
+        trainer.export(export)
+    return trainer, path

@@ -1,0 +1,89 @@
+"""Which synthetic scenes to train on: a seed -> make_scene arguments, with the variety that matters.
+
+The first from-scratch experiment failed on large untextured, white and shiny surfaces (DTU
+scan65's skull dome), so scenes draw, per seed: the kind (mostly DTU-like objects on a table seen
+from rings of views with a ~30 degree field of view; also facades and rooms), a large share of flat
+white/grey and of glossy materials, weak textures in some scenes, strong per-view lighting and
+exposure changes, sensor noise, blur and JPEG artefacts.
+
+Seeds: training scenes use ``TRAIN_SEED_START + i``; evaluation uses seeds below
+``TRAIN_SEED_START`` (bench/eval_weights.py uses ``EVAL_SEEDS``), so the two never overlap.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+#: First seed of the training scenes (training uses TRAIN_SEED_START, TRAIN_SEED_START + 1, ...).
+TRAIN_SEED_START = 100_000
+#: Held-out synthetic seeds of the evaluation (never trained on).
+EVAL_SEEDS = tuple(range(900, 906))
+
+
+def scene_options(seed: int) -> dict:
+    """make_scene keyword arguments (kind and SyntheticConfig fields) for scene ``seed``."""
+    rng = np.random.default_rng([seed, 31337])
+    kind = str(rng.choice(["object", "facade", "room"], p=[0.7, 0.15, 0.15]))
+    o: dict = {"kind": kind}
+    if kind == "object":
+        o["fov_deg"] = float(rng.uniform(24, 40))
+        o["distance"] = float(rng.uniform(4.0, 6.5))
+        o["view_step_deg"] = float(rng.uniform(6, 14))
+        o["hemisphere"] = bool(rng.random() < 0.25)
+        o["untextured_fraction"] = float(rng.uniform(0.1, 0.4))
+    else:
+        o["untextured_fraction"] = float(rng.uniform(0.05, 0.3))
+    o["glossy_fraction"] = float(rng.uniform(0.0, 0.6))
+    if rng.random() < 0.2:
+        o["texture_richness"] = float(rng.uniform(0.2, 0.6))  # weak textures everywhere
+    o["ambient"] = float(rng.uniform(0.15, 0.5))
+    o["light_jitter_deg"] = float(rng.uniform(10, 60))
+    lo = float(rng.uniform(0.4, 0.9))
+    o["light_strength"] = (lo, float(min(1.4, lo + rng.uniform(0.1, 0.5))))
+    o["exposure_sigma"] = float(rng.uniform(0.0, 0.35))
+    o["noise_sigma"] = float(rng.uniform(0.0, 3.0))
+    o["blur_sigma"] = float(rng.uniform(0.0, 1.0))
+    if rng.random() < 0.5:
+        o["jpeg_quality"] = int(rng.integers(80, 98))
+    o["supersample"] = 2 if rng.random() < 0.3 else 1
+    o["dense_points"] = False
+    return o
+
+
+def make_training_scene(out_dir: Path, seed: int, num_views: int = 10, size: tuple[int, int] = (640, 512),
+                        **overrides):
+    """Render training scene ``seed`` into ``out_dir`` (fastmvs_cli.synthetic.make_scene)."""
+    from fastmvs_cli.synthetic import make_scene
+
+    if seed < TRAIN_SEED_START:
+        raise ValueError(f"seed {seed} is below TRAIN_SEED_START={TRAIN_SEED_START}: reserved for evaluation")
+    opts = {**scene_options(seed), **overrides}
+    kind = opts.pop("kind")
+    return make_scene(out_dir, kind=kind, num_views=num_views, size=size, seed=seed, **opts)
+
+
+def scene_dir(root: Path, seed: int) -> Path:
+    """Folder of training scene ``seed`` under ``root`` (as :class:`~fastmvs_cli.train.dataset.SyntheticScenes`)."""
+    return Path(root) / f"scene_{seed:06d}"
+
+
+def generate_scenes(root: Path, seeds, num_views: int = 10, size: tuple[int, int] = (640, 512),
+                    on_scene=None) -> list[Path]:
+    """Render the training scenes of ``seeds`` that are missing under ``root`` (each written to a
+    ``.partial`` folder, then renamed, so an interrupted run never leaves half a scene)."""
+    import shutil
+
+    out = []
+    for seed in seeds:
+        final = scene_dir(root, seed)
+        if not (final / "gt" / "depth").is_dir():
+            tmp = final.with_name(final.name + ".partial")
+            shutil.rmtree(tmp, ignore_errors=True)
+            make_training_scene(tmp, seed, num_views, size)
+            tmp.rename(final)
+        out.append(final)
+        if on_scene is not None:
+            on_scene(final)
+    return out
