@@ -156,8 +156,8 @@ class SyntheticConfig:
     """Object scenes: number of objects on the table; None: random, 1 to 3."""
     scale: float = 1.0
     """Multiply every length (poses, depths, points, mesh) by this; e.g. 100 for mm-like scenes."""
-    texture_size: int = 512
-    """Side in texels of each procedural texture tile (textures repeat seamlessly)."""
+    texture_size: int | None = None
+    """Side in texels (a power of two) of each texture tile; None: from the image width (512 at 640, 256 at 320)."""
     texture_richness: float | None = None
     """Contrast of textures, 1 rich .. 0 flat; None: random per material (uniform in 0.3 .. 1)."""
     untextured_fraction: float = 0.1
@@ -167,7 +167,9 @@ class SyntheticConfig:
     specular: tuple[float, float] = (0.3, 0.8)
     """Range of the specular strength of glossy materials."""
     photos: str | None = None
-    """Folder of photos to use as textures (jpg/png); used for about half the materials when given."""
+    """Folder of photos to use as textures (jpg/png/...); see photo_fraction."""
+    photo_fraction: float = 0.5
+    """Share of the textured materials that use a random photo from ``photos`` (when given)."""
     ambient: float = 0.35
     """Ambient light (share of the albedo lit without the directional light)."""
     light_jitter_deg: float = 25.0

@@ -190,3 +190,43 @@ def test_render_time_small_scene(tmp_path):
     elapsed = time.perf_counter() - t
     # about 1 s on an idle 2-core machine; generous for a shared CI machine
     assert elapsed < 10.0, s.timings
+
+
+def test_photo_textures_and_hemisphere(tmp_path):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(2):  # two "photos": coloured gradients with a few rectangles
+        img = np.zeros((90, 120, 3), np.uint8)
+        img[:] = rng.integers(0, 255, 3)
+        for _ in range(6):
+            x, y = rng.integers(0, 100), rng.integers(0, 70)
+            img[y:y + 20, x:x + 20] = rng.integers(0, 255, 3)
+        cv2.imwrite(str(photos / f"p{i}.jpg"), img)
+    (photos / "notes.txt").write_text("not an image")
+    s = make_scene(tmp_path / "s", num_views=4, size=(128, 96), photos=str(photos), photo_fraction=1.0, hemisphere=True,
+                   untextured_fraction=0.0, dense_points=False, seed=5)
+    import json
+
+    kinds = [m["kind"] for m in json.loads((s.path / "gt" / "scene.json").read_text())["materials"]]
+    assert "photo" in kinds
+    # hemisphere views all look at the object from above the table
+    centres = np.array([G.camera_centre(T) for T in s.cam_from_world])
+    assert (centres[:, 2] > 0).all()
+    with pytest.raises(FastMVSError, match="photo texture folder"):
+        make_scene(tmp_path / "t", num_views=2, size=(64, 64), photos=str(tmp_path / "missing"))
+
+
+def test_make_dataset_varies_and_reuses(tmp_path):
+    from fastmvs_cli.synthetic import make_dataset
+
+    scenes = make_dataset(tmp_path / "ds", 4, seed=2, num_views=3, size=(96, 80))
+    assert len(scenes) == 4 and len({s.seed for s in scenes}) == 4
+    assert len({tuple(sorted(vars(s.config).items(), key=str)) for s in scenes}) == 4  # each its own look
+    assert all(not s.points_path.exists() for s in scenes)  # no dense clouds unless asked
+    again = make_dataset(tmp_path / "ds", 4, seed=2, num_views=3, size=(96, 80))
+    assert all(a.timings == {} for a in again)  # opened, not rendered again
+    assert [a.names for a in again] == [s.names for s in scenes]
+    np.testing.assert_array_equal(again[1].depth(again[1].names[0]), scenes[1].depth(scenes[1].names[0]))
+    other = make_dataset(tmp_path / "other", 2, seed=3, num_views=3, size=(96, 80))
+    assert not {s.seed for s in other} & {s.seed for s in scenes}

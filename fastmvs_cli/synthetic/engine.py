@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import cv2
@@ -107,6 +107,14 @@ def make_config(config: SyntheticConfig | None = None, **options) -> SyntheticCo
     return SyntheticConfig(**kw)
 
 
+def auto_texture_size(width: int) -> int:
+    """Texture tile side for images ``width`` pixels wide: the power of two nearest 0.8 * width, in 64 .. 1024.
+
+    A tile spans roughly 100-300 pixels of the image, so this keeps about one to four texels per pixel.
+    """
+    return int(np.clip(2 ** np.round(np.log2(0.8 * width)), 64, 1024))
+
+
 def _draw_light(rng: np.random.Generator, cam_from_world: np.ndarray, cfg: SyntheticConfig) -> Light:
     """A directional light above and behind the camera, moved by a random angle up to light_jitter_deg."""
     fwd = cam_from_world[2, :3]
@@ -144,7 +152,9 @@ def make_scene(out_dir: str | Path, kind: str = "object", num_views: int = 10, s
         raise FastMVSError(f"synthetic image size {size} is too small; give (W, H) of at least 8 x 8")
     if kind not in KINDS:
         raise FastMVSError(f"unknown synthetic scene kind {kind!r}; use one of {', '.join(KINDS)}")
-    if cfg.texture_size < 8 or cfg.texture_size & (cfg.texture_size - 1):
+    if cfg.texture_size is None:
+        cfg = replace(cfg, texture_size=auto_texture_size(w))
+    elif cfg.texture_size < 8 or cfg.texture_size & (cfg.texture_size - 1):
         raise FastMVSError(f"texture_size {cfg.texture_size} must be a power of two (e.g. 512)")
     out = Path(out_dir)
     times: dict[str, float] = {}

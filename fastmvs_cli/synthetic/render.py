@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import open3d as o3d
 
@@ -67,9 +68,10 @@ class Renderer:
                                  o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
         self.levels = mipmaps(materials)
         self.tex_size = self.levels[0].shape[1]
-        self._flat = [lv.reshape(-1, 3) for lv in self.levels]
-        self._uv = mesh.uv.astype(np.float64)
-        self._normals = mesh.normals.astype(np.float32)
+        # per-triangle corner attributes [M, 3, 5]: texture coordinates (shifted by whole tiles to stay
+        # small, so float32 keeps sub-texel precision) and vertex normals
+        uv = mesh.uv - np.floor(mesh.uv.min(axis=1, keepdims=True))
+        self._corners = np.concatenate([uv, mesh.normals[mesh.triangles]], axis=2).astype(np.float32)
         self._density = (mesh.repeats_per_unit * self.tex_size).astype(np.float32)  # texels per scene unit
         self.specular = np.array([m.specular for m in materials], np.float32)
         self.shininess = np.array([m.shininess for m in materials], np.float32)
@@ -87,55 +89,58 @@ class Renderer:
         return t, prim, ans["primitive_uvs"].numpy()
 
     def occluded(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-        """Whether rays hit anything at all. origins, dirs: [N, 3] -> [N] bool."""
-        rays = np.concatenate([origins, dirs], 1).astype(np.float32)
+        """Whether rays hit anything at all. origins: [N, 3], dirs: [N, 3] or [3] -> [N] bool."""
+        rays = np.empty((origins.shape[0], 6), np.float32)
+        rays[:, :3] = origins
+        rays[:, 3:] = dirs
         return np.isfinite(self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy())
 
     def surface(self, prim: np.ndarray, bary: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Interpolated (texcoords [N, 2] float64, unit normals [N, 3] float32) at hits (prim >= 0)."""
-        m = self.mesh
-        b1, b2 = bary[:, :1], bary[:, 1:2]
-        b0 = 1.0 - b1 - b2
-        uv = self._uv[prim]  # [N, 3, 2] float64 (texture coordinates can be large: keep float64)
-        tc = b0 * uv[:, 0] + b1 * uv[:, 1] + b2 * uv[:, 2]
-        tri = m.triangles[prim]
-        nv = self._normals
-        n = b0 * nv[tri[:, 0]] + b1 * nv[tri[:, 1]] + b2 * nv[tri[:, 2]]
+        """Interpolated (texcoords [N, 2], unit normals [N, 3]) at hits (prim >= 0), float32."""
+        w = np.empty((prim.shape[0], 3), np.float32)
+        w[:, 1:] = bary
+        w[:, 0] = 1.0 - bary[:, 0] - bary[:, 1]
+        k = self._corners[prim]  # [N, 3, 5]: u, v, nx, ny, nz at the three corners
+        c = k[:, 0] * w[:, 0:1] + k[:, 1] * w[:, 1:2] + k[:, 2] * w[:, 2:3]
+        n = c[:, 2:]
         n /= np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-12)[:, None]
-        return tc, n
+        return c[:, :2], n
 
     # -- texture lookup -------------------------------------------------------------------------------------
-    def _bilinear(self, level: int, mat: np.ndarray, tc: np.ndarray) -> np.ndarray:
-        flat = self._flat[level]  # [T * s * s, 3]
-        s = self.levels[level].shape[1]
-        x = tc[:, 0] * s - 0.5
-        y = tc[:, 1] * s - 0.5
-        x0, y0 = np.floor(x), np.floor(y)
-        fx, fy = (x - x0).astype(np.float32)[:, None], (y - y0).astype(np.float32)[:, None]
-        x0 = x0.astype(np.int64) % s
-        y0 = y0.astype(np.int64) % s
-        x1, y1 = (x0 + 1) % s, (y0 + 1) % s
-        base = mat * (s * s)
-        r0, r1 = base + y0 * s, base + y1 * s
-        top = flat[r0 + x0] * (1 - fx) + flat[r0 + x1] * fx
-        bot = flat[r1 + x0] * (1 - fx) + flat[r1 + x1] * fx
-        return top * (1 - fy) + bot * fy
+    def _sample(self, material: int, level: int, tc: np.ndarray) -> np.ndarray:
+        """Bilinear, wrapping lookups in one texture at one mip level. tc: [n, 2] in [0, 1) -> [n, 3]."""
+        tex = self.levels[level][material]  # [s, s, 3]
+        s = tex.shape[0]
+        n = tc.shape[0]
+        cols = 4096
+        rows = -(-n // cols)
+        maps = np.zeros((2, rows * cols), np.float32)
+        maps[:, :n] = tc.T * s - 0.5  # texel centres at (i + 0.5) / s
+        out = cv2.remap(tex, maps[0].reshape(rows, cols), maps[1].reshape(rows, cols), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_WRAP)
+        return out.reshape(-1, 3)[:n]
 
     def albedo(self, prim: np.ndarray, tc: np.ndarray, footprint: np.ndarray) -> np.ndarray:
-        """Trilinear mipmapped albedo. footprint: [N] pixel size on the surface (scene units) -> [N, 3]."""
+        """Trilinear mipmapped albedo. tc: [N, 2], footprint: [N] pixel size on the surface (scene units) -> [N, 3]."""
+        nl = len(self.levels)
         mat = self.mesh.material[prim]
-        texels = footprint * self._density[prim]
-        lod = np.clip(np.log2(np.maximum(texels, 1e-6)), 0.0, len(self.levels) - 1.0)
-        lo = np.floor(lod).astype(np.int64)
-        frac = (lod - lo)[:, None].astype(np.float32)
+        lod = np.clip(np.log2(np.maximum(footprint * self._density[prim], 1e-6)), 0.0, nl - 1.0)
+        lo = lod.astype(np.int64)
+        frac = (lod - lo).astype(np.float32)[:, None]
+        tcf = tc - np.floor(tc)
+        key = mat * nl + lo
+        order = np.argsort(key, kind="stable")
+        keys, starts = np.unique(key[order], return_index=True)
+        bounds = np.append(starts, key.shape[0])
         out = np.empty((prim.shape[0], 3), np.float32)
-        for level in np.unique(lo):
-            sel = np.nonzero(lo == level)[0]
-            a = self._bilinear(int(level), mat[sel], tc[sel])
-            if level + 1 < len(self.levels):
-                b = self._bilinear(int(level) + 1, mat[sel], tc[sel])
-                a = a + frac[sel] * (b - a)
-            out[sel] = a
+        for k, a, b in zip(keys, bounds[:-1], bounds[1:]):
+            m, level = divmod(int(k), nl)
+            idx = order[a:b]
+            x = tcf[idx]
+            col = self._sample(m, level, x)
+            if level + 1 < nl:
+                col += frac[idx] * (self._sample(m, level + 1, x) - col)
+            out[idx] = col
         return out
 
     # -- one view -------------------------------------------------------------------------------------------
@@ -193,9 +198,9 @@ class Renderer:
         lit = np.clip(cos_l, 0.0, None)
         if shadows:
             sel = np.nonzero(cos_l > 0)[0]
-            pts = centre + th[sel].astype(np.float64) * d[sel]
-            eps = (1e-4 * dist[sel] + 1e-6)[:, None]
-            occ = self.occluded(pts + eps * n[sel], np.broadcast_to(L, (sel.size, 3)))
+            # start just off the surface (float32 is enough: the offset is far above its rounding)
+            start = (centre.astype(np.float32) + th[sel] * d[sel]) + (1e-4 * dist[sel] + 1e-6)[:, None] * n[sel]
+            occ = self.occluded(start, L)
             lit[sel[occ]] = 0.0
         col = alb * (light.ambient + light.strength * lit)[:, None]
         mat = self.mesh.material[p]

@@ -47,7 +47,8 @@ class _Materials:
     def new(self, kind: str | None = None, richness: float | None = None, glossy: bool | None = None) -> int:
         c = self.cfg
         mat = random_material(self.rng, c.texture_size, c.texture_richness if richness is None else richness,
-                              c.untextured_fraction, c.glossy_fraction, c.specular, self.photos, kind)
+                              c.untextured_fraction, c.glossy_fraction, c.specular, self.photos, kind,
+                              c.photo_fraction)
         if glossy and mat.specular == 0.0:
             mat.specular = float(self.rng.uniform(*c.specular))
         self.items.append(mat)
@@ -186,10 +187,20 @@ def _facade(rng, cam_rng, mats: _Materials, num_views: int, cfg: SyntheticConfig
 
 def _room(rng, cam_rng, mats: _Materials, num_views: int, cfg: SyntheticConfig):
     W, D, H = rng.uniform(5, 8), rng.uniform(4, 6.5), rng.uniform(2.6, 3.2)
-    parts = [M.box(np.array([W / 2, D / 2, H / 2]), mats.new(), rng.uniform(0.8, 2.0), rng)
-             .transformed(np.eye(3), np.array([0, 0, H / 2]))]
+    # walls (one or two materials), floor and ceiling (often plain white): quads facing inwards
+    wall_a = mats.new()
+    wall_b = mats.new() if rng.uniform() < 0.5 else wall_a
+    ceiling = mats.new(kind="flat" if rng.uniform() < 0.7 else None)
     floor = mats.new()
-    parts.append(M.quad([-W / 2, -D / 2, 0.002], [W, 0, 0], [0, D, 0], floor, rng.uniform(0.5, 1.5)))
+    tile = rng.uniform(0.8, 2.0)
+    parts = [
+        M.quad([-W / 2, D / 2, 0], [W, 0, 0], [0, 0, H], wall_a, tile),  # y = +D/2, normal -y
+        M.quad([W / 2, -D / 2, 0], [-W, 0, 0], [0, 0, H], wall_a, tile),  # y = -D/2, normal +y
+        M.quad([W / 2, D / 2, 0], [0, -D, 0], [0, 0, H], wall_b, tile),  # x = +W/2, normal -x
+        M.quad([-W / 2, -D / 2, 0], [0, D, 0], [0, 0, H], wall_b, tile),  # x = -W/2, normal +x
+        M.quad([-W / 2, -D / 2, 0], [W, 0, 0], [0, D, 0], floor, rng.uniform(0.5, 1.5)),  # normal +z
+        M.quad([-W / 2, D / 2, H], [W, 0, 0], [0, -D, 0], ceiling, 2.0),  # normal -z
+    ]
     for _ in range(int(rng.integers(3, 7))):  # furniture along the walls
         side = rng.integers(4)
         hx, hy, hz = rng.uniform(0.3, 0.9), rng.uniform(0.25, 0.5), rng.uniform(0.3, 1.0)

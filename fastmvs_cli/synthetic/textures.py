@@ -36,16 +36,18 @@ def fractal_noise(rng: np.random.Generator, size: int, channels: int = 1, beta: 
 
     ``low`` / ``high`` bound the spatial frequencies in cycles per tile (``high`` None: Nyquist).
     """
-    f = np.fft.fftfreq(size) * size  # cycles per tile
-    k = np.sqrt(f[:, None] ** 2 + f[None, :] ** 2)
-    amp = np.where(k >= low, np.maximum(k, 1e-9) ** (-beta), 0.0)
+    fy = np.fft.fftfreq(size).astype(np.float32) * size  # cycles per tile
+    fx = np.fft.rfftfreq(size).astype(np.float32) * size
+    k = np.sqrt(fy[:, None] ** 2 + fx[None, :] ** 2)
+    amp = np.where(k >= low, np.power(np.maximum(k, 1e-6), np.float32(-beta)), np.float32(0.0))
     if high is not None:
-        amp = amp * np.exp(-((k / high) ** 4))
-    white = rng.normal(size=(channels, size, size))
-    out = np.fft.ifft2(np.fft.fft2(white) * amp).real
+        amp = amp * np.exp(-((k / np.float32(high)) ** 4))
+    # the spectrum of white noise is complex white noise: draw it directly (one inverse FFT, no forward one)
+    re, im = rng.standard_normal(size=(2, channels) + amp.shape, dtype=np.float32)
+    out = np.fft.irfft2((re + 1j * im) * amp, s=(size, size)).astype(np.float32)
     out -= out.mean(axis=(1, 2), keepdims=True)
     out /= np.maximum(out.std(axis=(1, 2), keepdims=True), 1e-12)
-    return np.moveaxis(out, 0, -1).astype(np.float32)
+    return np.ascontiguousarray(np.moveaxis(out, 0, -1))
 
 
 def wrap_blur(img: np.ndarray, sigma: float) -> np.ndarray:
@@ -171,23 +173,42 @@ def list_photos(folder: str | Path | None) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in PHOTO_SUFFIXES)
 
 
+def grain_texture(rng: np.random.Generator, size: int) -> np.ndarray:
+    """Fine speckle down to the texel scale (flat spectrum), over a faint large-scale variation."""
+    fine = fractal_noise(rng, size, 1, beta=rng.uniform(0.2, 0.8), low=size / 16)
+    coarse = fractal_noise(rng, size, 3, beta=1.5)
+    base = random_colour(rng)
+    return base + rng.uniform(0.08, 0.25) * fine + 0.05 * coarse
+
+
+def mixed_texture(rng: np.random.Generator, size: int) -> np.ndarray:
+    """Blotches, then strokes, then grain: structure at every scale."""
+    out = blotch_texture(rng, size)
+    strokes = stroke_texture(rng, size)
+    mask = (fractal_noise(rng, size, 1, beta=1.5)[..., 0] > rng.uniform(-0.5, 0.8))[..., None]
+    out = np.where(mask, strokes, out)
+    return out + rng.uniform(0.03, 0.12) * fractal_noise(rng, size, 1, beta=0.5, low=size / 16)
+
+
 GENERATORS = {
     "noise": noise_texture,
     "blotch": blotch_texture,
     "pattern": pattern_texture,
     "strokes": stroke_texture,
+    "grain": grain_texture,
+    "mixed": mixed_texture,
 }
 
 
 def random_material(rng: np.random.Generator, size: int, richness: float | None, untextured_fraction: float,
                     glossy_fraction: float, specular: tuple[float, float], photos: list[Path],
-                    kind: str | None = None) -> Material:
+                    kind: str | None = None, photo_fraction: float = 0.5) -> Material:
     """One random material; ``kind`` forces a texture kind ("flat", "photo" or a GENERATORS key)."""
     if kind is None:
         u = rng.uniform()
         if u < untextured_fraction:
             kind = "flat"
-        elif photos and rng.uniform() < 0.5:
+        elif photos and rng.uniform() < photo_fraction:
             kind = "photo"
         else:
             kind = str(rng.choice(list(GENERATORS)))
