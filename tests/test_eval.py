@@ -368,6 +368,49 @@ def test_run_eval_masks_restrict_to_the_object(sphere_project, tmp_path):
     assert 0.3 < c["gt_points"] / full["cloud_vs_gt"]["gt_points"] < 0.7 and c["fscore"][0.05] > 0.99
 
 
+def test_run_eval_maps_through_a_distorted_original_camera(tmp_path):
+    """GT depth in the frame of a SIMPLE_RADIAL original vs depth maps of the undistorted network camera."""
+    import pycolmap
+    from colmap_builder import CameraSpec, ImageSpec, ring_poses, write_project
+    from fastmvs_cli.depth_io import write_pfm
+    from fastmvs_cli.eval.run import run_eval
+
+    root = tmp_path / "radial"
+    params = [300.0, 161.0, 118.5, -0.08]
+    poses = ring_poses(4, arc_deg=30.0)
+    middle = np.array([np.sin(np.deg2rad(15)), 0.0, -np.cos(np.deg2rad(15))])
+    write_project(root, [CameraSpec("SIMPLE_RADIAL", 320, 240, params)],
+                  [ImageSpec(f"r{k}.png", 0, poses[k]) for k in range(4)],
+                  sphere_surface_points(300, 5, middle, 30.0), min_track=3)
+    cam = pycolmap.Camera(model="SIMPLE_RADIAL", width=320, height=240, params=params)
+    v, u = np.mgrid[0:240, 0:320].astype(np.float64) + 0.5
+    xy = cam.cam_from_img(np.c_[u.ravel(), v.ravel()])  # distorted pixel centres -> normalised rays
+    for k, T in enumerate(poses):
+        # the sphere's z along each original (distorted) pixel's ray
+        R, t = T[:3, :3], T[:3, 3]
+        C = -R.T @ t
+        wv = np.c_[xy, np.ones(len(xy))] @ R
+        a, b = (wv ** 2).sum(-1), wv @ C
+        disc = b ** 2 - a * (C @ C - SPHERE_R ** 2)
+        z = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, 0.0).reshape(240, 320)
+        write_pfm(root / "gt" / "depth" / f"r{k}.pfm", z.astype(np.float32))
+    ws = tmp_path / "ws"
+    write_estimates(root, ws)  # undistorts the images into ws, depth maps in the pinhole network camera
+    rep = run_eval(root, workspace=ws)
+    d = rep["depth_vs_gt"]
+    assert d["views"] == 4 and d["count"] > 4 * 2000
+    assert d["completeness"] > 0.999 and d["median_rel"] < 1e-4 and d["within_rel"][0.005] > 0.999
+    # the same GT read as if the original were the pinhole (distortion ignored) is visibly wrong
+    from fastmvs_cli.depth_io import read_cam_txt, read_pfm
+
+    est = read_pfm(ws / "depth" / "r0.pfm").astype(np.float64)
+    K0 = np.array([[300.0, 0, 161.0], [0, 300.0, 118.5], [0, 0, 1]])
+    uv = depth_map_pixels_in_image(read_cam_txt(ws / "depth" / "r0_cam.txt").K, est.shape, pinhole_img_from_cam(K0))
+    gt = sample_depth(read_pfm(root / "gt" / "depth" / "r0.pfm"), uv, 0.05, False)
+    wrong = summarize(dense_pairs(est, gt), REL, ABS)
+    assert wrong["mean_rel"] > 10 * d["mean_rel"] + 1e-4
+
+
 def test_run_eval_without_estimates_says_what_to_run(sphere_project, tmp_path):
     from fastmvs_cli.eval.run import EvalError, run_eval
 
