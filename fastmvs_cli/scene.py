@@ -441,6 +441,18 @@ def _previous_undistortion(out: Path, fingerprint: dict, names: list[str]) -> bo
     return all((out / "images" / n).is_file() for n in names)
 
 
+def check_writable(folder: Path) -> None:
+    """ProjectError unless ``folder`` can be created/written: its nearest existing ancestor must be
+    a folder with write permission bits (honoured even when running as root, so read-only data
+    folders stay untouched)."""
+    p = Path(folder).absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    mode = p.stat().st_mode
+    if not p.is_dir() or not (mode & 0o222) or not os.access(p, os.W_OK):
+        raise ProjectError(f"{p} is read-only, so the workspace {folder} cannot be written there; pass --output DIR")
+
+
 def undistort(model: Path, images_dir: Path, workspace: Path, names: list[str]) -> tuple[Path, Path, bool]:
     """Undistort the model's registered images into ``workspace/undistorted`` (once).
 
@@ -453,6 +465,7 @@ def undistort(model: Path, images_dir: Path, workspace: Path, names: list[str]) 
     fp = _fingerprint(model, images_dir, names)
     if _previous_undistortion(out, fp, names):
         return out / "sparse", out / "images", True
+    check_writable(workspace)
     try:
         workspace.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=".undistorted-", dir=workspace))
@@ -583,5 +596,5 @@ def load_scene(project: Path, images: Path | None = None, workspace: Path | None
 
 __all__ = [
     "PinholeCamera", "CameraInfo", "View", "Scene", "Fit", "load_scene", "locate_model", "network_fit",
-    "network_camera", "fit_image", "verify_images", "undistort", "camera_kind", "default_workspace",
+    "network_camera", "fit_image", "verify_images", "undistort", "camera_kind", "default_workspace", "check_writable",
 ]

@@ -171,11 +171,12 @@ def test_zero_distortion_is_pinhole_without_undistorting(tmp_path):
 
 def test_distorted_camera_is_undistorted_once_and_reused(tmp_path):
     cam = CameraSpec("OPENCV", 320, 240, [280.0, 285.0, 161.0, 119.0, -0.12, 0.03, 0.001, -0.002])
-    ring_project(tmp_path, n_views=4, camera=cam, n_points=300)
+    names = ["sub/view_00.png", "sub/deeper/view_01.png", "view_02.png", "view_03.png"]  # subfolders too
+    ring_project(tmp_path, n_views=4, camera=cam, n_points=300, names=names)
     ws = tmp_path / "ws"
     scene = load_scene(tmp_path, workspace=ws)
     assert scene.undistorted and not scene.undistort_reused
-    assert all(v.path.parent == ws / "undistorted" / "images" for v in scene.views)
+    assert all(v.path == ws / "undistorted" / "images" / v.name and v.path.is_file() for v in scene.views)
     rec = pycolmap.Reconstruction(str(ws / "undistorted" / "sparse"))
     assert {c.model.name for c in rec.cameras.values()} == {"PINHOLE"}
     assert scene.cameras[1].model == "OPENCV"  # the report keeps the user's camera
@@ -185,15 +186,33 @@ def test_distorted_camera_is_undistorted_once_and_reused(tmp_path):
         uv, _ = project_uv(v, scene.points_xyz[idx])
         assert np.abs(uv - v.keypoints_uv).max() < 0.05
         assert scene.load_image(v).shape == (v.camera.height, v.camera.width, 3)
-    mtime = (ws / "undistorted" / "images" / "view_00.png").stat().st_mtime_ns
+    mtime = (ws / "undistorted" / "images" / "sub" / "view_00.png").stat().st_mtime_ns
     again = load_scene(tmp_path, workspace=ws)
     assert again.undistorted and again.undistort_reused
-    assert (ws / "undistorted" / "images" / "view_00.png").stat().st_mtime_ns == mtime
+    assert (ws / "undistorted" / "images" / "sub" / "view_00.png").stat().st_mtime_ns == mtime
     # an incomplete earlier result is not trusted
-    os.remove(ws / "undistorted" / "images" / "view_01.png")
+    os.remove(ws / "undistorted" / "images" / "sub" / "deeper" / "view_01.png")
     third = load_scene(tmp_path, workspace=ws)
-    assert not third.undistort_reused and (ws / "undistorted" / "images" / "view_01.png").is_file()
+    assert not third.undistort_reused and (ws / "undistorted" / "images" / "sub" / "deeper" / "view_01.png").is_file()
     assert (ws / "logs" / "undistort.log").is_file()
+    # a changed model makes the earlier result stale
+    model_file = tmp_path / "sparse" / "0" / "images.bin"
+    st = model_file.stat()
+    os.utime(model_file, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert not load_scene(tmp_path, workspace=ws).undistort_reused
+
+
+def test_read_only_project_is_not_written(tmp_path):
+    cam = CameraSpec("SIMPLE_RADIAL", 320, 240, [300.0, 160.0, 120.0, -0.05])
+    ring_project(tmp_path / "ro", n_views=3, camera=cam)
+    os.chmod(tmp_path / "ro", 0o555)
+    try:
+        with pytest.raises(ProjectError, match="read-only"):
+            load_scene(tmp_path / "ro")
+        assert not (tmp_path / "ro" / "fastmvs").exists()
+        assert load_scene(tmp_path / "ro", workspace=tmp_path / "ws").undistorted
+    finally:
+        os.chmod(tmp_path / "ro", 0o755)
 
 
 def test_unreadable_image_is_named(tmp_path):
