@@ -324,6 +324,22 @@ class ReconstructConfig:
     """Images whose feature maps are kept in memory at once (each image is a source of several views)."""
 
 
+@dataclass(frozen=True)
+class DemoConfig:
+    """``fastmvs demo``: the synthetic scene it renders and reconstructs."""
+
+    kind: str = "object"
+    """Synthetic scene kind (an object on a table seen from a ring, like DTU)."""
+    num_views: int = 12
+    """Views rendered."""
+    size: tuple[int, int] = (640, 512)
+    """Rendered image size (W, H); also the network size."""
+    seed: int = 20261213
+    """Scene seed (outside the training seeds)."""
+    num_depth: int = 48
+    """Depth hypotheses (the number the default weights were trained with)."""
+
+
 def to_dict(cfg: Any) -> dict[str, Any]:
     """JSON-ready dict of a config dataclass (paths as strings)."""
     out = asdict(cfg)
