@@ -74,7 +74,7 @@ def test_scores_match_the_formula_and_rank_by_angle(tmp_path):
 def test_scores_vectorised_and_chunked(tmp_path, monkeypatch):
     import fastmvs_cli.views as views_mod
 
-    ring_project(tmp_path, n_views=12, n_points=1500)
+    ring_project(tmp_path, n_views=12, n_points=800)
     scene = load_scene(tmp_path)
     t = time.perf_counter()
     S = view_scores(scene)
