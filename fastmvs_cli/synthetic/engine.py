@@ -247,10 +247,11 @@ def _write_dense_points(path: Path, renders, photos, layout: SceneLayout, stride
         rgb.append(photo[::stride, ::stride][i, j, ::-1] / 255.0)
         if z.size:
             foot.append(np.median(z) / K[0, 0])
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(xyz)))
-    pcd.colors = o3d.utility.Vector3dVector(np.concatenate(rgb))
+    xyz, rgb = np.concatenate(xyz), np.concatenate(rgb)
     if foot:
-        pcd = pcd.voxel_down_sample(float(np.median(foot)) * stride)
+        xyz, rgb = voxel_average(xyz, rgb, float(np.median(foot)) * stride)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    pcd.colors = o3d.utility.Vector3dVector(rgb)
     tmp = atomic_path(path)
     try:
         if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
@@ -258,6 +259,17 @@ def _write_dense_points(path: Path, renders, photos, layout: SceneLayout, stride
         commit(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def voxel_average(xyz: np.ndarray, rgb: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """One point per occupied voxel: the mean position and colour of its points. xyz, rgb: [N, 3] -> [M, 3] each."""
+    q = np.floor((xyz - xyz.min(0)) / voxel).astype(np.int64)
+    dims = q.max(0) + 1
+    key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    _, inv, count = np.unique(key, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    out = [np.stack([np.bincount(inv, a[:, k]) for k in range(3)], 1) / count[:, None] for a in (xyz, rgb)]
+    return out[0], out[1]
 
 
 def _write_json(scene: SyntheticScene, lights, exposures, layout: SceneLayout) -> None:

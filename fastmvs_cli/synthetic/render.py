@@ -71,7 +71,8 @@ class Renderer:
         # per-triangle corner attributes [M, 3, 5]: texture coordinates (shifted by whole tiles to stay
         # small, so float32 keeps sub-texel precision) and vertex normals
         uv = mesh.uv - np.floor(mesh.uv.min(axis=1, keepdims=True))
-        self._corners = np.concatenate([uv, mesh.normals[mesh.triangles]], axis=2).astype(np.float32)
+        corners = np.concatenate([uv, mesh.normals[mesh.triangles]], axis=2)  # [M, 3, 5]
+        self._corners = np.ascontiguousarray(corners.reshape(-1, 15), np.float32)
         self._density = (mesh.repeats_per_unit * self.tex_size).astype(np.float32)  # texels per scene unit
         self.specular = np.array([m.specular for m in materials], np.float32)
         self.shininess = np.array([m.shininess for m in materials], np.float32)
@@ -100,8 +101,8 @@ class Renderer:
         w = np.empty((prim.shape[0], 3), np.float32)
         w[:, 1:] = bary
         w[:, 0] = 1.0 - bary[:, 0] - bary[:, 1]
-        k = self._corners[prim]  # [N, 3, 5]: u, v, nx, ny, nz at the three corners
-        c = k[:, 0] * w[:, 0:1] + k[:, 1] * w[:, 1:2] + k[:, 2] * w[:, 2:3]
+        k = np.take(self._corners, prim, axis=0).reshape(-1, 3, 5)  # u, v, nx, ny, nz at the 3 corners
+        c = np.einsum("nk,nkc->nc", w, k)
         n = c[:, 2:]
         n /= np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-12)[:, None]
         return c[:, :2], n
@@ -152,9 +153,9 @@ class Renderer:
         centre, dirs = pixel_rays(K, cam_from_world, shape)
         t, prim, bary = self.cast(centre, dirs)
         hit = np.nonzero(prim >= 0)[0]
-        zdir = dirs[hit].astype(np.float64) @ R[2]  # camera z of each direction (1 up to float32 rounding)
         depth = np.zeros(h * w, np.float32)
-        depth[hit] = t[hit] * zdir
+        # z-depth = t * (camera z of the float32 direction), which is 1 up to float32 rounding
+        depth[hit] = t[hit] * (dirs[hit] @ R[2].astype(np.float32))
         normal = np.zeros((h * w, 3), np.float32)
         f = 0.5 * (K[0, 0] + K[1, 1])
         if supersample <= 1:
@@ -181,33 +182,30 @@ class Renderer:
         if hit.size == 0:
             return out, np.zeros((0, 3), np.float32)
         d = dirs[hit]
-        th = t[hit][:, None]
+        th = t[hit]
         p, b = prim[hit], bary[hit]
         tc, n = self.surface(p, b)
         dlen = np.sqrt(np.einsum("ij,ij->i", d, d))
-        dn = d / dlen[:, None]
-        cos_v = np.einsum("ij,ij->i", n, dn)
-        n *= -np.sign(cos_v + 1e-20)[:, None]  # face the camera
+        cos_v = np.einsum("ij,ij->i", n, d) / dlen
+        n *= np.where(cos_v > 0, np.float32(-1), np.float32(1))[:, None]  # face the camera
         cos_v = np.abs(cos_v)
         # pixel footprint on the surface: distance / focal, stretched by the slant (capped)
-        dist = th[:, 0] * dlen
-        footprint = dist / focal / np.maximum(cos_v, 0.3)
+        dist = th * dlen
+        footprint = dist / (focal * np.maximum(cos_v, 0.3))
         alb = self.albedo(p, tc, footprint)
         L = np.asarray(light.direction, np.float32)
-        cos_l = n @ L
-        lit = np.clip(cos_l, 0.0, None)
+        lit = np.clip(n @ L, 0.0, None)
         if shadows:
-            sel = np.nonzero(cos_l > 0)[0]
-            # start just off the surface (float32 is enough: the offset is far above its rounding)
-            start = (centre.astype(np.float32) + th[sel] * d[sel]) + (1e-4 * dist[sel] + 1e-6)[:, None] * n[sel]
-            occ = self.occluded(start, L)
-            lit[sel[occ]] = 0.0
+            # from just off the surface towards the light (float32 is enough: the offset is far above its rounding)
+            start = centre.astype(np.float32) + th[:, None] * d
+            start += (1e-4 * dist + 1e-6)[:, None] * n
+            lit[self.occluded(start, L)] = 0.0
         col = alb * (light.ambient + light.strength * lit)[:, None]
         mat = self.mesh.material[p]
         ks = self.specular[mat]
         if np.any(ks > 0):
             g = np.nonzero((ks > 0) & (lit > 0))[0]
-            hv = L - dn[g]
+            hv = L - d[g] / dlen[g, None]
             hv /= np.maximum(np.sqrt(np.einsum("ij,ij->i", hv, hv)), 1e-12)[:, None]
             spec = ks[g] * np.clip(np.einsum("ij,ij->i", n[g], hv), 0.0, None) ** self.shininess[mat[g]]
             col[g] += (light.strength * spec)[:, None]

@@ -13,6 +13,9 @@ import numpy as np
 from fastmvs_cli.config import SyntheticConfig
 
 
+_GAMMA_LUT = (np.linspace(0.0, 1.0, 4096) ** (1 / 2.2) * 255.0).astype(np.float32)
+
+
 @dataclass
 class Exposure:
     """Per-view camera settings (saved in gt/scene.json)."""
@@ -38,7 +41,9 @@ def draw_exposure(rng: np.random.Generator, cfg: SyntheticConfig) -> Exposure:
 
 def to_photo(colour: np.ndarray, exposure: Exposure, rng: np.random.Generator) -> np.ndarray:
     """Linear RGB [H, W, 3] float -> BGR uint8 [H, W, 3] (gamma 1/2.2, blur, noise; JPEG is applied when writing)."""
-    img = np.clip(colour * exposure.gain, 0.0, 1.0) ** (1 / 2.2) * 255.0
+    # tone curve (gamma 1/2.2) through a 4096-entry table: much faster than a power per pixel
+    idx = (np.clip(colour * np.float32(exposure.gain * 4095.0), 0.0, 4095.0) + 0.5).astype(np.uint16)
+    img = _GAMMA_LUT[idx]
     if exposure.blur_sigma > 0.05:
         img = cv2.GaussianBlur(img, (0, 0), exposure.blur_sigma)
     if exposure.noise_sigma > 0:
