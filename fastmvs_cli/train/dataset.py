@@ -288,7 +288,8 @@ def synthetic_scene_dirs(root: Path) -> list[Path]:
     root = Path(root)
     if not root.is_dir():
         raise TrainDataError(f"{root}: synthetic scene folder missing; generate scenes with --generate")
-    dirs = [d for d in sorted(root.iterdir()) if (d / "gt" / "depth").is_dir() and (d / "sparse").is_dir()]
+    dirs = [d for d in sorted(root.iterdir()) if (d / "gt" / "depth").is_dir() and (d / "sparse").is_dir()
+            and not d.name.endswith(".partial")]  # .partial: still being rendered
     if not dirs:
         raise TrainDataError(f"{root}: no synthetic scenes (folders with sparse/ and gt/depth/) inside")
     return dirs

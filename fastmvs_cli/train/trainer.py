@@ -350,7 +350,7 @@ def build_dataset(sources: TrainSources, config: TrainConfig):
             lazy_dirs = {scene_dir(root, s).name for s in seeds}
             root.mkdir(parents=True, exist_ok=True)
             others = [d for d in root.iterdir() if d.name not in lazy_dirs and (d / "gt" / "depth").is_dir()
-                      and (d / "sparse").is_dir()]
+                      and (d / "sparse").is_dir() and not d.name.endswith(".partial")]
         else:
             others = synthetic_scene_dirs(root)
         scenes += [load_synthetic_scene(d) for d in sorted(others)]

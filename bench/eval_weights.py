@@ -1,0 +1,158 @@
+"""Depth accuracy of one or more weights files on DTU scan65 and on held-out synthetic scenes.
+
+    python bench/eval_weights.py --weights weights/fastmvsnet.safetensors \
+        --weights ../shared/reference/fastmvsnet_official/pretrained.pth --json runs/eval.json
+
+DTU scan65 (../shared/data/dtu_scan65): images resized to 640x480 and centre-cropped to 640x448,
+D = 48, 4 source views per reference (the project's own view selection and depth ranges); the
+refined depth (320x224) is compared with the triangulated sparse points each view observes
+(ground-truth poses, so the points are a fair depth reference): median |error| in mm, share
+within 1 / 2 mm, share off by more than 10 mm; also for the points inside every object mask.
+
+Synthetic: scenes of the held-out seeds fastmvs_cli.train.variety.EVAL_SEEDS (never trained on;
+training seeds start at TRAIN_SEED_START), default make_scene options, 10 views at 640x512, D = 48,
+4 sources; the refined depth (320x256) against the exact GT depth where the GT lies inside the
+view's depth range: median relative error and shares within 0.5 / 1 / 2 %.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fastmvs_cli.config import SceneConfig, ViewConfig
+from fastmvs_cli.depth import FeatureCache, infer_view
+from fastmvs_cli.depth_io import read_pfm, stem_of
+from fastmvs_cli.eval.metrics import sparse_pairs
+from fastmvs_cli.geometry import scale_intrinsics
+from fastmvs_cli.scene import load_scene
+from fastmvs_cli.train.variety import EVAL_SEEDS
+from fastmvs_cli.views import plan_views
+from fastmvs_cli.weights import load_model
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+EVAL_KINDS = ("object", "object", "object", "object", "facade", "room")
+
+
+def _stats_abs(err: np.ndarray) -> dict:
+    if err.size == 0:
+        return {"count": 0}
+    return {"count": int(err.size), "median_mm": float(np.median(err)), "mean_mm": float(err.mean()),
+            "within_1mm": float(np.mean(err <= 1)), "within_2mm": float(np.mean(err <= 2)),
+            "beyond_10mm": float(np.mean(err > 10))}
+
+
+def eval_dtu(model, device, every: int = 1, workspace: Path | None = None) -> dict:
+    project = SHARED / "data" / "dtu_scan65"
+    ws = Path(workspace or tempfile.mkdtemp(prefix="fastmvs_eval_dtu_"))
+    scene = load_scene(project, workspace=ws, config=SceneConfig(max_size=640))
+    plans = plan_views(scene, ViewConfig(num_src=4, num_depth=48))[::every]
+    inside = set(np.loadtxt(project / "points3D_ids_inside_all_masks.txt", dtype=np.int64).ravel().tolist())
+    index = {int(pid): i for i, pid in enumerate(scene.point_ids)}
+    cache = FeatureCache(model, scene, device)
+    errs, errs_mask = [], []
+    t0 = time.perf_counter()
+    for plan in plans:
+        out = infer_view(model, scene, plan, device, cache)
+        ref = plan.ref
+        ids = np.unique(ref.point3D_ids)
+        ids = ids[[int(i) in index for i in ids]]
+        xyz = scene.points_xyz[[index[int(i)] for i in ids]]
+        K2 = scale_intrinsics(ref.camera.K, 0.5)
+        pairs, in_frame = sparse_pairs(out["refined_depth"], K2, ref.cam_from_world, xyz)
+        e = np.abs(pairs.pred - pairs.true)
+        errs.append(e)
+        # the same pairs restricted to the points inside every mask
+        m_ids = np.array([int(i) in inside for i in ids])
+        pm, _ = sparse_pairs(out["refined_depth"], K2, ref.cam_from_world, xyz[m_ids])
+        errs_mask.append(np.abs(pm.pred - pm.true))
+    secs = time.perf_counter() - t0
+    res = {"views": len(plans), "size": list(scene.views[0].camera.size), "num_depth": 48, "num_src": 4,
+           "all_points": _stats_abs(np.concatenate(errs)), "mask_points": _stats_abs(np.concatenate(errs_mask)),
+           "seconds_per_view": secs / max(1, len(plans))}
+    return res
+
+
+def synthetic_scene(root: Path, seed: int, kind: str) -> Path:
+    from fastmvs_cli.synthetic import make_scene
+
+    path = root / f"eval_{seed}_{kind}"
+    if not (path / "gt" / "scene.json").is_file():
+        make_scene(path, kind=kind, num_views=10, size=(640, 512), seed=seed, dense_points=False)
+    return path
+
+
+def eval_synthetic(model, device, root: Path, every: int = 1) -> dict:
+    rels, per_scene = [], {}
+    for seed, kind in zip(EVAL_SEEDS, EVAL_KINDS):
+        path = synthetic_scene(root, seed, kind)
+        with tempfile.TemporaryDirectory(prefix="fastmvs_eval_syn_") as ws:
+            scene = load_scene(path, workspace=Path(ws), config=SceneConfig(max_size=640))
+            plans = plan_views(scene, ViewConfig(num_src=4, num_depth=48))[::every]
+            cache = FeatureCache(model, scene, device)
+            scene_rel = []
+            for plan in plans:
+                out = infer_view(model, scene, plan, device, cache)
+                pred = out["refined_depth"]
+                gt_full = read_pfm(path / "gt" / "depth" / f"{stem_of(plan.ref.name)}.pfm")
+                h, w = pred.shape
+                sy, sx = gt_full.shape[0] // h, gt_full.shape[1] // w
+                gt = gt_full[sy // 2::sy, sx // 2::sx][:h, :w]  # the GT pixel under each output centre
+                r = plan.depth
+                ok = (gt > r.depth_min) & (gt < r.depth_max) & np.isfinite(pred)
+                scene_rel.append(np.abs(pred[ok] - gt[ok]) / gt[ok])
+        sr = np.concatenate(scene_rel)
+        per_scene[f"{seed}_{kind}"] = {"median_rel": float(np.median(sr)), "within_1pct": float(np.mean(sr <= 0.01))}
+        rels.append(sr)
+    rel = np.concatenate(rels)
+    return {"scenes": per_scene, "pixels": int(rel.size), "median_rel": float(np.median(rel)),
+            "within_0.5pct": float(np.mean(rel <= 0.005)), "within_1pct": float(np.mean(rel <= 0.01)),
+            "within_2pct": float(np.mean(rel <= 0.02)), "beyond_10pct": float(np.mean(rel > 0.1))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--weights", action="append", required=True, help="weights file (repeat to compare)")
+    ap.add_argument("--no-dtu", action="store_true")
+    ap.add_argument("--no-synthetic", action="store_true")
+    ap.add_argument("--every", type=int, default=1, help="use every N-th reference view (faster, noisier)")
+    ap.add_argument("--scenes", type=Path, default=Path("runs/eval_scenes"), help="cache of the held-out scenes")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    results = {}
+    for w in args.weights:
+        model, settings = load_model(w, args.device)
+        r = {"settings": settings.__dict__}
+        if not args.no_dtu:
+            if not (SHARED / "data" / "dtu_scan65").is_dir():
+                print(f"skipping DTU: {SHARED / 'data' / 'dtu_scan65'} missing")
+            else:
+                r["dtu_scan65"] = eval_dtu(model, torch.device(args.device), args.every)
+                a, m = r["dtu_scan65"]["all_points"], r["dtu_scan65"]["mask_points"]
+                print(f"{w}: DTU scan65 median {a['median_mm']:.3f} mm, <=1mm {a['within_1mm']:.1%}, "
+                      f">10mm {a['beyond_10mm']:.1%} ({a['count']} pts); in masks median {m['median_mm']:.3f} mm, "
+                      f">10mm {m['beyond_10mm']:.1%}", flush=True)
+        if not args.no_synthetic:
+            args.scenes.mkdir(parents=True, exist_ok=True)
+            r["synthetic"] = eval_synthetic(model, torch.device(args.device), args.scenes, args.every)
+            s = r["synthetic"]
+            print(f"{w}: synthetic median rel {s['median_rel']:.4f}, <=1% {s['within_1pct']:.1%}, "
+                  f">10% {s['beyond_10pct']:.1%} ({s['pixels']} px)", flush=True)
+        results[str(w)] = r
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results, indent=1, default=lambda x: None if isinstance(x, float) and math.isnan(x) else str(x)))
+
+
+if __name__ == "__main__":
+    main()
