@@ -141,6 +141,10 @@ def test_deterministic_and_options(tmp_path):
     assert d.names[0].endswith(".jpg") and (d.images_dir / d.names[0]).is_file()
     assert np.array_equal(a.depth(a.names[1]), d.depth(d.names[1]))
     assert np.abs(a.image(a.names[0]).astype(int) - d.image(d.names[0]).astype(int)).mean() > 1.0
+    # anti-aliasing with 2 x 2 colour rays: same depth, nearly the same photo
+    e = make_scene(tmp_path / "e", seed=3, supersample=2, **kw)
+    assert np.array_equal(a.depth(a.names[1]), e.depth(e.names[1]))
+    assert np.abs(a.image(a.names[0]).astype(int) - e.image(e.names[0]).astype(int)).mean() < 8.0
     with pytest.raises(FastMVSError, match="unknown synthetic scene option"):
         make_scene(tmp_path / "e", no_such_option=1, **kw)
     with pytest.raises(FastMVSError, match="kind"):

@@ -113,11 +113,12 @@ def _random_object(rng, mats: _Materials, size: float) -> M.Mesh:
     kind = rng.choice(["blob", "blob", "sphere", "box", "cylinder"])
     tile = size * rng.uniform(0.6, 2.0)
     mat = mats.new()
-    if kind == "blob":
+    if kind == "blob":  # random orientation, so the texture's poles are not always on top
         squash = tuple(rng.uniform(0.7, 1.2, 3))
-        return M.blob(size, mat, tile, rng, bumpiness=rng.uniform(0.08, 0.25), squash=squash)
+        b = M.blob(size, mat, tile, rng, bumpiness=rng.uniform(0.08, 0.25), squash=squash)
+        return b.transformed(M.random_rotation(rng), np.zeros(3))
     if kind == "sphere":
-        return M.blob(size * 0.9, mat, tile)
+        return M.blob(size * 0.9, mat, tile).transformed(M.random_rotation(rng), np.zeros(3))
     if kind == "box":
         b = M.box(size * rng.uniform(0.4, 0.8, 3), mat, tile, rng)
         return b.transformed(M.rotation_z(rng.uniform(0, np.pi)), np.zeros(3))
