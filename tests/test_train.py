@@ -240,3 +240,23 @@ def depth_io_read(path):
     from fastmvs_cli.depth_io import read_pfm
 
     return read_pfm(path)
+
+
+def test_synthetic_scenes_are_generated_on_first_use_and_cached(tmp_path):
+    from fastmvs_cli.train.dataset import SyntheticScenes
+
+    made = []
+
+    def maker(out_dir, seed):
+        made.append(seed)
+        write_synthetic(out_dir, size=(256, 192), n=4, seed=seed)
+
+    lazy = SyntheticScenes(tmp_path / "cache", [7, 8], num_views=4, maker=maker)
+    ds = MVSTrainDataset([], SMALL, lazy=lazy)
+    assert len(ds) == 8 and made == []  # nothing rendered before it is needed
+    for k in range(8):
+        assert ds[k]["images"].shape == (3, 3, 128, 128)
+    assert sorted(made) == [7, 8]  # each scene rendered once, then read from the cache
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == ["scene_000007", "scene_000008"]
+    again = MVSTrainDataset([], SMALL, lazy=SyntheticScenes(tmp_path / "cache", [7, 8], 4, maker=maker))
+    assert torch.equal(again[3]["images"], ds[3]["images"]) and sorted(made) == [7, 8]
