@@ -136,8 +136,13 @@ class FuseConfig:
     """Geometric filter: keep a pixel when at least this many neighbours are consistent."""
     check_views: int | None = None
     """Neighbours checked per view; None: the view's selected sources."""
-    cache_maps: int = 8
-    """Depth maps kept in memory at once (LRU); raised to the neighbour count + 1 when smaller."""
+    cache_maps: int = 16
+    """Depth maps kept in memory at once (LRU; about 5 MB each at 640x480); raised to the
+    neighbour count + 1 when smaller."""
+    cpu_threads: int = 1
+    """torch CPU threads while fusing (0: leave torch's setting). Fusion is elementwise work on a
+    few 100k pixels at a time, which gains little from threads and loses a lot when the cores are
+    shared (measured here: 2 threads on 2 busy cores made each op ~100x slower than 1 thread)."""
 
 
 @dataclass(frozen=True)

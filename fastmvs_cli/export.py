@@ -42,7 +42,7 @@ from fastmvs_cli.config import FuseConfig, ViewConfig, to_dict
 from fastmvs_cli.depth_io import stem_of
 from fastmvs_cli.errors import DepthFileError
 from fastmvs_cli.fusion import (FuseInput, FusionError, _load_colour, _load_maps, _MapCache, check_config,
-                                depth_normals, neighbour_stems, resolve_device, scene_inputs)
+                                cpu_threads, depth_normals, neighbour_stems, resolve_device, scene_inputs)
 
 log = logging.getLogger("fastmvs")
 
@@ -73,7 +73,7 @@ def tracks_from_depth(items: Sequence[FuseInput], config: FuseConfig = FuseConfi
     xyz_all: list[np.ndarray] = []
     obs: dict[str, tuple[list, list]] = {it.stem: ([], []) for it in items}
     n_pts = 0
-    with torch.no_grad():
+    with torch.no_grad(), cpu_threads(config.cpu_threads, dev):
         for it in items:
             ref = cache.get(it.stem)
             _, _, h, w = ref.depth.shape
@@ -173,7 +173,7 @@ def export_colmap_workspace(items: Sequence[FuseInput], out_dir: Path, config: F
         for sub in ("depth_maps", "normal_maps", "consistency_graphs"):
             (stereo / sub).mkdir(parents=True)
         views = []
-        with torch.no_grad():
+        with torch.no_grad(), cpu_threads(config.cpu_threads, dev):
             for it in items:
                 maps = _load_maps(it, config.prob, dev)  # one view at a time
                 _, _, h, w = maps.depth.shape
@@ -243,7 +243,7 @@ def scene_tracks(scene, depth_shapes: dict[str, tuple[int, int]]) -> SparseTrack
 
 def run_export(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = None,
                out_dir: Path | None = None, view_config: ViewConfig = ViewConfig(),
-               device: str | torch.device | None = "auto") -> Path:
+               device: str | torch.device | None = "auto", neighbours: dict[str, list[str]] | None = None) -> Path:
     """Export ``WORKSPACE/depth/`` of a scene as a COLMAP dense workspace (default ``WORKSPACE/colmap``)."""
     from fastmvs_cli.depth_io import read_pfm
 
@@ -251,7 +251,8 @@ def run_export(scene, config: FuseConfig = FuseConfig(), workspace: Path | None 
     depth_dir = ws / "depth"
     if not depth_dir.is_dir():
         raise DepthFileError(f"{depth_dir}: no depth maps folder; run `fastmvs depth` first (or pass --output)")
-    items = scene_inputs(scene, depth_dir, neighbour_stems(scene, config, view_config))
+    nbs = neighbour_stems(scene, config, view_config) if neighbours is None else neighbours
+    items = scene_inputs(scene, depth_dir, nbs)
     shapes = {it.stem: read_pfm(it.depth).shape for it in items}
     names = {stem_of(v.name): v.name for v in scene.views}
     return export_colmap_workspace(items, Path(out_dir) if out_dir else ws / "colmap", config, names,

@@ -33,6 +33,7 @@ import json
 import logging
 import time
 from collections import OrderedDict
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -248,90 +249,98 @@ def _load_colour(src: ImageSource, h: int, w: int, stem: str) -> np.ndarray:
 def depth_normals(xyz_cam: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
     """Per-pixel normals of a depth map, in the camera frame, facing the camera.
 
-    xyz_cam: [3, h, w] back-projected pixels, depth: [h, w] (0 = none) -> normals [3, h, w]
-    (unit; pixels without a usable neighbour get the reversed viewing ray).
-    For u and v, the forward or backward difference is used, whichever has a valid neighbour and
-    the smaller depth change (so an edge between two surfaces does not tilt the normal).
+    xyz_cam: [3, h, w] back-projected pixels, depth: [h, w] (0 = none) -> unit normals [3, h, w];
+    pixels without a usable neighbour get the reversed viewing ray. Along u and along v, the
+    forward or backward difference is used, whichever has a valid neighbour and the smaller depth
+    change (so an edge between two surfaces does not tilt the normal).
     """
-    big = torch.finfo(xyz_cam.dtype).max
+    inf = torch.tensor(float("inf"), dtype=depth.dtype, device=depth.device)
+    F = torch.nn.functional
 
-    def one_sided(dim: int) -> torch.Tensor:
+    def along(dim: int) -> tuple[torch.Tensor, torch.Tensor]:
         n = depth.shape[dim - 1]
-        x, d = xyz_cam, depth
-        fwd = torch.zeros_like(x)
-        bwd = torch.zeros_like(x)
-        fdz = torch.full_like(d, big)
-        bdz = torch.full_like(d, big)
-        sl_a = [slice(None)] * 3
-        sl_b = [slice(None)] * 3
-        sl_a[dim] = slice(1, n)
-        sl_b[dim] = slice(0, n - 1)
-        diff = x[tuple(sl_a)] - x[tuple(sl_b)]  # X(i+1) - X(i)
-        ok = (d[tuple(sl_a[1:])] > 0) & (d[tuple(sl_b[1:])] > 0)
-        dz = torch.where(ok, (d[tuple(sl_a[1:])] - d[tuple(sl_b[1:])]).abs(), torch.full_like(diff[0], big))
-        fwd[tuple(sl_b)] = diff
-        fdz[tuple(sl_b[1:])] = dz
-        bwd[tuple(sl_a)] = diff
-        bdz[tuple(sl_a[1:])] = dz
-        use_fwd = fdz <= bdz
-        return torch.where(use_fwd[None], fwd, bwd), torch.minimum(fdz, bdz) < big
+        hi = [slice(None)] * 3
+        lo = [slice(None)] * 3
+        hi[dim], lo[dim] = slice(1, n), slice(0, n - 1)
+        diff = xyz_cam[tuple(hi)] - xyz_cam[tuple(lo)]  # [3, ...] X(k+1) - X(k)
+        dh, dl = depth[tuple(hi[1:])], depth[tuple(lo[1:])]
+        dz = torch.where((dh > 0) & (dl > 0), (dh - dl).abs(), inf)
+        pad = (0, 0, 1, 1) if dim == 1 else (1, 1)  # one step of padding on both ends of this axis
+        diff_p = F.pad(diff, pad)
+        dz_p = F.pad(dz[None], pad, value=float("inf"))[0]
+        k = dz_p.shape[dim - 1]
+        fwd = [slice(None)] * 2
+        bwd = [slice(None)] * 2
+        fwd[dim - 1], bwd[dim - 1] = slice(1, k), slice(0, k - 1)
+        dz_f, dz_b = dz_p[tuple(fwd)], dz_p[tuple(bwd)]
+        use_f = dz_f <= dz_b
+        out = torch.where(use_f[None], diff_p[(slice(None),) + tuple(fwd)], diff_p[(slice(None),) + tuple(bwd)])
+        return out, torch.minimum(dz_f, dz_b) < inf
 
-    du, ok_u = one_sided(2)
-    dv, ok_v = one_sided(1)
+    du, ok_u = along(2)
+    dv, ok_v = along(1)
     n = torch.cross(du, dv, dim=0)
-    norm = n.norm(dim=0)
-    ray = -xyz_cam / xyz_cam.norm(dim=0, keepdim=True).clamp(min=1e-12)
-    good = ok_u & ok_v & (norm > 0)
-    n = torch.where(good[None], n / norm.clamp(min=1e-30), ray)
-    facing = (n * xyz_cam).sum(0) > 0  # pointing away from the camera -> flip
-    return torch.where(facing[None], -n, n)
+    sq = (n * n).sum(0)
+    good = ok_u & ok_v & (sq > 0)
+    ray = -xyz_cam * torch.rsqrt((xyz_cam * xyz_cam).sum(0).clamp(min=1e-30))
+    n = torch.where(good[None], n * torch.rsqrt(sq.clamp(min=1e-30)), ray)
+    return torch.where(((n * xyz_cam).sum(0) > 0)[None], -n, n)  # pointing away from the camera -> flip
 
 
 def _fuse_reference(ref: _Maps, neighbours: list[_Maps], config: FuseConfig):
     """Filter and fuse one reference view.
 
-    Returns (xyz_world [N, 3], normals_world [N, 3], flat pixel indices [N], photometric count).
+    Returns (xyz_world [M, 3], normals_world [M, 3], flat pixel indices [M], photometric count).
+
+    For neighbour j with centre c (in the reference frame) and a reference point x, the neighbour's
+    back-projected point at the projection of x lies on the same ray from c: X_j = c + s (x - c)
+    with s = D_j(p') / z_j(x), so its reference depth is c_z + s (x_z - c_z).
     """
     _, _, h, w = ref.depth.shape
+    dev, dt = ref.depth.device, ref.depth.dtype
     depth = ref.depth[0, 0]
-    xyz_all = geometry.unproject(ref.depth, ref.K)[0]  # [3, h*w], camera frame
-    keep_photo = (depth > 0).reshape(-1)
-    idx = torch.nonzero(keep_photo).squeeze(1)  # [N]
-    x_ref = xyz_all[:, idx][None]  # [1, 3, N]
-    d_ref = depth.reshape(-1)[idx]  # [N]
+    idx = torch.nonzero(depth.reshape(-1) > 0).squeeze(1)  # [N] photometric survivors
     n_photo = int(idx.numel())
+    rays = torch.linalg.inv(ref.K[0]) @ geometry.pixel_grid(h, w, dev, dt)[:, idx]  # [3, N]
+    d_ref = depth.reshape(-1)[idx]  # [N]
+    x_ref = rays * d_ref  # [3, N] reference camera frame
+    inv_ref = 1.0 / d_ref
     f_ref = 0.5 * (ref.K[0, 0, 0] + ref.K[0, 1, 1])
-    c_ref = geometry.camera_centre(ref.cam_from_world)  # [1, 3]
 
-    count = torch.zeros_like(d_ref, dtype=torch.int32)
-    acc = x_ref[0].clone()  # [3, N] sum of the reference point and consistent neighbour points
+    count = torch.zeros(n_photo, dtype=torch.int32, device=dev)
+    s_sum = torch.zeros(n_photo, dtype=dt, device=dev)  # sum of s over consistent neighbours
+    c_sum = torch.zeros(3, n_photo, dtype=dt, device=dev)  # sum of (1 - s) c
     for nb in neighbours:
         _, _, hj, wj = nb.depth.shape
-        j_from_ref = geometry.relative_pose(nb.cam_from_world, ref.cam_from_world)  # [1, 4, 4]
-        x_j = geometry.transform(j_from_ref, x_ref)  # [1, 3, N]
-        uv_j, z_j = geometry.project(x_j, nb.K)  # [1, 2, N], [1, 1, N]
-        taps = geometry.sample(nb.samplable, uv_j[:, :, None, :])[0, :, 0]  # [2, N]
+        j_from_ref = geometry.relative_pose(nb.cam_from_world, ref.cam_from_world)[0]  # [4, 4]
+        P = geometry.grid_matrix(hj, wj, dev, dt) @ nb.K[0]  # pixels -> grid_sample coordinates
+        q = (P @ j_from_ref[:3, :3]) @ x_ref + (P @ j_from_ref[:3, 3:4])  # [3, N], q[2] = z_j
+        z_j = q[2]
+        grid = (q[:2] / z_j.clamp(min=1e-12)).T  # [N, 2]
+        taps = torch.nn.functional.grid_sample(nb.samplable, grid[None, None], mode="bilinear",
+                                               padding_mode="zeros", align_corners=False)[0, :, 0]  # [2, N]
         inv_j, wsum = taps[0], taps[1]
-        ok = (z_j[0, 0] > 0) & (wsum > 1.0 - 1e-4) & (inv_j > 0)
-        d_j = 1.0 / inv_j.clamp(min=1e-30)  # interpolated inverse depth -> depth
-        rays_j = torch.linalg.inv(nb.K[0]) @ torch.cat([uv_j[0], torch.ones_like(uv_j[0, :1])], 0)
-        xj_cam = rays_j * d_j  # [3, N] neighbour's surface point, its camera frame
-        ref_from_j = torch.linalg.inv(j_from_ref)
-        xj_ref = geometry.transform(ref_from_j, xj_cam[None])[0]  # [3, N]
-        z_ref = xj_ref[2]
-        baseline = (geometry.camera_centre(nb.cam_from_world) - c_ref).norm()
-        disc = f_ref * baseline * (1.0 / d_ref - 1.0 / z_ref.clamp(min=1e-12)).abs()
-        cons = ok & (z_ref > 0) & (disc < config.eta)
+        c = torch.linalg.inv(j_from_ref)[:3, 3]  # neighbour centre in the reference frame
+        s = 1.0 / (inv_j * z_j).clamp(min=1e-30)  # D_j(p') / z_j
+        z_ref = c[2] + s * (d_ref - c[2])
+        baseline = c.norm()
+        disc = (f_ref * baseline) * (inv_ref - 1.0 / z_ref).abs()
+        cons = (z_j > 0) & (wsum > 1.0 - 1e-4) & (inv_j > 0) & (z_ref > 0) & (disc < config.eta)
+        consf = cons.to(dt)
         count += cons.to(torch.int32)
-        acc += torch.where(cons[None], xj_ref, torch.zeros_like(xj_ref))
+        s_sum += consf * s
+        c_sum += c[:, None] * (consf * (1.0 - s))[None]
 
     keep = count >= config.views
-    pts_ref = acc[:, keep] / (1.0 + count[keep].to(acc.dtype))[None]  # [3, M]
+    k = torch.nonzero(keep).squeeze(1)
+    # mean of x and the consistent X_j = c + s (x - c): (x (1 + sum s) + sum (1 - s) c) / (1 + count)
+    pts_ref = (x_ref[:, k] * (1.0 + s_sum[k]) + c_sum[:, k]) / (1.0 + count[k].to(dt))  # [3, M]
     world_from_ref = torch.linalg.inv(ref.cam_from_world)
     xyz_world = geometry.transform(world_from_ref, pts_ref[None])[0].T  # [M, 3]
-    normals_cam = depth_normals(xyz_all.reshape(3, h, w), depth).reshape(3, -1)[:, idx[keep]]
+    xyz_map = geometry.unproject(ref.depth, ref.K)[0].reshape(3, h, w)
+    normals_cam = depth_normals(xyz_map, depth).reshape(3, -1)[:, idx[k]]  # [3, M]
     normals_world = (world_from_ref[0, :3, :3] @ normals_cam).T  # [M, 3]
-    return xyz_world, normals_world, idx[keep], n_photo
+    return xyz_world, normals_world, idx[k], n_photo
 
 
 # --------------------------------------------------------------------------------------------
@@ -360,6 +369,20 @@ def check_config(config: FuseConfig) -> None:
         raise FusionError(f"--check-views must be >= 1 (got {config.check_views})")
 
 
+@contextmanager
+def cpu_threads(n: int, device: torch.device):
+    """Temporarily run torch's CPU ops on ``n`` threads (n <= 0 or a GPU device: unchanged)."""
+    if n <= 0 or device.type != "cpu":
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def fuse_views(items: Sequence[FuseInput], config: FuseConfig = FuseConfig(),
                device: str | torch.device | None = "cpu", refs: Sequence[str] | None = None,
                progress: Callable[[ViewStats], None] | None = None) -> FusedCloud:
@@ -379,7 +402,7 @@ def fuse_views(items: Sequence[FuseInput], config: FuseConfig = FuseConfig(),
     cache = _MapCache(by_stem, config.prob, dev, max(config.cache_maps, max_nb + 1))
     t0 = time.perf_counter()
     xyz_parts, rgb_parts, nrm_parts, stats = [], [], [], []
-    with torch.no_grad():
+    with torch.no_grad(), cpu_threads(config.cpu_threads, dev):
         for stem in refs:
             if stem not in by_stem:
                 raise FusionError(f"reference view {stem!r} has no depth map input")
@@ -483,20 +506,21 @@ def scene_inputs(scene, depth_dir: Path, neighbours: dict[str, list[str]]) -> li
 
 def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = None,
              device: str | torch.device | None = "auto", view_config: ViewConfig = ViewConfig(),
-             views: Sequence[str] | None = None,
+             views: Sequence[str] | None = None, neighbours: dict[str, list[str]] | None = None,
              progress: Callable[[ViewStats], None] | None = None) -> FuseResult:
     """Fuse ``WORKSPACE/depth/`` into ``WORKSPACE/fused.ply`` (+ ``fused.json``: settings, counts).
 
     workspace: default ``scene.workspace``; views: image names (or stems) used as reference views
-    (default all registered views). Missing or corrupt depth files raise DepthFileError before the
-    PLY is touched (it is written to a temporary name and renamed).
+    (default all registered views); neighbours: stem -> neighbour stems (e.g. the sources the
+    depth stage used; default :func:`neighbour_stems`). Missing or corrupt depth files raise
+    DepthFileError before the PLY is touched (it is written to a temporary name and renamed).
     """
     check_config(config)
     ws = Path(workspace) if workspace is not None else Path(scene.workspace)
     depth_dir = ws / "depth"
     if not depth_dir.is_dir():
         raise DepthFileError(f"{depth_dir}: no depth maps folder; run `fastmvs depth` first (or pass --output)")
-    nbs = neighbour_stems(scene, config, view_config)
+    nbs = neighbour_stems(scene, config, view_config) if neighbours is None else neighbours
     items = scene_inputs(scene, depth_dir, nbs)
     refs = None if views is None else [stem_of(str(v)) for v in views]
     cloud = fuse_views(items, config, device, refs=refs, progress=progress)

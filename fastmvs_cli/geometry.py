@@ -117,3 +117,12 @@ def project_normalized(xyz_cam: torch.Tensor, K: torch.Tensor, eps: float = 1e-8
     z = xyz_cam[:, 2:3].clamp(min=eps)
     n = torch.cat([xyz_cam[:, :2] / z, torch.ones_like(z)], 1)
     return (K @ n)[:, :2]
+
+
+def grid_matrix(h: int, w: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """3x3 map from homogeneous pixel coordinates to grid_sample's [-1, 1] coordinates.
+
+    The matrix form of :func:`uv_to_grid` (``u / W * 2 - 1``, align_corners=False): for
+    ``g = grid_matrix(h, w) @ K @ xyz_cam``, ``g[:2] / g[2]`` is the grid point and ``g[2]`` the depth.
+    """
+    return torch.tensor([[2.0 / w, 0.0, -1.0], [0.0, 2.0 / h, -1.0], [0.0, 0.0, 1.0]], device=device, dtype=dtype)
