@@ -234,3 +234,24 @@ def test_make_dataset_varies_and_reuses(tmp_path):
     np.testing.assert_array_equal(again[1].depth(again[1].names[0]), scenes[1].depth(scenes[1].names[0]))
     other = make_dataset(tmp_path / "other", 2, seed=3, num_views=3, size=(96, 80))
     assert not {s.seed for s in other} & {s.seed for s in scenes}
+
+
+def test_scale_and_one_camera_per_image(tmp_path):
+    kw = dict(num_views=3, size=(96, 80), texture_size=64, dense_points=False, seed=2)
+    a = make_scene(tmp_path / "a", **kw)
+    b = make_scene(tmp_path / "b", scale=100.0, **kw)  # e.g. millimetres instead of decimetres
+    da, db = a.depth(a.names[0]), b.depth(b.names[0])
+    m = (da > 0) & (db > 0)
+    assert m.mean() > 0.5 and np.mean(np.abs(db[m] / da[m] - 100.0) < 1e-3) > 0.999
+    np.testing.assert_allclose(G.camera_centre(b.cam_from_world), 100 * G.camera_centre(a.cam_from_world), rtol=1e-9)
+    c = make_scene(tmp_path / "c", camera_per_image=True, **kw)
+    rec = pycolmap.Reconstruction(str(c.sparse_dir))
+    assert rec.num_cameras() == 3 and len({im.camera_id for im in rec.images.values()}) == 3
+    assert len({tuple(K.ravel()) for K in c.K}) == 3  # principal points differ slightly per image
+    # written files get ordinary permissions (not the 0600 of temporary files)
+    import os
+
+    umask = os.umask(0)
+    os.umask(umask)
+    for p in (c.images_dir / c.names[0], c.depth_path(c.names[0]), c.mesh_path, c.sparse_dir / "points3D.bin"):
+        assert p.stat().st_mode & 0o777 == 0o666 & ~umask, p

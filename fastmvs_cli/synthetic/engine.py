@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
@@ -213,6 +214,7 @@ def make_scene(out_dir: str | Path, kind: str = "object", num_views: int = 10, s
     scene = SyntheticScene(out, kind, int(seed), (w, h), names, image_ids, layout.K, layout.cam_from_world,
                            point_ids, pts.xyz, cfg, times)
     _write_json(scene, lights, exposures, layout)
+    _usual_modes([out / "images" / n for n in names], out / "gt", out / "sparse" / "0")
     times["total"] = time.perf_counter() - t0
     log.info("synthetic %s scene: %d views %dx%d, %d points, %.2fs", kind, num_views, w, h, len(point_ids), times["total"])
     return scene
@@ -259,6 +261,18 @@ def _write_dense_points(path: Path, renders, photos, layout: SceneLayout, stride
         commit(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _usual_modes(files: list[Path], *trees: Path) -> None:
+    """Give written files and folders the modes the umask allows (temporary files start as 0600 / 0700)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    paths = list(files) + [p for t in trees for p in [t, *t.rglob("*")]]
+    for p in paths:
+        try:
+            os.chmod(p, (0o777 if p.is_dir() else 0o666) & ~umask)
+        except OSError:
+            pass
 
 
 def voxel_average(xyz: np.ndarray, rgb: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
