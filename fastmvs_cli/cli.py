@@ -513,6 +513,9 @@ def train(
                                           "machine).", show_default="torch's default"),
     workers: int = typer.Option(TrainConfig.workers, "--workers", help="Data-loading worker processes."),
     seed: int = typer.Option(TrainConfig.seed, "--seed", help="Seed of the data order, augmentation and init."),
+    bn_samples: int = typer.Option(TrainConfig.bn_recalibration_samples, "--bn-samples", help="Training samples "
+                                   "the exported weights' BatchNorm statistics are averaged over (0: keep the "
+                                   "running averages)."),
 ) -> None:
     """Train Fast-MVSNet weights (paper loss and schedule) on synthetic scenes and/or DTU; resumable."""
     import time
@@ -525,7 +528,8 @@ def train(
     cfg = replace_some(TrainConfig(), width=w, height=h, num_views=views, num_depth=num_depth, batch_size=batch_size,
                        accumulate=accumulate, lr=lr, epochs=epochs, epoch_samples=epoch_samples,
                        stage1_epochs=stage1_epochs, max_steps=max_steps, checkpoint_minutes=checkpoint_minutes,
-                       device=device, threads=threads, workers=workers, seed=seed)
+                       device=device, threads=threads, workers=workers, seed=seed,
+                       bn_recalibration_samples=bn_samples)
     sources = TrainSources(synthetic=synthetic, generate=generate, dtu=dtu)
     bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("eta"),
                    TimeRemainingColumn(), TextColumn("{task.description}"), console=console, transient=False)

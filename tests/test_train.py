@@ -215,7 +215,7 @@ def test_train_command_writes_weights_that_depth_loads(scene_dir, tmp_path):
     out = tmp_path / "run"
     runner = CliRunner()
     args = ["train", "--synthetic", str(data), "--out", str(out), "--size", "128x128", "--max-steps", "2",
-            "--threads", "1", "--device", "cpu", "--stage1-epochs", "0"]
+            "--threads", "1", "--device", "cpu", "--stage1-epochs", "0", "--bn-samples", "0"]
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
     weights = out / "fastmvsnet.safetensors"
@@ -260,3 +260,20 @@ def test_synthetic_scenes_are_generated_on_first_use_and_cached(tmp_path):
     assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == ["scene_000007", "scene_000008"]
     again = MVSTrainDataset([], SMALL, lazy=SyntheticScenes(tmp_path / "cache", [7, 8], 4, maker=maker))
     assert torch.equal(again[3]["images"], ds[3]["images"]) and sorted(made) == [7, 8]
+
+
+def test_bn_recalibration_averages_the_batch_statistics(scene_dir):
+    from fastmvs_cli.train.trainer import recalibrate_bn
+
+    ds = MVSTrainDataset([load_synthetic_scene(scene_dir)], SMALL)
+    model = _model(2)
+    block = next(m for m in model.modules() if hasattr(m, "bn") and isinstance(m.bn, torch.nn.BatchNorm2d))
+    means = []
+    hook = block.bn.register_forward_hook(lambda m, i, o: means.append(i[0].mean(dim=(0, 2, 3))))
+    recalibrate_bn(model, ds, range(3), torch.device("cpu"))
+    hook.remove()
+    # the first block runs once per forward (the 3 views as one batch): its running mean is the
+    # plain average of the 3 batch means
+    assert len(means) == 3
+    assert torch.allclose(block.bn.running_mean, torch.stack(means).mean(0), atol=1e-5)
+    assert block.bn.momentum == 0.1 and not model.training

@@ -285,15 +285,50 @@ class Trainer:
         return self.state
 
     # -- weights -----------------------------------------------------------------------------------
-    def export(self, path: Path | None = None) -> Path:
+    def export_model(self) -> nn.Module:
+        """A copy of the model for export, its BatchNorm statistics re-estimated (see
+        :func:`recalibrate_bn`) on the training samples that follow the current step."""
+        import copy
+
+        model = copy.deepcopy(self.model)
+        n = self.config.bn_recalibration_samples
+        if n > 0:
+            recalibrate_bn(model, self.dataset, range(self.state.samples, self.state.samples + n), self.device)
+        return model.eval()
+
+    def export(self, path: Path | None = None, model: nn.Module | None = None) -> Path:
         """Save the model as project weights (safetensors + JSON settings, fastmvs_cli.weights)."""
         from fastmvs_cli.weights import save_weights
 
         path = Path(path or self.out_dir / WEIGHTS_NAME)
-        self.model.eval()
-        saved = save_weights(self.model, model_settings(self.config), path)
-        self.log_event("export", path=str(path))
+        model = model if model is not None else self.export_model()
+        saved = save_weights(model, model_settings(self.config), path)
+        self.log_event("export", path=str(path), bn_recalibration_samples=self.config.bn_recalibration_samples)
         return Path(saved) if saved is not None else path
+
+
+@torch.no_grad()
+def recalibrate_bn(model: nn.Module, dataset, indices, device: torch.device) -> None:
+    """Re-estimate every BatchNorm's running mean/var as the plain average over the batches of
+    ``dataset[indices]`` (training-mode forward, one sample at a time, no gradients).
+
+    Training leaves momentum averages dominated by the last few samples; test time uses the
+    running statistics (bn_mode 'eval'), so an average over many samples is steadier.
+    """
+    bns = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    saved = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average
+    model.train()
+    try:
+        for k in indices:
+            b = _to({key: v[None] for key, v in dataset[k].items()}, device)
+            model(b["images"], b["K"], b["cam_from_world"], b["depth_values"])
+    finally:
+        for m, mom in zip(bns, saved):
+            m.momentum = mom
+        model.eval()
 
 
 def summarise(window: list[StepResult], state: TrainState) -> dict:
@@ -397,7 +432,8 @@ def run_train(config: TrainConfig, sources: TrainSources, out_dir: Path, resume:
     if on_start is not None:
         on_start(trainer)
     trainer.run(on_step)
-    path = trainer.export()
+    final = trainer.export_model()
+    path = trainer.export(model=final)
     if export is not None:
-        trainer.export(export)
+        trainer.export(export, model=final)
     return trainer, path
