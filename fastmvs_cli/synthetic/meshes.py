@@ -183,6 +183,36 @@ def _disc(radius: float, z: float, up: float, material: int, tile: float, n_seg:
     return Mesh(verts, tris, uv, normals, np.full(n_seg, material, np.int64), np.full(n_seg, 1.0 / tile))
 
 
+def torus(major: float, minor: float, material: int, tile: float, n_major: int = 96, n_minor: int = 32) -> Mesh:
+    """Torus around the z axis centred at the origin; smooth normals, seam columns duplicated."""
+    a = np.linspace(0.0, 2 * np.pi, n_major + 1)  # around z
+    b = np.linspace(0.0, 2 * np.pi, n_minor + 1)  # around the tube
+    bb, aa = np.meshgrid(b, a, indexing="ij")  # rows along the tube angle
+    ring = np.stack([np.cos(aa), np.sin(aa), np.zeros_like(aa)], -1)
+    normal = ring * np.cos(bb)[..., None] + np.array([0.0, 0.0, 1.0]) * np.sin(bb)[..., None]
+    pts = ring * major + normal * minor
+    uv = np.stack([aa * major, bb * minor], -1) / tile
+    return grid_surface(pts, uv, material, 1.0 / tile, normals=normal)  # du x dv points outwards here
+
+
+def frustum(r_bottom: float, r_top: float, height: float, material: int, tile: float, n_seg: int = 64) -> Mesh:
+    """Upright truncated cone (a cup, vase or lampshade shape), base at z = 0, with caps."""
+    phi = np.linspace(0.0, 2 * np.pi, n_seg + 1)
+    z = np.array([0.0, height])
+    ph, zz = np.meshgrid(phi, z, indexing="xy")  # rows: bottom, top
+    r = np.where(zz > 0, r_top, r_bottom)
+    d = np.stack([np.cos(ph), np.sin(ph), np.zeros_like(ph)], -1)
+    pts = d * r[..., None] + np.stack([np.zeros_like(zz), np.zeros_like(zz), zz], -1)
+    pts[:, -1] = pts[:, 0]
+    slope = (r_bottom - r_top) / height
+    n = d + np.array([0.0, 0.0, slope])
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    uv = np.stack([ph * 0.5 * (r_bottom + r_top), zz], -1) / tile
+    side = grid_surface(pts, uv, material, 1.0 / tile, normals=n)
+    caps = [_disc(r_top, height, +1.0, material, tile, n_seg), _disc(r_bottom, 0.0, -1.0, material, tile, n_seg)]
+    return merge([side] + caps)
+
+
 def rotation_z(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

@@ -110,7 +110,7 @@ def _object(rng, cam_rng, mats: _Materials, num_views: int, cfg: SyntheticConfig
 
 def _random_object(rng, mats: _Materials, size: float) -> M.Mesh:
     """An object about ``size`` in radius, centred near the origin (not yet on the table)."""
-    kind = rng.choice(["blob", "blob", "sphere", "box", "cylinder"])
+    kind = rng.choice(["blob", "blob", "sphere", "box", "cylinder", "torus", "frustum"])
     tile = size * rng.uniform(0.6, 2.0)
     mat = mats.new()
     if kind == "blob":  # random orientation, so the texture's poles are not always on top
@@ -122,6 +122,15 @@ def _random_object(rng, mats: _Materials, size: float) -> M.Mesh:
     if kind == "box":
         b = M.box(size * rng.uniform(0.4, 0.8, 3), mat, tile, rng)
         return b.transformed(M.rotation_z(rng.uniform(0, np.pi)), np.zeros(3))
+    if kind == "torus":  # lying on the table or standing up
+        t = M.torus(size * 0.7, size * rng.uniform(0.15, 0.3), mat, tile)
+        if rng.uniform() < 0.5:
+            c, s_ = np.cos(np.pi / 2), np.sin(np.pi / 2)
+            t = t.transformed(np.array([[1.0, 0, 0], [0, c, -s_], [0, s_, c]]), np.zeros(3))
+        return t
+    if kind == "frustum":
+        rb, rt = size * rng.uniform(0.3, 0.7, 2)
+        return M.frustum(rb, rt, size * rng.uniform(0.8, 2.0), mat, tile)
     r = size * rng.uniform(0.4, 0.7)
     return M.cylinder(r, size * rng.uniform(1.0, 2.2), mat, tile)
 
