@@ -422,3 +422,51 @@ def test_export_is_fused_by_pycolmap_near_our_cloud(tmp_path):
     (tmp_path / "foreign").mkdir()
     with pytest.raises(FusionError, match="not an earlier fastmvs export"):
         run_export(scene, FuseConfig(), out_dir=tmp_path / "foreign", device=DEVICE)
+
+
+# --------------------------------------------------------------------------------------------
+# the shared synthetic scene (conftest.synthetic_scene): GT depth maps ray-cast from its mesh
+
+
+def mesh_depth_workspace(synthetic_scene, ws: Path):
+    """load_scene of the synthetic project with workspace ``ws`` whose depth/ holds exact depth
+    maps at half the network size, ray-cast from gt/mesh.ply. -> (scene, RaycastingScene, footprint)."""
+    import open3d as o3d
+
+    from fastmvs_cli.depth_io import stem_of
+    from fastmvs_cli.scene import load_scene
+    from fastmvs_cli.synthetic.render import pixel_rays
+
+    scene = load_scene(synthetic_scene.path, workspace=ws)
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(o3d.t.io.read_triangle_mesh(str(synthetic_scene.mesh_path)))
+    footprints = []
+    for v in scene.views:
+        w, h = v.camera.width // 2, v.camera.height // 2
+        K = geometry.scale_intrinsics(v.camera.K, w / v.camera.width, h / v.camera.height)
+        centre, dirs = pixel_rays(K, v.cam_from_world, (h, w))  # camera-frame z = 1: t_hit = depth
+        rays = np.concatenate([np.broadcast_to(centre, dirs.shape), dirs], 1).astype(np.float32)
+        t_hit = rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(h, w)
+        d = np.where(np.isfinite(t_hit), t_hit, 0).astype(np.float32)
+        stem = stem_of(v.name)
+        write_pfm(ws / "depth" / f"{stem}.pfm", d)
+        write_pfm(ws / "depth" / f"{stem}.conf.pfm", np.ones_like(d))
+        write_cam_txt(ws / "depth" / f"{stem}_cam.txt", DepthCamera(v.cam_from_world, K, 1.0, 1.0, 96, 96.0))
+        footprints.append(np.median(d[d > 0]) / K[0, 0])
+    return scene, rc, float(np.median(footprints))
+
+
+def test_fused_gt_depth_on_synthetic_mesh(synthetic_scene, tmp_path):
+    import open3d as o3d
+
+    from fastmvs_cli.fusion import run_fuse
+
+    scene, rc, footprint = mesh_depth_workspace(synthetic_scene, tmp_path / "ws")
+    res = run_fuse(scene, FuseConfig(), device=DEVICE)  # paper defaults: eta 0.12, V 3
+    ours = o3d.t.io.read_point_cloud(str(res.path))
+    dist = rc.compute_distance(ours.point.positions).numpy() / footprint  # to the GT mesh, in pixels
+    assert np.percentile(dist, 99) < 0.05 and dist.max() < 0.25, np.percentile(dist, [50, 99, 100])
+    # completeness: most of the GT cloud has a fused point within one pixel footprint
+    gt = o3d.io.read_point_cloud(str(synthetic_scene.points_path))
+    comp = np.asarray(gt.compute_point_cloud_distance(ours.to_legacy())) / footprint
+    assert (comp < 1).mean() > 0.5, (comp < 1).mean()
