@@ -181,11 +181,13 @@ def test_untextured_and_glossy_materials(tmp_path):
     e_flat, e_rich = texture_energy(flat), texture_energy(rich)
     assert e_flat < 2.0 and e_rich > 5 * e_flat + 1.0
     dim = dict(untextured_fraction=1.0, shadows=False, light_jitter_deg=0.0, ambient=0.2, light_strength=(0.4, 0.4))
+    kw["seed"] = 3  # a layout where a curved object faces the light (flat faces rarely show the highlight)
     matte = make_scene(tmp_path / "matte", glossy_fraction=0.0, **dim, **kw)
     glossy = make_scene(tmp_path / "glossy", glossy_fraction=1.0, **dim, **kw)
-    # the same scene, but highlights make glossy surfaces much brighter somewhere
+    # the same scene (changing one option changes nothing else), with highlights added on top
     assert np.array_equal(matte.depth(matte.names[0]), glossy.depth(glossy.names[0]))
-    assert int(glossy.image(glossy.names[0]).max()) > int(matte.image(matte.names[0]).max()) + 30
+    diff = np.stack([glossy.image(n).astype(int) - matte.image(n).astype(int) for n in matte.names]).max(-1)
+    assert diff.min() >= 0 and np.mean(diff >= 30) > 0.001
 
 
 def test_render_time_small_scene(tmp_path):

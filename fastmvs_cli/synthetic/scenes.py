@@ -49,8 +49,9 @@ class _Materials:
         mat = random_material(self.rng, c.texture_size, c.texture_richness if richness is None else richness,
                               c.untextured_fraction, c.glossy_fraction, c.specular, self.photos, kind,
                               c.photo_fraction)
+        ks = float(self.rng.uniform(*c.specular))  # drawn always, so other materials do not depend on `glossy`
         if glossy and mat.specular == 0.0:
-            mat.specular = float(self.rng.uniform(*c.specular))
+            mat.specular = ks
         self.items.append(mat)
         return len(self.items) - 1
 

@@ -203,33 +203,39 @@ GENERATORS = {
 def random_material(rng: np.random.Generator, size: int, richness: float | None, untextured_fraction: float,
                     glossy_fraction: float, specular: tuple[float, float], photos: list[Path],
                     kind: str | None = None, photo_fraction: float = 0.5) -> Material:
-    """One random material; ``kind`` forces a texture kind ("flat", "photo" or a GENERATORS key)."""
+    """One random material; ``kind`` forces a texture kind ("flat", "photo" or a GENERATORS key).
+
+    The same random numbers are drawn whatever the options, and the texture itself comes from a
+    child generator, so changing an option (say glossy_fraction) changes only what it is about:
+    the other materials of a scene stay the same.
+    """
+    u_flat, u_photo, u_gloss, u_white, u_rich, ks, shininess, grey = rng.uniform(size=8)
+    which = int(rng.integers(1 << 30))
+    tex_rng = np.random.default_rng(rng.integers(1 << 62))
     if kind is None:
-        u = rng.uniform()
-        if u < untextured_fraction:
+        if u_flat < untextured_fraction:
             kind = "flat"
-        elif photos and rng.uniform() < photo_fraction:
+        elif photos and u_photo < photo_fraction:
             kind = "photo"
         else:
-            kind = str(rng.choice(list(GENERATORS)))
+            kind = list(GENERATORS)[which % len(GENERATORS)]
     tex = None
     if kind == "photo" and photos:
-        tex = photo_texture(photos[int(rng.integers(len(photos)))], size)
+        tex = photo_texture(photos[which % len(photos)], size)
     if tex is None and kind == "photo":
         kind = "noise"
     if kind == "flat":
-        white = rng.uniform() < 0.6
-        colour = np.full(3, rng.uniform(0.75, 0.95), np.float32) if white else random_colour(rng)
+        colour = np.full(3, 0.75 + 0.2 * grey, np.float32) if u_white < 0.6 else random_colour(tex_rng)
         tex = np.broadcast_to(colour, (size, size, 3))
     elif tex is None:
-        tex = GENERATORS[kind](rng, size)
-    r = float(rng.uniform(0.3, 1.0)) if richness is None else float(richness)
+        tex = GENERATORS[kind](tex_rng, size)
+    r = 0.3 + 0.7 * float(u_rich) if richness is None else float(richness)
     if kind != "flat" and r < 1.0:
         mean = tex.reshape(-1, 3).mean(0)
         tex = mean + r * (tex - mean)
     tex = np.clip(tex, 0.0, 1.0).astype(np.float32)
-    spec = float(rng.uniform(*specular)) if rng.uniform() < glossy_fraction else 0.0
-    return Material(np.ascontiguousarray(tex), kind, spec, float(rng.uniform(20.0, 120.0)))
+    spec = float(specular[0] + ks * (specular[1] - specular[0])) if u_gloss < glossy_fraction else 0.0
+    return Material(np.ascontiguousarray(tex), kind, spec, float(20.0 + 100.0 * shininess))
 
 
 def mipmaps(materials: list[Material]) -> list[np.ndarray]:
