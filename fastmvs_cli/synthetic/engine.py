@@ -121,16 +121,16 @@ def _draw_light(rng: np.random.Generator, cam_from_world: np.ndarray, cfg: Synth
     fwd = cam_from_world[2, :3]
     base = -fwd + np.array([0.0, 0.0, 1.0])
     base /= np.linalg.norm(base)
+    axis, u, strength = rng.normal(size=3), rng.uniform(), rng.uniform(*cfg.light_strength)  # always drawn
     if cfg.light_jitter_deg > 0:
-        axis = rng.normal(size=3)
         axis -= axis.dot(base) * base
         axis /= np.linalg.norm(axis)
-        a = np.radians(rng.uniform(0, cfg.light_jitter_deg))
+        a = np.radians(u * cfg.light_jitter_deg)
         base = base * np.cos(a) + np.cross(axis, base) * np.sin(a)
     if base[2] < 0.15:  # keep the light above the horizon
         base[2] = 0.15
         base /= np.linalg.norm(base)
-    return Light(base, float(rng.uniform(*cfg.light_strength)), cfg.ambient)
+    return Light(base, float(strength), cfg.ambient)
 
 
 def _image_ids(num_views: int, shuffle: bool, rng: np.random.Generator) -> list[int]:

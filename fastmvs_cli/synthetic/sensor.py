@@ -31,11 +31,10 @@ class Exposure:
 
 def draw_exposure(rng: np.random.Generator, cfg: SyntheticConfig) -> Exposure:
     """Random per-view settings within the limits of ``cfg``."""
-    gain = float(np.exp(rng.normal(scale=cfg.exposure_sigma))) if cfg.exposure_sigma > 0 else 1.0
-    blur = float(rng.uniform(0.0, cfg.blur_sigma)) if cfg.blur_sigma > 0 else 0.0
-    q = None
-    if cfg.jpeg_quality is not None:
-        q = int(np.clip(cfg.jpeg_quality + rng.integers(-5, 6), 30, 100))
+    g, b, j = rng.normal(), rng.uniform(), int(rng.integers(-5, 6))  # always drawn: options change only themselves
+    gain = float(np.exp(g * cfg.exposure_sigma))
+    blur = float(b * cfg.blur_sigma)
+    q = None if cfg.jpeg_quality is None else int(np.clip(cfg.jpeg_quality + j, 30, 100))
     return Exposure(gain, blur, float(cfg.noise_sigma), q)
 
 
