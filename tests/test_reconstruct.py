@@ -1,0 +1,81 @@
+"""`fastmvs reconstruct`: the whole job on a synthetic project, skipping finished views, and
+resuming after a kill with the same PLY."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fastmvs_cli.config import NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig
+from fastmvs_cli.reconstruct import run_reconstruct
+from fastmvs_cli.render import read_cloud
+from shared_data import any_weights
+
+SCENE = SceneConfig(max_size=320)
+VIEWS = ViewConfig(num_depth=48, num_src=3)
+
+
+def _run(project: Path, ws: Path, **kw):
+    net = NetworkConfig(device="cpu", weights=str(any_weights()))
+    return run_reconstruct(project, workspace=ws, scene_config=SCENE, view_config=VIEWS, network=net, **kw)
+
+
+@pytest.fixture(scope="module")
+def full_run(synthetic_scene, tmp_path_factory):
+    ws = tmp_path_factory.mktemp("recon")
+    return _run(synthetic_scene.path, ws)
+
+
+def test_reconstruct_makes_a_cloud_on_the_surface(full_run, synthetic_scene):
+    res = full_run
+    assert res.views == res.computed == 8 and res.skipped == 0
+    assert res.points > 5000, res.fuse_totals
+    assert res.ply.is_file() and (res.workspace / "settings.json").is_file()
+    # every image is a source of several views: its features were computed once (8 misses)
+    hits, misses = res.feature_cache
+    assert misses == 8 and hits == 8 * VIEWS.num_src
+    from fastmvs_cli.eval.cloud import mesh_distances, read_mesh
+
+    xyz, _ = read_cloud(res.ply)
+    d = mesh_distances(xyz, *read_mesh(synthetic_scene.path / "gt" / "mesh.ply"))
+    depth_scale = np.median([synthetic_scene.depth(n)[synthetic_scene.depth(n) > 0].mean() for n in synthetic_scene.names])
+    assert np.median(d) < 0.01 * depth_scale, f"median distance {np.median(d):.4g} to the true surface"
+
+
+def test_rerun_skips_finished_views(full_run, synthetic_scene):
+    before = full_run.ply.read_bytes()
+    again = _run(synthetic_scene.path, full_run.workspace)
+    assert again.computed == 0 and again.skipped == 8
+    assert again.ply.read_bytes() == before
+
+
+def test_killed_run_resumes_to_the_same_cloud(full_run, synthetic_scene, tmp_path):
+    ws = tmp_path / "ws"
+    cmd = [sys.executable, "-m", "fastmvs_cli", "reconstruct", str(synthetic_scene.path), "--output", str(ws),
+           "--max-size", "320", "--num-depth", "48", "--num-src", "3", "--device", "cpu",
+           "--weights", str(any_weights())]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and len(list((ws / "depth").glob("*_cam.txt"))) < 3:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)  # kill -9 in the middle of the depth stage
+    proc.wait()
+    done = len(list((ws / "depth").glob("*_cam.txt")))
+    assert 3 <= done < 8, f"{done} views finished before the kill"
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert "already done" in res.stdout
+    assert (ws / "fused.ply").read_bytes() == full_run.ply.read_bytes()
+    assert not [p for p in (ws / "depth").iterdir() if p.name.startswith(".")], "temporary files left"
+
+
+def test_overwrite_recomputes(full_run, synthetic_scene):
+    res = _run(synthetic_scene.path, full_run.workspace, config=ReconstructConfig(overwrite=True))
+    assert res.computed == 8 and res.skipped == 0
