@@ -8,6 +8,16 @@ Layout written by :func:`make_scene` into ``out_dir``::
     gt/mesh.ply              the scene mesh (vertex colours = mean albedo of each material)
     gt/points.ply            dense GT cloud: unprojected GT depth maps (every 2nd pixel), voxel-downsampled, coloured
     gt/scene.json            kind, seed, options, and per view: name, image_id, K, cam_from_world, light, exposure
+
+Exactness: rays go through pixel centres (+0.5), depth is z along the optical axis (float32), and
+every keypoint is the exact projection of its 3D point (unless ``keypoint_noise_px``). An
+observation exists only where a ray from that camera reaches the point unoccluded (ray cast, not a
+depth-map comparison), inside the image and within ``max_view_angle_deg`` of the surface normal.
+Photos may be blurred, noisy, JPEG-compressed or supersampled; the ground truth never is.
+Defaults: PINHOLE, one shared camera, ids 1..V in name order (``shuffle_ids`` / ``camera_per_image``
+give dtu_scan65-like models), a principal point up to 1 % off the image centre, world z up.
+gt/points.ply holds every surface point seen by at least one view (voxel size = two median pixel
+footprints), so surfaces seen by a single view are in it too.
 """
 
 from __future__ import annotations
