@@ -34,8 +34,16 @@ def atomic_path(final: Path) -> Path:
     return Path(tmp)
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def commit(tmp: Path, final: Path) -> None:
-    """Rename a finished temporary file into place (atomic on one file system)."""
+    """Rename a finished temporary file into place (atomic on one file system), with the
+    permissions a plain ``open(..., "w")`` would have given it (mkstemp makes files 0600)."""
+    os.chmod(tmp, 0o666 & ~_umask())
     os.replace(tmp, final)
 
 
