@@ -106,13 +106,17 @@ class ViewStats:
 
 @dataclass
 class FusedCloud:
-    """The fused point cloud. xyz, normals: [N, 3] float32 (world); rgb: [N, 3] uint8."""
+    """The fused point cloud. xyz, normals: [N, 3] float32 (world); rgb: [N, 3] uint8;
+    view_index: [N] int32 position of the point's reference view in ``stats``; pixel_index: [N]
+    int64 its flat pixel (row * w + col) in that view's depth map."""
 
     xyz: np.ndarray
     rgb: np.ndarray
     normals: np.ndarray
     stats: list[ViewStats]
     seconds: float = 0.0
+    view_index: np.ndarray | None = None
+    pixel_index: np.ndarray | None = None
 
     @property
     def num_points(self) -> int:
@@ -401,7 +405,7 @@ def fuse_views(items: Sequence[FuseInput], config: FuseConfig = FuseConfig(),
     max_nb = max((len(by_stem[s].neighbours) for s in refs if s in by_stem), default=0)
     cache = _MapCache(by_stem, config.prob, dev, max(config.cache_maps, max_nb + 1))
     t0 = time.perf_counter()
-    xyz_parts, rgb_parts, nrm_parts, stats = [], [], [], []
+    xyz_parts, rgb_parts, nrm_parts, pix_parts, stats = [], [], [], [], []
     with torch.no_grad(), cpu_threads(config.cpu_threads, dev):
         for stem in refs:
             if stem not in by_stem:
@@ -413,6 +417,7 @@ def fuse_views(items: Sequence[FuseInput], config: FuseConfig = FuseConfig(),
             xyz, nrm, pix, n_photo = _fuse_reference(ref, nbs, config)
             _, _, h, w = ref.depth.shape
             rgb = _load_colour(item.image, h, w, stem).reshape(-1, 3)[pix.cpu().numpy()]
+            pix_parts.append(pix.cpu().numpy().astype(np.int64))
             xyz_parts.append(xyz.cpu().numpy().astype(np.float32))
             nrm_parts.append(nrm.cpu().numpy().astype(np.float32))
             rgb_parts.append(rgb)
@@ -423,8 +428,10 @@ def fuse_views(items: Sequence[FuseInput], config: FuseConfig = FuseConfig(),
             if progress is not None:
                 progress(st)
     cat = (lambda parts, dt: np.concatenate(parts, 0) if parts else np.zeros((0, 3), dt))
+    view_index = np.repeat(np.arange(len(pix_parts), dtype=np.int32), [len(p) for p in pix_parts])
+    pixel_index = np.concatenate(pix_parts) if pix_parts else np.zeros(0, np.int64)
     return FusedCloud(cat(xyz_parts, np.float32), cat(rgb_parts, np.uint8), cat(nrm_parts, np.float32),
-                      stats, time.perf_counter() - t0)
+                      stats, time.perf_counter() - t0, view_index, pixel_index)
 
 
 PLY_PROPERTIES = ("x", "y", "z", "nx", "ny", "nz", "red", "green", "blue")

@@ -167,6 +167,17 @@ def test_fused_gt_depth_lies_on_surface():
     cos = (cloud.normals * n_true).sum(1)
     assert np.median(cos[on_plane]) > 0.999 and np.median(cos[on_sphere]) > 0.99
     assert np.percentile(cos, 5) > 0.9
+    # each point records its reference view and pixel: that pixel's own 3D point is within a pixel
+    v, pix = cloud.view_index, cloud.pixel_index
+    assert len(v) == len(pix) == cloud.num_points and np.array_equal(np.bincount(v), [s.geometric for s in cloud.stats])
+    for i in range(len(items)):
+        m = v == i
+        d = items[i].depth.reshape(-1)[pix[m]].astype(np.float64)
+        assert (d > 0).all()
+        K, T = items[i].camera.K, items[i].camera.cam_from_world
+        uv1 = np.stack([pix[m] % W + 0.5, pix[m] // W + 0.5, np.ones(m.sum())])
+        own = (np.linalg.inv(T) @ np.vstack([np.linalg.inv(K) @ uv1 * d, np.ones(m.sum())]))[:3].T
+        assert np.percentile(np.linalg.norm(own - cloud.xyz[m], axis=1), 99) < 0.5 * pixel_footprint
     # colours come from the reference image: the two checker colours only (red channel 200 or 50)
     assert set(np.unique(cloud.rgb[:, 0])) <= {50, 200} and len(np.unique(cloud.rgb[:, 0])) == 2
 
