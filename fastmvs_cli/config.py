@@ -114,10 +114,11 @@ OFFICIAL_SETTINGS = ModelSettings(input_norm="raw", bn_mode="eval", train_num_de
 class NetworkTuning:
     """Memory/speed knobs of the network's implementation (results do not depend on them)."""
 
-    cost_depth_chunk: int = 16
-    """Depth hypotheses warped at once while accumulating the cost-volume variance."""
-    gn_row_chunk: int = 120
-    """Rows of the 1/2-resolution map handled at once in the Gauss-Newton step."""
+    cost_chunk_points: int = 40_000
+    """Samples (1/8-grid pixels x depths) warped at once while accumulating the cost-volume
+    variance; small enough for the running sums to stay in cache."""
+    gn_chunk_points: int = 20_480
+    """Pixels of the 1/2-resolution map handled at once in the Gauss-Newton step."""
     bn_eps: float = 1e-5
     """BatchNorm epsilon (PyTorch's default, as in the official checkpoint)."""
     gn_eps: float = 1e-6

@@ -126,3 +126,62 @@ def grid_matrix(h: int, w: int, device=None, dtype=torch.float32) -> torch.Tenso
     ``g = grid_matrix(h, w) @ K @ xyz_cam``, ``g[:2] / g[2]`` is the grid point and ``g[2]`` the depth.
     """
     return torch.tensor([[2.0 / w, 0.0, -1.0], [0.0, 2.0 / h, -1.0], [0.0, 0.0, 1.0]], device=device, dtype=dtype)
+
+
+#: Zero border (pixels) of the tables read by :func:`sample_hwc` and :func:`padded_coords`; 4 keeps
+#: every tap of a 4x4 stencil around any clamped coordinate inside the table.
+SAMPLE_PAD = 4
+
+
+def pad_hwc(image_hwc: torch.Tensor, pad: int = SAMPLE_PAD) -> torch.Tensor:
+    """Zero-pad a channels-last image on all four sides. [B, H, W, C] -> [B, H + 2 pad, W + 2 pad, C]."""
+    return F.pad(image_hwc, (0, 0, pad, pad, pad, pad))
+
+
+def padded_coords(uv: torch.Tensor, h: int, w: int, pad: int = SAMPLE_PAD):
+    """Bilinear coordinates of pixel positions in a table zero-padded by ``pad`` (:func:`pad_hwc`).
+
+    Pixel coordinate u reads the continuous index x = u - 0.5 (pixel centres at +0.5), exactly what
+    grid_sample(align_corners=False) does with u / W * 2 - 1. x is clamped to [1, W + 2 pad - 3]
+    in the padded frame: points moved by the clamp are so far outside that every tap of theirs
+    (up to a 4x4 stencil, columns x0 - 1 .. x0 + 2) reads the zero border, so the result is exact.
+    Non-finite coordinates also read zeros.
+    uv: [B, 2, N] -> (row index of tap (x0, y0) in the flattened [B * Hp * Wp] table [B, N] int64,
+    fx [B, N], fy [B, N], Wp).
+    """
+    hp, wp = h + 2 * pad, w + 2 * pad
+    x = torch.nan_to_num(uv[:, 0] + (pad - 0.5), nan=0.0, posinf=0.0, neginf=0.0).clamp(1.0, wp - 3.0)
+    y = torch.nan_to_num(uv[:, 1] + (pad - 0.5), nan=0.0, posinf=0.0, neginf=0.0).clamp(1.0, hp - 3.0)
+    x0, y0 = x.floor(), y.floor()
+    base = (torch.arange(uv.shape[0], device=uv.device) * (hp * wp)).view(-1, 1)
+    index = base + y0.long() * wp + x0.long()
+    return index, x - x0, y - y0, wp
+
+
+def bilinear_taps(uv: torch.Tensor, h: int, w: int, pad: int = SAMPLE_PAD) -> tuple[torch.Tensor, torch.Tensor]:
+    """The 4 bilinear taps of :func:`sample` (same convention, zero padding) as rows of a padded table.
+
+    uv: [B, 2, N] -> (index [B*N, 4] int64 into the flattened :func:`pad_hwc` table, weight [B*N, 4]).
+    Differentiable with respect to uv through the weights.
+    """
+    index, fx, fy, wp = padded_coords(uv, h, w, pad)
+    offsets = torch.tensor([0, 1, wp, wp + 1], device=uv.device)
+    wx = torch.stack([1 - fx, fx], -1)                                    # [B, N, 2]
+    wy = torch.stack([1 - fy, fy], -1)
+    weight = (wy.unsqueeze(-1) * wx.unsqueeze(-2)).reshape(-1, 4)        # (y0x0, y0x1, y1x0, y1x1)
+    return (index.reshape(-1, 1) + offsets), weight
+
+
+def sample_hwc(image_hwc: torch.Tensor, uv: torch.Tensor, padded: bool = False, pad: int = SAMPLE_PAD) -> torch.Tensor:
+    """Bilinear samples of a channels-last image (the convention of :func:`sample`, zero padding).
+
+    image_hwc: [B, H, W, C] (or, with ``padded``, the :func:`pad_hwc` table of such an image, to
+    pad once and sample many times), uv: [B, 2, N] in the unpadded image's pixels -> [B, N, C].
+    One gather of whole C-vectors per tap (embedding_bag): on CPU several times faster than
+    grid_sample's per-channel gathers for C >= 16.
+    """
+    table = image_hwc if padded else pad_hwc(image_hwc, pad)
+    b, hp, wp, c = table.shape
+    index, weight = bilinear_taps(uv, hp - 2 * pad, wp - 2 * pad, pad)
+    out = F.embedding_bag(index, table.reshape(b * hp * wp, c), per_sample_weights=weight.to(table.dtype), mode="sum")
+    return out.view(b, -1, c)

@@ -2,18 +2,22 @@
 
 The samples are the top-left pixel of every 2x2 block of the 1/4-resolution feature grid, i.e.
 pixel centres ``(u, v) = (2j + 0.5, 2i + 0.5)`` in 1/4-resolution pixels (cameras K/4), i = 0..H/8-1,
-j = 0..W/8-1. Each sample is back-projected at every depth hypothesis d_k, projected into every
-source view and the source features are sampled bilinearly (zero padding, geometry.sample). The
-reference view uses its own features at the sample pixels. The cost is the variance over all V
-views, ``mean(f^2) - mean(f)^2``, accumulated view by view as a running sum and sum of squares and
-depth chunk by depth chunk: no tensor ever holds every view at every depth.
+j = 0..W/8-1. Each sample is back-projected at every depth hypothesis d_k
+(``x_world = R_ref^-1 (d_k K_ref^-1 (u, v, 1) - t_ref)``), projected into every source view and
+the source features are sampled bilinearly (zero padding; geometry.sample_hwc, the convention of
+geometry.sample). The reference view uses its own features at the sample pixels. The cost is the
+variance over all V views, ``mean(f^2) - mean(f)^2``, accumulated view by view as a running sum
+and sum of squares, depth chunk by depth chunk: no tensor ever holds every view at every depth.
+
+Features are read channels-last and the cost volume is produced channels-last
+(memory [B, D, h, w, C], shape [B, C, D, h, w]), the layout the 3D convolutions run fastest in.
 """
 
 from __future__ import annotations
 
 import torch
 
-from fastmvs_cli.geometry import pixel_grid, project_normalized, sample, transform, transform_inverse
+from fastmvs_cli.geometry import pad_hwc, pixel_grid, project_normalized, sample_hwc, transform, transform_inverse
 
 
 def sparse_grid_uv(h4: int, w4: int, device=None, dtype=torch.float32) -> torch.Tensor:
@@ -25,38 +29,44 @@ def sparse_grid_uv(h4: int, w4: int, device=None, dtype=torch.float32) -> torch.
 
 def variance_cost_volume(feat_ref: torch.Tensor, feat_src: torch.Tensor, K: torch.Tensor,
                          cam_from_world: torch.Tensor, depth_values: torch.Tensor,
-                         depth_chunk: int = 16) -> torch.Tensor:
+                         chunk_points: int = 40_000) -> torch.Tensor:
     """Variance cost volume on the 1/8 grid.
 
-    feat_ref: [B, C, h4, w4] reference features (1/4 res); feat_src: [B, S, C, h4, w4];
-    K: [B, V, 3, 3] at 1/4 resolution (V = S + 1, reference first); cam_from_world: [B, V, 4, 4];
-    depth_values: [B, D]. -> cost [B, C, D, h4 // 2, w4 // 2].
+    feat_ref: [B, C, h4, w4] reference features (1/4 res); feat_src: [B, S, C, h4, w4] (any memory
+    layout; channels-last avoids a copy); K: [B, V, 3, 3] at 1/4 resolution (V = S + 1, reference
+    first); cam_from_world: [B, V, 4, 4]; depth_values: [B, D]; chunk_points: samples (pixels x
+    depths) warped at once.
+    -> cost [B, C, D, h4 // 2, w4 // 2] in channels_last_3d memory.
     """
     b, c, h4, w4 = feat_ref.shape
     s = feat_src.shape[1]
     v = s + 1
     h8, w8 = h4 // 2, w4 // 2
+    n = h8 * w8
     d = depth_values.shape[1]
-    dtype = feat_ref.dtype
     rays = torch.linalg.inv(K[:, 0]) @ sparse_grid_uv(h4, w4, feat_ref.device, K.dtype)  # [B, 3, N]
-    f_ref = feat_ref[:, :, ::2, ::2].unsqueeze(2)        # [B, C, 1, h8, w8]
-    cost = feat_ref.new_empty(b, c, d, h8, w8)
+    f_ref = feat_ref[:, :, ::2, ::2].permute(0, 2, 3, 1).reshape(b, 1, n, c)         # [B, 1, N, C]
+    src_tab = [pad_hwc(feat_src[:, i].permute(0, 2, 3, 1)) for i in range(s)]         # [B, h4+2p, w4+2p, C]
+    cost = feat_ref.new_empty(b, d, n, c)                                              # channels-last volume
+    grad = torch.is_grad_enabled()
+    depth_chunk = max(1, chunk_points // n)
     for d0 in range(0, d, depth_chunk):
         d1 = min(d, d0 + depth_chunk)
         dc = d1 - d0
-        xyz_ref = (rays.unsqueeze(2) * depth_values[:, d0:d1].view(b, 1, dc, 1)).view(b, 3, dc * h8 * w8)
-        xyz_world = transform_inverse(cam_from_world[:, 0], xyz_ref)          # [B, 3, Dc*N]
-        acc = f_ref.expand(b, c, dc, h8, w8).clone()    # running sum            [B, C, Dc, h8, w8]
-        acc_sq = acc * acc                               # running sum of squares
+        xyz_ref = (rays.unsqueeze(2) * depth_values[:, d0:d1].view(b, 1, dc, 1)).view(b, 3, dc * n)
+        xyz_world = transform_inverse(cam_from_world[:, 0], xyz_ref)                   # [B, 3, Dc*N]
+        acc = f_ref.expand(b, dc, n, c).clone()        # running sum            [B, Dc, N, C]
+        acc_sq = acc * acc                             # running sum of squares
         for i in range(s):
             uv = project_normalized(transform(cam_from_world[:, i + 1], xyz_world), K[:, i + 1])
-            f = sample(feat_src[:, i], uv.view(b, 2, dc * h8, w8).to(dtype)).view(b, c, dc, h8, w8)
-            if torch.is_grad_enabled() and (acc.requires_grad or f.requires_grad):
+            f = sample_hwc(src_tab[i], uv.to(feat_ref.dtype), padded=True).view(b, dc, n, c)
+            if grad and (acc.requires_grad or f.requires_grad):
                 acc, acc_sq = acc + f, acc_sq + f * f
             else:
                 acc.add_(f)
                 acc_sq.addcmul_(f, f)
             del f
-        mean = acc / v
-        cost[:, :, d0:d1] = acc_sq / v - mean * mean
-    return cost
+        mean = acc.div_(v) if not acc.requires_grad else acc / v
+        cost[:, d0:d1] = acc_sq / v - mean * mean
+        del acc, acc_sq, mean
+    return cost.view(b, d, h8, w8, c).permute(0, 4, 1, 2, 3)

@@ -44,7 +44,9 @@ class FeatureSet:
     """Per-image feature maps, computed once and reusable for several reference views.
 
     coarse: [B, V, 32, H/4, W/4] (cost volume); gn_conv1: [B, V, 16, H/2, W/2] and
-    gn_conv2: [B, V, 32, H/4, W/4] (Gauss-Newton features, conv2 not yet resized).
+    gn_conv2: [B, V, 32, H/4, W/4] (Gauss-Newton features, conv2 not yet resized). The maps are
+    stored channels-last in memory (what the feature nets produce and the samplers read); other
+    layouts work too, with a copy.
     """
 
     coarse: torch.Tensor
@@ -57,16 +59,21 @@ class FeatureSet:
 
     def select(self, index: list[int]) -> "FeatureSet":
         """The views at ``index`` (in that order), e.g. [ref, src1, src2, ...]."""
-        idx = torch.as_tensor(index, device=self.coarse.device)
-        return FeatureSet(*(t.index_select(1, idx) for t in (self.coarse, self.gn_conv1, self.gn_conv2)))
+        return FeatureSet(*(_stack_views([t[:, i] for i in index]) for t in (self.coarse, self.gn_conv1, self.gn_conv2)))
 
     @staticmethod
     def cat(sets: list["FeatureSet"]) -> "FeatureSet":
         """Concatenate along the view axis (e.g. cached single-image sets -> one [B, V, ...] set)."""
-        return FeatureSet(*(torch.cat([getattr(s, k) for s in sets], 1) for k in ("coarse", "gn_conv1", "gn_conv2")))
+        return FeatureSet(*(_stack_views([x for s in sets for x in getattr(s, k).unbind(1)])
+                            for k in ("coarse", "gn_conv1", "gn_conv2")))
 
     def to(self, *args, **kwargs) -> "FeatureSet":
         return FeatureSet(*(t.to(*args, **kwargs) for t in (self.coarse, self.gn_conv1, self.gn_conv2)))
+
+
+def _stack_views(maps: list[torch.Tensor]) -> torch.Tensor:
+    """[B, C, H, W] maps -> [B, V, C, H, W] with channels-last memory ([B, V, H, W, C] contiguous)."""
+    return torch.stack([m.permute(0, 2, 3, 1) for m in maps], 1).permute(0, 1, 4, 2, 3)
 
 
 class FastMVSNet(nn.Module):
@@ -146,14 +153,14 @@ class FastMVSNet(nn.Module):
         coarse, g1, g2 = [], [], []
         with self._autocast(images.device):
             for x in groups:
-                x = self.normalize(x)
+                x = self.normalize(x).contiguous(memory_format=torch.channels_last)
                 coarse.append(self.coarse_img_conv(x, need_conv1=False)[1].float())
                 c1, c2 = self.flow_img_conv(x)
                 g1.append(c1.float())
                 g2.append(c2.float())
-        def unflat(ts):
+        def unflat(ts):  # [N, C, h, w] pieces (B*V images in all) -> [B, V, C, h, w], channels-last
             t = torch.cat(ts, 0) if len(ts) > 1 else ts[0]
-            return t.view(b, v, *t.shape[1:])
+            return _stack_views(list(t.view(b, v, *t.shape[1:]).unbind(1)))
         return FeatureSet(unflat(coarse), unflat(g1), unflat(g2))
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
@@ -192,7 +199,7 @@ class FastMVSNet(nn.Module):
         # 2. sparse cost volume, 3. regularisation and soft argmax (1/8 grid)
         with self._stage("cost_volume", dev):
             cost = variance_cost_volume(features.coarse[:, 0], features.coarse[:, 1:], scale_intrinsics(K, 0.25),
-                                        cam_from_world, depth_values, self.tuning.cost_depth_chunk)
+                                        cam_from_world, depth_values, self.tuning.cost_chunk_points)
         with self._stage("regularizer", dev), self._autocast(dev):
             reg = self.coarse_vol_conv(cost)
             del cost
@@ -208,7 +215,8 @@ class FastMVSNet(nn.Module):
         # 4. learned propagation (1/4)
         with self._stage("propagation", dev):
             with self._autocast(dev):
-                logits = self.propagation(self.normalize(ref_images)).float()
+                x = self.normalize(ref_images).contiguous(memory_format=torch.channels_last)
+                logits = self.propagation(x).float()
             weights = torch.softmax(logits, dim=1)
             propagated = propagate(depth_up, weights)
         out.update(prop_logits=logits, prop_weights=weights)
@@ -220,7 +228,7 @@ class FastMVSNet(nn.Module):
             src = [(lambda i=i: gn_feature_map(features.gn_conv1[:, i], features.gn_conv2[:, i])) for i in range(1, v)]
             depth_half = F.interpolate(propagated, scale_factor=2, mode="nearest")
             out["refined_depth"] = gauss_newton_step(depth_half, ref_feat, src, scale_intrinsics(K, 0.5),
-                                                     cam_from_world, self.tuning.gn_row_chunk, self.tuning.gn_eps)
+                                                     cam_from_world, self.tuning.gn_chunk_points, self.tuning.gn_eps)
         out["confidence"] = F.interpolate(out["coarse_prob"], scale_factor=2, mode="bilinear", align_corners=False)
         return out
 

@@ -68,7 +68,17 @@ class ConvBnReLU(nn.Module):
         else:
             w, b = self.folded()
             y = self._conv(x, w.to(x.dtype), b.to(x.dtype))
+        y = keep_layout(x, y)
         return F.relu(y, inplace=True) if self.relu else y
+
+
+def keep_layout(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """y in x's channels-last memory format if x has one (PyTorch's CPU fallback for small 3D
+    convolutions returns contiguous tensors, which would make every later layer slow)."""
+    fmt = torch.channels_last_3d if x.dim() == 5 else torch.channels_last
+    if x.is_contiguous(memory_format=fmt) and not x.is_contiguous() and not y.is_contiguous(memory_format=fmt):
+        return y.contiguous(memory_format=fmt)
+    return y
 
 
 def set_batch_stats(module: nn.Module, on: bool) -> None:

@@ -20,11 +20,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from fastmvs_cli.network.layers import ConvBnReLU
+from fastmvs_cli.network.layers import ConvBnReLU, keep_layout
 
 
 class CostRegularizer(nn.Module):
-    """cost: [B, 32, D, h, w] -> regularised cost [B, 1, D, h, w] (lower = more likely)."""
+    """cost: [B, 32, D, h, w] -> regularised cost [B, 1, D, h, w] (lower = more likely).
+
+    Give the cost in channels_last_3d memory (as cost_volume.py makes it): about twice as fast on CPU.
+    """
 
     def __init__(self, cin: int = 32, eps: float = 1e-5):
         super().__init__()
@@ -62,4 +65,4 @@ class CostRegularizer(nn.Module):
         del conv1_1
         y = y + conv0_1
         del conv0_1
-        return F.conv3d(y, self.conv6_2.weight.to(y.dtype), None, 1, 1)
+        return keep_layout(y, F.conv3d(y, self.conv6_2.weight.to(y.dtype), None, 1, 1))
