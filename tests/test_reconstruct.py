@@ -56,11 +56,19 @@ def test_rerun_skips_finished_views(full_run, synthetic_scene):
     assert again.ply.read_bytes() == before
 
 
+def _cli(project: Path, ws: Path) -> list[str]:
+    return [sys.executable, "-m", "fastmvs_cli", "reconstruct", str(project), "--output", str(ws),
+            "--max-size", "320", "--num-depth", "48", "--num-src", "3", "--device", "cpu",
+            "--weights", str(any_weights())]
+
+
 def test_killed_run_resumes_to_the_same_cloud(full_run, synthetic_scene, tmp_path):
+    # Reference: one uninterrupted run in a fresh process (the same environment as the resumed run:
+    # torch's thread count changes float rounding, so in-process results are not compared here).
+    ref = subprocess.run(_cli(synthetic_scene.path, tmp_path / "ref"), capture_output=True, text=True, timeout=600)
+    assert ref.returncode == 0, ref.stderr
     ws = tmp_path / "ws"
-    cmd = [sys.executable, "-m", "fastmvs_cli", "reconstruct", str(synthetic_scene.path), "--output", str(ws),
-           "--max-size", "320", "--num-depth", "48", "--num-src", "3", "--device", "cpu",
-           "--weights", str(any_weights())]
+    cmd = _cli(synthetic_scene.path, ws)
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 300
     while time.time() < deadline and len(list((ws / "depth").glob("*_cam.txt"))) < 3:
@@ -72,7 +80,7 @@ def test_killed_run_resumes_to_the_same_cloud(full_run, synthetic_scene, tmp_pat
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr
     assert "already done" in res.stdout
-    assert (ws / "fused.ply").read_bytes() == full_run.ply.read_bytes()
+    assert (ws / "fused.ply").read_bytes() == (tmp_path / "ref" / "fused.ply").read_bytes()
     assert not [p for p in (ws / "depth").iterdir() if p.name.startswith(".")], "temporary files left"
 
 
