@@ -131,7 +131,16 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     results = {}
     for w in args.weights:
-        model, settings = load_model(w, args.device)
+        if w.endswith(".pt"):  # a training checkpoint (running BatchNorm statistics as they are)
+            import sys
+
+            sys.path.insert(0, str(Path(__file__).resolve().parent))
+            from show_depth import load_any
+
+            model = load_any(Path(w)).to(args.device)
+            settings = model.settings
+        else:
+            model, settings = load_model(w, args.device)
         r = {"settings": settings.__dict__}
         if not args.no_dtu:
             if not (SHARED / "data" / "dtu_scan65").is_dir():
