@@ -1,0 +1,300 @@
+"""Fast-MVSNet network: stage-by-stage parity with the reference (golden files), geometry of the
+cost volume and the Gauss-Newton step on an exact synthetic plane, propagation taps, feature reuse,
+differentiability, BN/normalisation settings and input checks."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from fastmvs_cli.config import ModelSettings, NetworkTuning
+from fastmvs_cli.errors import ViewError
+from fastmvs_cli.geometry import sample, sample_hwc
+from fastmvs_cli.network import FastMVSNet, FeatureSet
+from fastmvs_cli.network.cost_volume import variance_cost_volume
+from fastmvs_cli.network.gauss_newton import gauss_newton_step
+from fastmvs_cli.network.propagation import propagate, soft_argmax, two_bin_confidence
+from tests.shared_data import GOLDEN_SMALL, OFFICIAL, need
+
+FEATURES_SMALL = GOLDEN_SMALL.with_name(GOLDEN_SMALL.stem + "_features.npz")
+
+
+def golden_inputs(g) -> tuple[torch.Tensor, ...]:
+    """The golden input tensors as FastMVSNet.forward takes them (batch of one)."""
+    d = int(g["num_depth"])
+    depth_values = float(g["depth_start"]) + torch.arange(d, dtype=torch.float32) * float(g["depth_interval"])
+    return (torch.from_numpy(g["imgs"])[None], torch.from_numpy(g["intrinsics"])[None],
+            torch.from_numpy(g["extrinsics"])[None], depth_values[None])
+
+
+@pytest.fixture(scope="module")
+def golden_run():
+    """(golden arrays, official model, its outputs on the golden small input)."""
+    from fastmvs_cli.weights import load_model
+
+    g = dict(np.load(need(GOLDEN_SMALL)))
+    model, _ = load_model(need(OFFICIAL), "cpu")
+    with torch.inference_mode():
+        out = model(*golden_inputs(g))
+    return g, model, {k: v[0].numpy() for k, v in out.items()}
+
+
+def test_golden_features(golden_run):
+    g, model, _ = golden_run
+    f = np.load(need(FEATURES_SMALL))
+    with torch.inference_mode():
+        fs = model.extract_features(golden_inputs(g)[0])
+    for key, ours in (("coarse_feat_conv2", fs.coarse), ("gn_feat_conv1", fs.gn_conv1), ("gn_feat_conv2", fs.gn_conv2)):
+        ref = f[key]
+        err = np.abs(ours[0].numpy() - ref).max()
+        assert err <= 1e-4 * np.abs(ref).max(), f"{key}: max |diff| {err:.3g} vs scale {np.abs(ref).max():.3g}"
+
+
+def test_golden_stages(golden_run):
+    """README tolerances: prob_volume 1e-4; every depth stage up to propagated_depth max|diff| < 0.01 mm;
+    refined_depth >= 99.5 % within 0.01 mm and median diff < 1e-3 mm."""
+    g, _, out = golden_run
+    assert out["prob_volume"].shape == g["prob_volume"].shape
+    assert np.abs(out["prob_volume"] - g["prob_volume"]).max() < 1e-4
+    for key in ("coarse_depth", "coarse_depth_up", "propagated_depth"):
+        err = np.abs(out[key][0] - g[key]).max()
+        assert err < 0.01, f"{key}: max |diff| {err:.4f} mm"
+    for key in ("coarse_prob_lowres", "coarse_prob", "prop_weights"):
+        ours = out[key][0] if out[key].shape[0] == 1 else out[key]
+        assert np.abs(ours - g[key]).max() < 1e-4, key
+    assert np.abs(out["prop_logits"] - g["prop_logits"]).max() < 1e-3
+    diff = np.abs(out["refined_depth"][0] - g["refined_depth"])
+    assert (diff < 0.01).mean() >= 0.995, f"{(diff < 0.01).mean():.4%} within 0.01 mm"
+    assert np.median(diff) < 1e-3
+    # confidence: coarse_prob bilinearly upsampled to the refined resolution
+    conf = out["confidence"][0]
+    assert conf.shape == g["refined_depth"].shape
+    up = torch.nn.functional.interpolate(torch.from_numpy(g["coarse_prob"])[None, None], scale_factor=2,
+                                         mode="bilinear", align_corners=False)[0, 0].numpy()
+    assert np.abs(conf - up).max() < 1e-4
+
+
+# ---------------------------------------------------------------------------------------------
+# Exact synthetic geometry: a textured fronto-parallel plane z = Z0 seen by a few cameras.
+
+Z0 = 10.0
+
+
+def _look_cameras(offsets) -> torch.Tensor:
+    """cam_from_world for cameras at the given x/y offsets, looking at the plane centre."""
+    mats = []
+    target = np.array([0.0, 0.0, Z0])
+    for ox, oy in offsets:
+        c = np.array([ox, oy, 0.0])
+        z = (target - c) / np.linalg.norm(target - c)
+        x = np.cross([0.0, 1.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        R = np.stack([x, y, z])
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = -R @ c
+        mats.append(T)
+    return torch.tensor(np.stack(mats), dtype=torch.float32)[None]
+
+
+def _render_plane_features(K: torch.Tensor, cams: torch.Tensor, h: int, w: int, channels: int = 6,
+                           max_freq: float = 1.2) -> torch.Tensor:
+    """Smooth features of the world point seen at each pixel centre: f_c = sin(a_c X + b_c Y + phi_c).
+
+    K: [1, V, 3, 3]; cams: [1, V, 4, 4] -> [1, V, C, h, w] (channels-last memory is not needed)."""
+    rng = np.random.default_rng(0)
+    freq = torch.tensor(rng.uniform(-max_freq, max_freq, size=(channels, 2)), dtype=torch.float64)
+    phase = torch.tensor(rng.uniform(0, 2 * math.pi, size=channels), dtype=torch.float64)
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64) + 0.5, torch.arange(w, dtype=torch.float64) + 0.5,
+                          indexing="ij")
+    pix = torch.stack([u, v, torch.ones_like(u)]).reshape(3, -1)
+    maps = []
+    for i in range(cams.shape[1]):
+        T = cams[0, i].double()
+        R, t = T[:3, :3], T[:3, 3]
+        ray = R.T @ (torch.linalg.inv(K[0, i].double()) @ pix)          # world direction
+        centre = -R.T @ t
+        s = (Z0 - centre[2]) / ray[2]
+        xyz = centre[:, None] + ray * s
+        f = torch.sin(freq @ xyz[:2] + phase[:, None])                    # [C, h*w]
+        maps.append(f.reshape(channels, h, w))
+    return torch.stack(maps)[None].float()
+
+
+def _plane_setup(h: int, w: int, f: float):
+    K = torch.tensor([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]], dtype=torch.float32).expand(1, 4, 3, 3).clone()
+    cams = _look_cameras([(0.0, 0.0), (1.0, 0.0), (-0.8, 0.3), (0.2, -0.9)])
+    return K, cams
+
+
+def test_cost_volume_minimum_at_true_depth():
+    h4, w4 = 32, 48
+    K, cams = _plane_setup(h4, w4, f=40.0)
+    feats = _render_plane_features(K, cams, h4, w4)
+    k0 = 11
+    depth_values = (Z0 + (torch.arange(24, dtype=torch.float32) - k0) * 0.15)[None]
+    cost = variance_cost_volume(feats[:, 0], feats[:, 1:], K, cams, depth_values, chunk_points=500)
+    assert cost.shape == (1, 6, 24, h4 // 2, w4 // 2)
+    total = cost.sum(1)[0]                                                # [D, h8, w8]
+    argmin = total.argmin(0)
+    inner = argmin[2:-2, 2:-2]                                            # samples every view sees
+    assert (inner == k0).float().mean() >= 0.95
+    assert total[k0, 2:-2, 2:-2].median() < 0.02 * total[:, 2:-2, 2:-2].median()
+
+
+def test_gauss_newton_step_moves_towards_true_depth():
+    h, w = 48, 64
+    K, cams = _plane_setup(h, w, f=60.0)
+    feats = _render_plane_features(K, cams, h, w, max_freq=0.4).permute(0, 1, 3, 4, 2)   # [1, V, h, w, C]
+    true = torch.full((1, 1, h, w), Z0)
+    start = true + 0.04 * torch.sign(torch.randn(1, 1, h, w, generator=torch.Generator().manual_seed(0)))
+    refined = gauss_newton_step(start, feats[:, 0], list(feats[:, 1:].unbind(1)), K, cams, chunk_points=700)
+    err0 = (start - true).abs()[0, 0, 4:-4, 4:-4]
+    err1 = (refined - true).abs()[0, 0, 4:-4, 4:-4]
+    assert (err1 < err0).float().mean() >= 0.9
+    assert err1.median() < 0.1 * err0.median()
+    # started at the truth it stays there (up to the bilinear interpolation error of the features)
+    again = gauss_newton_step(true, feats[:, 0], list(feats[:, 1:].unbind(1)), K, cams)
+    assert ((again - true).abs()[0, 0, 4:-4, 4:-4] < 0.01).float().mean() >= 0.99
+
+
+def test_sample_hwc_matches_grid_sample():
+    g = torch.Generator().manual_seed(1)
+    img = torch.randn(2, 16, 9, 13, generator=g, dtype=torch.float64)
+    uv = torch.rand(2, 2, 3000, generator=g, dtype=torch.float64) * torch.tensor([19.0, 15.0]).view(1, 2, 1) - 3
+    uv[0, :, :4] = torch.tensor([[1e9, -1e9, float("nan"), float("inf")], [0.5, 0.5, 0.5, 0.5]], dtype=torch.float64)
+    ref = sample(img, uv.unsqueeze(-1))[..., 0].transpose(1, 2)
+    ours = sample_hwc(img.permute(0, 2, 3, 1).contiguous(), uv)
+    assert torch.allclose(ours, torch.nan_to_num(ref, nan=0.0), atol=1e-12)
+
+
+def test_propagation_taps_and_soft_argmax():
+    depth = torch.arange(12, dtype=torch.float32).view(1, 1, 3, 4)
+    for c in range(9):
+        weights = torch.zeros(1, 9, 3, 4)
+        weights[:, c] = 1
+        dy, dx = c // 3 - 1, c % 3 - 1
+        rows = (torch.arange(3) + dy).clamp(0, 2)
+        cols = (torch.arange(4) + dx).clamp(0, 3)
+        expect = depth[0, 0][rows][:, cols]
+        assert torch.equal(propagate(depth, weights)[0, 0], expect), c
+    dv = torch.tensor([[1.0, 2.0, 3.0, 4.0]])
+    prob = torch.zeros(1, 4, 1, 2)
+    prob[0, 1:3, 0, 0] = 0.5                      # between bins 1 and 2
+    prob[0, 3, 0, 1] = 1.0                        # exactly bin 3
+    depth = soft_argmax(prob, dv)
+    assert torch.allclose(depth[0, 0, 0], torch.tensor([2.5, 4.0]))
+    conf = two_bin_confidence(prob, depth, dv)
+    assert torch.allclose(conf[0, 0, 0], torch.tensor([1.0, 2.0]))  # an integer index counts its bin twice
+
+
+def _tiny_inputs(seed: int = 0, v: int = 3, size: int = 128, d: int = 8):
+    g = torch.Generator().manual_seed(seed)
+    images = torch.rand(1, v, 3, size, size, generator=g) * 255
+    K = torch.tensor([[100.0, 0, size / 2], [0, 100.0, size / 2], [0, 0, 1]]).expand(1, v, 3, 3).clone()
+    cams = _look_cameras([(0.4 * i, 0.1 * i) for i in range(v)])
+    depth_values = torch.linspace(8.0, 12.0, d)[None]
+    return images, K, cams, depth_values
+
+
+def _random_model(settings: ModelSettings = ModelSettings(), seed: int = 0) -> FastMVSNet:
+    torch.manual_seed(seed)
+    model = FastMVSNet(settings)
+    with torch.no_grad():  # non-trivial running statistics
+        for m in model.modules():
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+    return model.eval()
+
+
+def test_features_computed_once_and_reused():
+    model = _random_model()
+    images, K, cams, dv = _tiny_inputs()
+    with torch.inference_mode():
+        full = model(images, K, cams, dv)
+        per_image = [model.extract_features(images[:, i:i + 1]) for i in range(images.shape[1])]
+        # a different view order in the cache, then selected back into ref-first order
+        cached = FeatureSet.cat(per_image[::-1]).select([2, 1, 0])
+        again = model.forward_from_features(images[:, 0], cached, K, cams, dv)
+    for key in ("prob_volume", "propagated_depth", "refined_depth", "confidence"):
+        assert torch.equal(full[key], again[key]), key
+    assert full["refined_depth"].shape == (1, 1, 64, 64)
+    assert full["confidence"].shape == (1, 1, 64, 64)
+    assert full["coarse_depth"].shape == (1, 1, 16, 16)
+
+
+def test_differentiable_end_to_end_in_train_mode():
+    model = _random_model().train()
+    images, K, cams, dv = _tiny_inputs(seed=3)
+    out = model(images, K, cams, dv)
+    loss = out["refined_depth"].mean() + out["propagated_depth"].mean() + out["coarse_depth"].mean()
+    loss.backward()
+    for name in ("coarse_img_conv", "coarse_vol_conv", "propagation", "flow_img_conv"):
+        grads = [p.grad for n, p in model.named_parameters() if n.startswith(name)]
+        assert all(gr is not None and torch.isfinite(gr).all() for gr in grads), name
+        assert sum(float(gr.abs().sum()) for gr in grads) > 0, f"no gradient reaches {name}"
+
+
+def test_bn_train_mode_and_per_image_normalisation():
+    settings = ModelSettings(input_norm="per_image", bn_mode="train")
+    model = _random_model(settings)
+    images, K, cams, dv = _tiny_inputs(seed=5)
+    with torch.inference_mode():
+        a = model(images, K, cams, dv)["refined_depth"]
+        for m in model.modules():  # batch statistics: the running statistics do not matter
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                m.running_mean.add_(3.0)
+        b = model(images * 0.5 + 20, K, cams, dv)["refined_depth"]   # per-image normalisation undoes gain/offset
+    assert torch.allclose(a, b, atol=1e-3 * float(dv.max()))
+    raw = _random_model()
+    with torch.inference_mode():
+        c = raw(images, K, cams, dv)["refined_depth"]
+        d = raw(images * 0.5 + 20, K, cams, dv)["refined_depth"]
+    assert not torch.allclose(c, d)     # raw input with running statistics is not invariant
+
+
+def test_input_checks():
+    model = _random_model()
+    images, K, cams, dv = _tiny_inputs()
+    with pytest.raises(ViewError, match="multiples of 64"):
+        model(images[..., :96], K, cams, dv)
+    with pytest.raises(ViewError, match="multiple of 8"):
+        model(images, K, cams, dv[:, :6])
+    with pytest.raises(ViewError, match="increase"):
+        model(images, K, cams, dv.flip(1))
+    with pytest.raises(ValueError, match="K must be"):
+        model(images, K[:, :2], cams, dv)
+    with pytest.raises(ViewError, match="source view"):
+        model(images[:, :1], K[:, :1], cams[:, :1], dv)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="half precision is a CUDA option; no CUDA device here")
+def test_half_precision_on_cuda(golden_run):
+    g, model, out = golden_run
+    model = model.cuda()
+    model.half_precision = True
+    try:
+        with torch.inference_mode():
+            half = model(*(t.cuda() for t in golden_inputs(g)))
+    finally:
+        model.half_precision = False
+        model.cpu()
+    diff = np.abs(half["refined_depth"][0, 0].float().cpu().numpy() - g["refined_depth"])
+    assert np.median(diff) < 0.05 and (diff < 1.0).mean() > 0.98
+
+
+def test_tuning_does_not_change_results():
+    model = _random_model()
+    images, K, cams, dv = _tiny_inputs(seed=7)
+    other = FastMVSNet(model.settings, NetworkTuning(cost_chunk_points=100, gn_chunk_points=200))
+    other.load_state_dict(model.state_dict())
+    other.eval()
+    with torch.inference_mode():
+        a, b = model(images, K, cams, dv), other(images, K, cams, dv)
+    assert torch.allclose(a["refined_depth"], b["refined_depth"], atol=1e-4)
+    assert torch.allclose(a["prob_volume"], b["prob_volume"], atol=1e-6)
