@@ -84,7 +84,7 @@ def tracks_from_depth(items: Sequence[FuseInput], config: FuseConfig = FuseConfi
                 continue
             xyz_ref = geometry.unproject(ref.depth, ref.K)[0][:, sel]  # [3, k]
             uv_ref = geometry.pixel_grid(h, w, dev)[:2, sel]  # [2, k]
-            world = geometry.transform(torch.linalg.inv(ref.cam_from_world), xyz_ref[None])  # [1, 3, k]
+            world = geometry.transform(torch.linalg.inv(ref.cam_from_world).to(xyz_ref.dtype), xyz_ref[None])  # [1, 3, k]
             seen = torch.zeros(sel.numel(), dtype=torch.int32, device=dev)
             per_nb = []
             for s in it.neighbours:
@@ -92,7 +92,7 @@ def tracks_from_depth(items: Sequence[FuseInput], config: FuseConfig = FuseConfi
                     continue
                 nb = cache.get(s)
                 _, _, hj, wj = nb.depth.shape
-                uv, z = geometry.project(geometry.transform(nb.cam_from_world, world), nb.K)
+                uv, z = geometry.project(geometry.transform(nb.cam_from_world.to(world.dtype), world), nb.K)
                 col, row = torch.floor(uv[0, 0]).long(), torch.floor(uv[0, 1]).long()
                 inside = (z[0, 0] > 0) & (col >= 0) & (row >= 0) & (col < wj) & (row < hj)
                 dj = torch.zeros_like(z[0, 0])

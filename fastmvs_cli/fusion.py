@@ -117,6 +117,8 @@ class FusedCloud:
     seconds: float = 0.0
     view_index: np.ndarray | None = None
     pixel_index: np.ndarray | None = None
+    map_loads: int = 0
+    """Depth maps read (each view once when the cache holds all neighbours of consecutive views)."""
 
     @property
     def num_points(self) -> int:
@@ -148,7 +150,7 @@ class _Maps:
     depth: torch.Tensor  # [1, 1, h, w] depth, 0 where filtered out (no depth or conf < prob)
     samplable: torch.Tensor  # [1, 2, h, w] (inverse depth * valid, valid) for bilinear sampling
     K: torch.Tensor  # [1, 3, 3]
-    cam_from_world: torch.Tensor  # [1, 4, 4]
+    cam_from_world: torch.Tensor  # [1, 4, 4] float64 (relative poses are composed in double precision)
     with_depth: int
 
 
@@ -196,7 +198,7 @@ def _load_maps(item: FuseInput, prob: float, device: torch.device) -> _Maps:
         depth=d[None, None],
         samplable=samplable,
         K=torch.as_tensor(K, dtype=torch.float32, device=device)[None],
-        cam_from_world=torch.as_tensor(cam.cam_from_world, dtype=torch.float32, device=device)[None],
+        cam_from_world=torch.as_tensor(cam.cam_from_world, dtype=torch.float64, device=device)[None],
         with_depth=int(has_depth.sum()),
     )
 
@@ -224,12 +226,49 @@ class _MapCache:
         return maps
 
 
+class ViewColour:
+    """Colour of a scene view sampled straight at the depth-map pixels: a callable ``(h, w) ->
+    BGR [h, w, 3]`` for :attr:`FuseInput.image`.
+
+    The image file is decoded at a reduced size when it is a JPEG and the depth map is at least 2x
+    smaller than the file (libjpeg's DCT scaling: DTU's 1600x1200 -> 400x300 for 640x480 depth
+    maps, about 4x less decoding), then bilinearly sampled where each depth pixel centre falls:
+    depth (u_d) -> network (u_d * W / w) -> file ((u + x0) / sx) -> decoded (/ its reduction).
+    """
+
+    sized = True
+    _REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+
+    def __init__(self, view):
+        self.view = view
+
+    def __call__(self, h: int, w: int) -> np.ndarray:
+        v = self.view
+        sx, sy = v.scale
+        x0, y0 = v.crop
+        fx, fy = w / v.camera.width, h / v.camera.height  # network -> depth map
+        r = 1
+        if Path(v.path).suffix.lower() in (".jpg", ".jpeg"):
+            r = next((k for k in (8, 4, 2) if sx * fx * k <= 1.0 and sy * fy * k <= 1.0), 1)
+        img = cv2.imread(str(v.path), self._REDUCED.get(r, cv2.IMREAD_COLOR))
+        if img is None:
+            raise FusionError(f"{v.path}: cannot read the image of view {v.name}; replace it or remove it from the model")
+        W0 = v.image_camera.width if v.image_camera is not None else img.shape[1] * r
+        H0 = v.image_camera.height if v.image_camera is not None else img.shape[0] * r
+        rx, ry = img.shape[1] / W0, img.shape[0] / H0  # file -> decoded
+        u = ((np.arange(w, dtype=np.float32) + 0.5) / fx + x0) / sx * rx - 0.5  # cv2: centres at integers
+        vv = ((np.arange(h, dtype=np.float32) + 0.5) / fy + y0) / sy * ry - 0.5
+        map_x = np.broadcast_to(u[None, :], (h, w)).astype(np.float32)
+        map_y = np.broadcast_to(vv[:, None], (h, w)).astype(np.float32)
+        return cv2.remap(img, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
 def _load_colour(src: ImageSource, h: int, w: int, stem: str) -> np.ndarray:
     """RGB uint8 [h, w, 3] from a BGR image of any size (grey when there is none)."""
     if src is None:
         return np.full((h, w, 3), 128, np.uint8)
     if callable(src):
-        img = src()
+        img = src(h, w) if getattr(src, "sized", False) else src()
     elif isinstance(src, (str, Path)):
         img = cv2.imread(str(src), cv2.IMREAD_COLOR)
         if img is None:
@@ -316,7 +355,8 @@ def _fuse_reference(ref: _Maps, neighbours: list[_Maps], config: FuseConfig):
     c_sum = torch.zeros(3, n_photo, dtype=dt, device=dev)  # sum of (1 - s) c
     for nb in neighbours:
         _, _, hj, wj = nb.depth.shape
-        j_from_ref = geometry.relative_pose(nb.cam_from_world, ref.cam_from_world)[0]  # [4, 4]
+        j_from_ref64 = geometry.relative_pose(nb.cam_from_world, ref.cam_from_world)[0]  # [4, 4] float64
+        j_from_ref = j_from_ref64.to(dt)
         P = geometry.grid_matrix(hj, wj, dev, dt) @ nb.K[0]  # pixels -> grid_sample coordinates
         q = (P @ j_from_ref[:3, :3]) @ x_ref + (P @ j_from_ref[:3, 3:4])  # [3, N], q[2] = z_j
         z_j = q[2]
@@ -324,7 +364,7 @@ def _fuse_reference(ref: _Maps, neighbours: list[_Maps], config: FuseConfig):
         taps = torch.nn.functional.grid_sample(nb.samplable, grid[None, None], mode="bilinear",
                                                padding_mode="zeros", align_corners=False)[0, :, 0]  # [2, N]
         inv_j, wsum = taps[0], taps[1]
-        c = torch.linalg.inv(j_from_ref)[:3, 3]  # neighbour centre in the reference frame
+        c = torch.linalg.inv(j_from_ref64)[:3, 3].to(dt)  # neighbour centre in the reference frame
         s = 1.0 / (inv_j * z_j).clamp(min=1e-30)  # D_j(p') / z_j
         z_ref = c[2] + s * (d_ref - c[2])
         baseline = c.norm()
@@ -339,7 +379,7 @@ def _fuse_reference(ref: _Maps, neighbours: list[_Maps], config: FuseConfig):
     k = torch.nonzero(keep).squeeze(1)
     # mean of x and the consistent X_j = c + s (x - c): (x (1 + sum s) + sum (1 - s) c) / (1 + count)
     pts_ref = (x_ref[:, k] * (1.0 + s_sum[k]) + c_sum[:, k]) / (1.0 + count[k].to(dt))  # [3, M]
-    world_from_ref = torch.linalg.inv(ref.cam_from_world)
+    world_from_ref = torch.linalg.inv(ref.cam_from_world).to(dt)
     xyz_world = geometry.transform(world_from_ref, pts_ref[None])[0].T  # [M, 3]
     xyz_map = geometry.unproject(ref.depth, ref.K)[0].reshape(3, h, w)
     normals_cam = depth_normals(xyz_map, depth).reshape(3, -1)[:, idx[k]]  # [3, M]
@@ -387,14 +427,38 @@ def cpu_threads(n: int, device: torch.device):
         torch.set_num_threads(before)
 
 
+def cache_friendly_order(refs: Sequence[str], neighbours: dict[str, Sequence[str]]) -> list[str]:
+    """Reference views reordered so consecutive views share neighbours (fewer map reloads):
+    after a view, the first of its neighbours not yet fused comes next, else the next in order
+    (COLMAP's fusion walks its images the same way)."""
+    todo = list(refs)
+    left = set(todo)
+    out: list[str] = []
+    pos = 0
+    cur = None
+    while left:
+        nxt = None
+        if cur is not None:
+            nxt = next((s for s in neighbours.get(cur, ()) if s in left), None)
+        if nxt is None:
+            while todo[pos] not in left:
+                pos += 1
+            nxt = todo[pos]
+        out.append(nxt)
+        left.discard(nxt)
+        cur = nxt
+    return out
+
+
 def fuse_views(items: Sequence[FuseInput], config: FuseConfig = FuseConfig(),
                device: str | torch.device | None = "cpu", refs: Sequence[str] | None = None,
                progress: Callable[[ViewStats], None] | None = None) -> FusedCloud:
     """Fuse depth maps into one point cloud (no Scene needed).
 
     items: all views that may be used (as reference or neighbour); refs: stems fused as reference
-    views (default: all items, in order). Each reference's neighbours are its ``neighbours``
-    stems; a pixel needs ``config.views`` consistent ones. ``progress`` is called after each view.
+    views (default: all items), processed in :func:`cache_friendly_order` (the order of ``stats``
+    and of the points). Each reference's neighbours are its ``neighbours`` stems; a pixel needs
+    ``config.views`` consistent ones. ``progress`` is called after each view.
     """
     check_config(config)
     dev = resolve_device(device)
@@ -402,14 +466,16 @@ def fuse_views(items: Sequence[FuseInput], config: FuseConfig = FuseConfig(),
     if len(by_stem) != len(items):
         raise FusionError("two fusion inputs share a stem; stems must be unique")
     refs = [it.stem for it in items] if refs is None else list(refs)
+    missing = [r for r in refs if r not in by_stem]
+    if missing:
+        raise FusionError(f"reference view {missing[0]!r} has no depth map input")
+    refs = cache_friendly_order(refs, {s: by_stem[s].neighbours for s in refs})
     max_nb = max((len(by_stem[s].neighbours) for s in refs if s in by_stem), default=0)
     cache = _MapCache(by_stem, config.prob, dev, max(config.cache_maps, max_nb + 1))
     t0 = time.perf_counter()
     xyz_parts, rgb_parts, nrm_parts, pix_parts, stats = [], [], [], [], []
     with torch.no_grad(), cpu_threads(config.cpu_threads, dev):
         for stem in refs:
-            if stem not in by_stem:
-                raise FusionError(f"reference view {stem!r} has no depth map input")
             item = by_stem[stem]
             nb_stems = [s for s in item.neighbours if s != stem]
             ref = cache.get(stem)
@@ -431,7 +497,7 @@ def fuse_views(items: Sequence[FuseInput], config: FuseConfig = FuseConfig(),
     view_index = np.repeat(np.arange(len(pix_parts), dtype=np.int32), [len(p) for p in pix_parts])
     pixel_index = np.concatenate(pix_parts) if pix_parts else np.zeros(0, np.int64)
     return FusedCloud(cat(xyz_parts, np.float32), cat(rgb_parts, np.uint8), cat(nrm_parts, np.float32),
-                      stats, time.perf_counter() - t0, view_index, pixel_index)
+                      stats, time.perf_counter() - t0, view_index, pixel_index, cache.loads)
 
 
 PLY_PROPERTIES = ("x", "y", "z", "nx", "ny", "nz", "red", "green", "blue")
@@ -502,12 +568,11 @@ def neighbour_stems(scene, config: FuseConfig, view_config: ViewConfig = ViewCon
 
 
 def scene_inputs(scene, depth_dir: Path, neighbours: dict[str, list[str]]) -> list[FuseInput]:
-    """A FuseInput per registered view of ``scene``: its depth files, lazily loaded colour image."""
+    """A FuseInput per registered view of ``scene``: its depth files and its colour (:class:`ViewColour`)."""
     items = []
     for v in scene.views:
         stem = stem_of(v.name)
-        items.append(FuseInput.from_depth_dir(depth_dir, stem, image=(lambda v=v: scene.load_image(v)),
-                                              neighbours=neighbours.get(stem, [])))
+        items.append(FuseInput.from_depth_dir(depth_dir, stem, image=ViewColour(v), neighbours=neighbours.get(stem, [])))
     return items
 
 
@@ -539,7 +604,8 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
     json_path = ws / "fused.json"
     write_json(json_path, {
         "config": to_dict(config), "view_config": to_dict(view_config), "points": cloud.num_points,
-        "totals": totals, "seconds": cloud.seconds, "views": [asdict(s) for s in cloud.stats],
+        "totals": totals, "seconds": cloud.seconds, "map_loads": cloud.map_loads,
+        "views": [asdict(s) for s in cloud.stats],
     })
     log.info("fused %d points from %d views in %.2f s -> %s", cloud.num_points, len(cloud.stats),
              cloud.seconds, out)

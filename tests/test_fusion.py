@@ -3,6 +3,7 @@ hand-placed cameras, its depth maps ray-cast in closed form with the geometry.py
 
 from __future__ import annotations
 
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -130,7 +131,7 @@ def write_depth_dir(items: list[FuseInput], depth_dir: Path) -> list[FuseInput]:
     return out
 
 
-DEVICE = "cpu"
+DEVICE = os.environ.get("FASTMVS_TEST_DEVICE", "cpu")  # e.g. FASTMVS_TEST_DEVICE=cuda pytest ...
 
 
 def test_raycast_fixture_is_exact():
@@ -285,6 +286,17 @@ def test_bounded_cache_gives_same_cloud():
     big = fuse_views(items, FuseConfig(views=1, cache_maps=16), DEVICE)
     small = fuse_views(items, FuseConfig(views=1, cache_maps=1), DEVICE)
     assert big.num_points == small.num_points and np.array_equal(big.xyz, small.xyz)
+    assert big.map_loads == 6  # each map read once
+    assert 6 < small.map_loads <= 6 * 3  # the cache (raised to neighbours + 1 = 3) had to evict
+
+
+def test_cache_friendly_order():
+    from fastmvs_cli.fusion import cache_friendly_order
+
+    nbs = {"a": ["d", "b"], "b": ["a", "c"], "c": ["b"], "d": ["a", "e"], "e": ["d"], "f": []}
+    order = cache_friendly_order(list("abcdef"), nbs)
+    assert sorted(order) == list("abcdef") and order[:3] == ["a", "d", "e"]
+    assert order == ["a", "d", "e", "b", "c", "f"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -481,3 +493,26 @@ def test_fused_gt_depth_on_synthetic_mesh(synthetic_scene, tmp_path):
     gt = o3d.io.read_point_cloud(str(synthetic_scene.points_path))
     comp = np.asarray(gt.compute_point_cloud_distance(ours.to_legacy())) / footprint
     assert (comp < 1).mean() > 0.5, (comp < 1).mean()
+
+
+@pytest.mark.shared
+def test_view_colour_reduced_jpeg_matches_network_image(tmp_path):
+    """DTU's JPEGs are decoded at 1/4 size for 640x480 depth maps; colours equal the network image
+    resized to the depth-map size (what a plain implementation would do) within JPEG/filter noise."""
+    import cv2
+
+    from fastmvs_cli.fusion import ViewColour
+    from fastmvs_cli.scene import load_scene
+    from shared_data import DTU, need
+
+    scene = load_scene(need(DTU), workspace=tmp_path / "ws")
+    for v in scene.views[:3]:
+        h, w = v.camera.height // 2, v.camera.width // 2
+        ours = ViewColour(v)(h, w).astype(np.float64)
+        plain = cv2.resize(scene.load_image(v), (w, h), interpolation=cv2.INTER_AREA).astype(np.float64)
+        assert ours.shape == plain.shape == (h, w, 3)
+        diff = np.abs(ours - plain)
+        assert diff.mean() < 1.5 and np.percentile(diff, 99) < 10, (diff.mean(), np.percentile(diff, 99))
+        # a one-pixel misalignment would be far larger on DTU's textures
+        shifted = np.abs(ours[:, 1:] - plain[:, :-1]).mean()
+        assert shifted > 3 * diff.mean(), (shifted, diff.mean())
