@@ -127,6 +127,7 @@ def fuse_cmd(
     upscale: bool = UPSCALE_OPT,
     num_src: int = NUM_SRC_OPT,
     colmap_workspace: Optional[Path] = typer.Option(None, "--colmap-workspace", help="Also export the depth maps there as a COLMAP dense workspace."),
+    per_view: bool = typer.Option(False, "--per-view", help="Also print what each filter kept in every view."),
     device: str = FUSE_DEVICE_OPT,
 ) -> None:
     """Fuse the depth maps of DIR/depth/ into DIR/fused.ply (photometric + geometric filter).
@@ -140,6 +141,13 @@ def fuse_cmd(
     scene = load_scene(project, images=images, workspace=output, config=scene_config(max_size, upscale))
     res = run_fuse(scene, cfg, scene.workspace, device=device, view_config=vcfg)
     t = res.totals
+    if per_view:
+        from rich.table import Table
+
+        table = Table("view", "pixels with depth", "photometric", "geometric (points)", "neighbours")
+        for st in res.cloud_stats:
+            table.add_row(st.stem, f"{st.with_depth:,}", f"{st.photometric:,}", f"{st.geometric:,}", str(st.neighbours))
+        console.print(table)
     console.print(f"{len(res.cloud_stats)} views: {t['with_depth']:,} pixels with depth; photometric filter "
                   f"(conf >= {cfg.prob}) kept {t['photometric']:,}; geometric filter (eta {cfg.eta} px, "
                   f">= {cfg.views} views) kept {t['geometric']:,}", highlight=False)

@@ -119,6 +119,8 @@ class FusedCloud:
     pixel_index: np.ndarray | None = None
     map_loads: int = 0
     """Depth maps read (each view once when the cache holds all neighbours of consecutive views)."""
+    peak_maps: int = 0
+    """Most depth maps held in memory at once (bounded by the cache size, whatever the view count)."""
 
     @property
     def num_points(self) -> int:
@@ -210,6 +212,7 @@ class _MapCache:
         self.items, self.prob, self.device, self.size = items, prob, device, max(1, size)
         self._maps: OrderedDict[str, _Maps] = OrderedDict()
         self.loads = 0
+        self.peak = 0  # most maps held at once
 
     def get(self, stem: str) -> _Maps:
         if stem in self._maps:
@@ -223,6 +226,7 @@ class _MapCache:
         self._maps[stem] = maps
         while len(self._maps) > self.size:
             self._maps.popitem(last=False)
+        self.peak = max(self.peak, len(self._maps))
         return maps
 
 
@@ -497,7 +501,7 @@ def fuse_views(items: Sequence[FuseInput], config: FuseConfig = FuseConfig(),
     view_index = np.repeat(np.arange(len(pix_parts), dtype=np.int32), [len(p) for p in pix_parts])
     pixel_index = np.concatenate(pix_parts) if pix_parts else np.zeros(0, np.int64)
     return FusedCloud(cat(xyz_parts, np.float32), cat(rgb_parts, np.uint8), cat(nrm_parts, np.float32),
-                      stats, time.perf_counter() - t0, view_index, pixel_index, cache.loads)
+                      stats, time.perf_counter() - t0, view_index, pixel_index, cache.loads, cache.peak)
 
 
 PLY_PROPERTIES = ("x", "y", "z", "nx", "ny", "nz", "red", "green", "blue")

@@ -288,6 +288,21 @@ def test_bounded_cache_gives_same_cloud():
     assert big.num_points == small.num_points and np.array_equal(big.xyz, small.xyz)
     assert big.map_loads == 6  # each map read once
     assert 6 < small.map_loads <= 6 * 3  # the cache (raised to neighbours + 1 = 3) had to evict
+    assert small.peak_maps == 3
+
+
+def test_memory_does_not_grow_with_views():
+    """Twice the views, same neighbours per view: the same number of maps in memory at once."""
+    peaks = []
+    for n in (6, 12):
+        items = analytic_inputs(n)
+        for it in items:
+            i = int(it.stem[1:])
+            it.neighbours = [f"v{(i + k) % n:02d}" for k in (1, 2, 3)]
+        cloud = fuse_views(items, FuseConfig(views=2, cache_maps=4), DEVICE)
+        assert cloud.map_loads >= n
+        peaks.append(cloud.peak_maps)
+    assert peaks == [4, 4]
 
 
 def test_cache_friendly_order():
@@ -390,9 +405,10 @@ def test_cli_fuse_and_missing_file_error(tmp_path, monkeypatch, capsys):
         out = capsys.readouterr()
         return SimpleNamespace(returncode=code, stdout=out.out, stderr=out.err)
 
-    r = run("fuse", "--eta", "0.12", "--views", "2", "--device", "cpu")
+    r = run("fuse", "--eta", "0.12", "--views", "2", "--device", "cpu", "--per-view")
     assert r.returncode == 0, r.stderr
     assert "photometric" in r.stdout and "geometric" in r.stdout and "fused.ply" in r.stdout
+    assert all(f"img__v{i:02d}" in r.stdout for i in range(6))  # the per-view table
     info = json.loads((ws / "fused.json").read_text())
     assert info["config"]["views"] == 2 and info["points"] == info["totals"]["geometric"] > 0
     # a missing confidence map: one clear line, exit 2, and the old PLY is left as it was
