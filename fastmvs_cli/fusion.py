@@ -580,6 +580,18 @@ def scene_inputs(scene, depth_dir: Path, neighbours: dict[str, list[str]]) -> li
     return items
 
 
+def check_depth_camera(cam: DepthCamera, view, path: Path) -> None:
+    """The depth map's camera must be the view's network camera scaled (the same --max-size and
+    --upscale as the depth stage), or colours would come from the wrong pixels."""
+    K, Kv = np.asarray(cam.K), np.asarray(view.camera.K)
+    f = K[0, 0] / Kv[0, 0]
+    expect = geometry.scale_intrinsics(Kv, f, K[1, 1] / Kv[1, 1])
+    if not np.allclose(K[:2, 2], expect[:2, 2], rtol=0, atol=0.05 + 1e-4 * abs(K[:2, 2]).max()):
+        raise FusionError(
+            f"{path}: this depth map was made for another network size than the scene gives now "
+            f"({view.camera.width}x{view.camera.height}); pass the --max-size/--upscale used for `fastmvs depth`")
+
+
 def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = None,
              device: str | torch.device | None = "auto", view_config: ViewConfig = ViewConfig(),
              views: Sequence[str] | None = None, neighbours: dict[str, list[str]] | None = None,
@@ -599,6 +611,11 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
     nbs = neighbour_stems(scene, config, view_config) if neighbours is None else neighbours
     items = scene_inputs(scene, depth_dir, nbs)
     refs = None if views is None else [stem_of(str(v)) for v in views]
+    used = set(refs if refs is not None else [it.stem for it in items])
+    used |= {n for s in list(used) for n in nbs.get(s, [])}
+    for it, v in zip(items, scene.views):
+        if it.stem in used:
+            check_depth_camera(read_cam_txt(it.camera), v, it.camera)
     cloud = fuse_views(items, config, device, refs=refs, progress=progress)
     if cloud.num_points == 0:
         raise FusionError(f"no point passed the filters (prob={config.prob}, eta={config.eta}, "

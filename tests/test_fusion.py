@@ -411,6 +411,9 @@ def test_cli_fuse_and_missing_file_error(tmp_path, monkeypatch, capsys):
     assert all(f"img__v{i:02d}" in r.stdout for i in range(6))  # the per-view table
     info = json.loads((ws / "fused.json").read_text())
     assert info["config"]["views"] == 2 and info["points"] == info["totals"]["geometric"] > 0
+    r = run("export", "--device", "cpu", "--to", str(tmp_path / "dense"))
+    assert r.returncode == 0, r.stderr
+    assert len(list((tmp_path / "dense" / "stereo" / "depth_maps" / "img").glob("*.geometric.bin"))) == 6
     # a missing confidence map: one clear line, exit 2, and the old PLY is left as it was
     before = (ws / "fused.ply").read_bytes()
     (ws / "depth" / "img__v03.conf.pfm").unlink()
@@ -532,3 +535,15 @@ def test_view_colour_reduced_jpeg_matches_network_image(tmp_path):
         # a one-pixel misalignment would be far larger on DTU's textures
         shifted = np.abs(ours[:, 1:] - plain[:, :-1]).mean()
         assert shifted > 3 * diff.mean(), (shifted, diff.mean())
+
+
+def test_depth_maps_of_another_network_size_are_refused(tmp_path):
+    from fastmvs_cli.config import SceneConfig
+    from fastmvs_cli.fusion import run_fuse
+    from fastmvs_cli.scene import load_scene
+
+    _, ws = analytic_project(tmp_path / "proj")
+    other = load_scene(tmp_path / "proj", config=SceneConfig(max_size=128))  # 128x64 instead of 192x128
+    with pytest.raises(FusionError, match=r"_cam\.txt: this depth map was made for another network size.*--max-size"):
+        run_fuse(other, FuseConfig(views=2), device=DEVICE)
+    assert not (ws / "fused.ply").exists()
