@@ -97,7 +97,12 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
         done[0] += 1
         tell("fuse", done[0], n_views, stats.stem if hasattr(stats, "stem") else "")
 
-    fused = run_fuse(scene, fuse_config, ws, device=device, view_config=view_config, progress=fuse_progress)
+    # Check each view against exactly the sources its depth map was computed with (unless
+    # --check-views asks for the K best-scored views instead).
+    neighbours = None if fuse_config.check_views is not None else {
+        depth_io.stem_of(p.ref.name): [depth_io.stem_of(v.name) for v, _ in p.sources] for p in plans}
+    fused = run_fuse(scene, fuse_config, ws, device=device, view_config=view_config, neighbours=neighbours,
+                     progress=fuse_progress)
     seconds["fuse"] = time.perf_counter() - t
     res = ReconstructResult(ws, fused.path, len(plans), len(todo), skipped, int(fused.totals["geometric"]),
                             seconds, per_view, str(device), fused.totals,
