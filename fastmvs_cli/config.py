@@ -114,11 +114,11 @@ OFFICIAL_SETTINGS = ModelSettings(input_norm="raw", bn_mode="eval", train_num_de
 class NetworkTuning:
     """Memory/speed knobs of the network's implementation (results do not depend on them)."""
 
-    cost_chunk_points: int = 40_000
-    """Samples (1/8-grid pixels x depths) warped at once while accumulating the cost-volume
-    variance; small enough for the running sums to stay in cache."""
-    gn_chunk_points: int = 20_480
-    """Pixels of the 1/2-resolution map handled at once in the Gauss-Newton step."""
+    cost_chunk_points: int = 160_000
+    """Samples (source views x 1/8-grid pixels x depths) fetched at once while accumulating the
+    cost-volume variance; small enough for the running sums to stay in cache."""
+    gn_chunk_points: int = 10_240
+    """Pixels of the 1/2-resolution map handled at once (per source view) in the Gauss-Newton step."""
     bn_eps: float = 1e-5
     """BatchNorm epsilon (PyTorch's default, as in the official checkpoint)."""
     gn_eps: float = 1e-6

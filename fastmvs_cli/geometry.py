@@ -150,11 +150,12 @@ def padded_coords(uv: torch.Tensor, h: int, w: int, pad: int = SAMPLE_PAD):
     fx [B, N], fy [B, N], Wp).
     """
     hp, wp = h + 2 * pad, w + 2 * pad
-    x = torch.nan_to_num(uv[:, 0] + (pad - 0.5), nan=0.0, posinf=0.0, neginf=0.0).clamp(1.0, wp - 3.0)
-    y = torch.nan_to_num(uv[:, 1] + (pad - 0.5), nan=0.0, posinf=0.0, neginf=0.0).clamp(1.0, hp - 3.0)
+    xy = torch.nan_to_num(uv + (pad - 0.5), nan=0.0, posinf=0.0, neginf=0.0)
+    x = xy[:, 0].clamp(1.0, wp - 3.0)
+    y = xy[:, 1].clamp(1.0, hp - 3.0)
     x0, y0 = x.floor(), y.floor()
     base = (torch.arange(uv.shape[0], device=uv.device) * (hp * wp)).view(-1, 1)
-    index = base + y0.long() * wp + x0.long()
+    index = y0.long() * wp + x0.long() + base
     return index, x - x0, y - y0, wp
 
 
@@ -166,10 +167,9 @@ def bilinear_taps(uv: torch.Tensor, h: int, w: int, pad: int = SAMPLE_PAD) -> tu
     """
     index, fx, fy, wp = padded_coords(uv, h, w, pad)
     offsets = torch.tensor([0, 1, wp, wp + 1], device=uv.device)
-    wx = torch.stack([1 - fx, fx], -1)                                    # [B, N, 2]
-    wy = torch.stack([1 - fy, fy], -1)
-    weight = (wy.unsqueeze(-1) * wx.unsqueeze(-2)).reshape(-1, 4)        # (y0x0, y0x1, y1x0, y1x1)
-    return (index.reshape(-1, 1) + offsets), weight
+    gx, gy = 1 - fx, 1 - fy
+    weight = torch.stack([gy * gx, gy * fx, fy * gx, fy * fx], -1).reshape(-1, 4)   # (y0x0, y0x1, y1x0, y1x1)
+    return index.reshape(-1, 1) + offsets, weight
 
 
 def sample_hwc(image_hwc: torch.Tensor, uv: torch.Tensor, padded: bool = False, pad: int = SAMPLE_PAD) -> torch.Tensor:

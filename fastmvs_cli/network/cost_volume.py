@@ -7,7 +7,9 @@ j = 0..W/8-1. Each sample is back-projected at every depth hypothesis d_k
 the source features are sampled bilinearly (zero padding; geometry.sample_hwc, the convention of
 geometry.sample). The reference view uses its own features at the sample pixels. The cost is the
 variance over all V views, ``mean(f^2) - mean(f)^2``, accumulated view by view as a running sum
-and sum of squares, depth chunk by depth chunk: no tensor ever holds every view at every depth.
+and sum of squares, depth chunk by depth chunk: no tensor ever holds every view at every depth
+(one gather fetches the S source views of a chunk of ~chunk_points samples, then the sums take
+them one view at a time).
 
 Features are read channels-last and the cost volume is produced channels-last
 (memory [B, D, h, w, C], shape [B, C, D, h, w]), the layout the 3D convolutions run fastest in.
@@ -16,8 +18,10 @@ Features are read channels-last and the cost volume is produced channels-last
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
-from fastmvs_cli.geometry import pad_hwc, pixel_grid, project_normalized, sample_hwc, transform, transform_inverse
+from fastmvs_cli.geometry import bilinear_taps, pad_hwc, pixel_grid, project_normalized, transform, transform_inverse
+from fastmvs_cli.network.parallel import map_chunks
 
 
 def sparse_grid_uv(h4: int, w4: int, device=None, dtype=torch.float32) -> torch.Tensor:
@@ -29,13 +33,14 @@ def sparse_grid_uv(h4: int, w4: int, device=None, dtype=torch.float32) -> torch.
 
 def variance_cost_volume(feat_ref: torch.Tensor, feat_src: torch.Tensor, K: torch.Tensor,
                          cam_from_world: torch.Tensor, depth_values: torch.Tensor,
-                         chunk_points: int = 40_000) -> torch.Tensor:
+                         chunk_points: int = 160_000, workers: int | None = None) -> torch.Tensor:
     """Variance cost volume on the 1/8 grid.
 
     feat_ref: [B, C, h4, w4] reference features (1/4 res); feat_src: [B, S, C, h4, w4] (any memory
     layout; channels-last avoids a copy); K: [B, V, 3, 3] at 1/4 resolution (V = S + 1, reference
     first); cam_from_world: [B, V, 4, 4]; depth_values: [B, D]; chunk_points: samples (pixels x
-    depths) warped at once.
+    depths) warped at once; workers: threads sharing the chunks (network/parallel.py; default
+    torch's thread count on CPU, 1 on CUDA).
     -> cost [B, C, D, h4 // 2, w4 // 2] in channels_last_3d memory.
     """
     b, c, h4, w4 = feat_ref.shape
@@ -46,27 +51,44 @@ def variance_cost_volume(feat_ref: torch.Tensor, feat_src: torch.Tensor, K: torc
     d = depth_values.shape[1]
     rays = torch.linalg.inv(K[:, 0]) @ sparse_grid_uv(h4, w4, feat_ref.device, K.dtype)  # [B, 3, N]
     f_ref = feat_ref[:, :, ::2, ::2].permute(0, 2, 3, 1).reshape(b, 1, n, c)         # [B, 1, N, C]
-    src_tab = [pad_hwc(feat_src[:, i].permute(0, 2, 3, 1)) for i in range(s)]         # [B, h4+2p, w4+2p, C]
+    # every source's zero-padded channels-last map in one table (rows of [B, S, h4+2p, w4+2p])
+    table = pad_hwc(feat_src.permute(0, 1, 3, 4, 2).reshape(b * s, h4, w4, c)).reshape(-1, c)
+    cam_src = cam_from_world[:, 1:].reshape(b * s, 4, 4)
+    K_src = K[:, 1:].reshape(b * s, 3, 3)
     cost = feat_ref.new_empty(b, d, n, c)                                              # channels-last volume
-    grad = torch.is_grad_enabled()
-    depth_chunk = max(1, chunk_points // n)
-    for d0 in range(0, d, depth_chunk):
+    workers = 1 if feat_ref.device.type != "cpu" else workers
+    grad = torch.is_grad_enabled() and (feat_ref.requires_grad or feat_src.requires_grad)
+    depth_chunk = max(1, chunk_points // (n * s))  # S * Dc * N samples per gather
+
+    def chunk(d0: int) -> None:
         d1 = min(d, d0 + depth_chunk)
         dc = d1 - d0
         xyz_ref = (rays.unsqueeze(2) * depth_values[:, d0:d1].view(b, 1, dc, 1)).view(b, 3, dc * n)
-        xyz_world = transform_inverse(cam_from_world[:, 0], xyz_ref)                   # [B, 3, Dc*N]
-        acc = f_ref.expand(b, dc, n, c).clone()        # running sum            [B, Dc, N, C]
-        acc_sq = acc * acc                             # running sum of squares
-        for i in range(s):
-            uv = project_normalized(transform(cam_from_world[:, i + 1], xyz_world), K[:, i + 1])
-            f = sample_hwc(src_tab[i], uv.to(feat_ref.dtype), padded=True).view(b, dc, n, c)
-            if grad and (acc.requires_grad or f.requires_grad):
-                acc, acc_sq = acc + f, acc_sq + f * f
+        xyz_world = transform_inverse(cam_from_world[:, 0], xyz_ref)                   # [B, 3, M]
+        xyz_world = xyz_world.unsqueeze(1).expand(b, s, 3, dc * n).reshape(b * s, 3, dc * n)
+        uv = project_normalized(transform(cam_src, xyz_world), K_src)                 # [B*S, 2, M]
+        index, weight = bilinear_taps(uv.to(feat_ref.dtype), h4, w4)                  # [B*S*M, 4]
+        fetched = F.embedding_bag(index, table, per_sample_weights=weight, mode="sum").view(b, s, dc, n, c)
+        acc = f_ref.expand(b, dc, n, c)                # running sum and sum of squares [B, Dc, N, C]
+        acc_sq = None
+        for i in range(s):                             # view by view
+            f = fetched[:, i]
+            if grad:
+                acc_sq = (acc * acc if acc_sq is None else acc_sq) + f * f
+                acc = acc + f
+            elif acc_sq is None:
+                acc_sq = torch.addcmul(acc * acc, f, f)
+                acc = f + acc
             else:
-                acc.add_(f)
                 acc_sq.addcmul_(f, f)
-            del f
-        mean = acc.div_(v) if not acc.requires_grad else acc / v
-        cost[:, d0:d1] = acc_sq / v - mean * mean
-        del acc, acc_sq, mean
+                acc.add_(f)
+        del fetched, f
+        if grad:
+            mean = acc / v
+            cost[:, d0:d1] = acc_sq / v - mean * mean
+        else:
+            mean = acc.div_(v)
+            torch.addcmul(acc_sq.div_(v), mean, mean, value=-1, out=cost[:, d0:d1])
+
+    map_chunks(chunk, range(0, d, depth_chunk), workers)
     return cost.view(b, d, h8, w8, c).permute(0, 4, 1, 2, 3)

@@ -35,6 +35,7 @@ from fastmvs_cli.network.cost_volume import variance_cost_volume
 from fastmvs_cli.network.features import FeatureNet
 from fastmvs_cli.network.gauss_newton import gauss_newton_step, gn_feature_map
 from fastmvs_cli.network.layers import set_batch_stats
+from fastmvs_cli.network.parallel import map_chunks
 from fastmvs_cli.network.propagation import PropagationNet, propagate, soft_argmax, two_bin_confidence
 from fastmvs_cli.network.regularizer import CostRegularizer
 
@@ -144,24 +145,37 @@ class FastMVSNet(nn.Module):
 
         With running BatchNorm statistics the images go through one at a time (lower peak memory,
         same result); with batch statistics (bn_mode 'train', or training) all B*V images form one
-        batch, as in the reference.
+        batch, as in the reference. At inference on CPU the (image, net) jobs are shared out among
+        worker threads (network/parallel.py).
         """
         b, v, _, h, w = images.shape
-        flat = images.reshape(b * v, 3, h, w)
+        n = b * v
+        flat = images.reshape(n, 3, h, w)
         one_by_one = not self.training and self.settings.bn_mode == "eval"
-        groups = [flat[i:i + 1] for i in range(b * v)] if one_by_one else [flat]
-        coarse, g1, g2 = [], [], []
-        with self._autocast(images.device):
-            for x in groups:
-                x = self.normalize(x).contiguous(memory_format=torch.channels_last)
-                coarse.append(self.coarse_img_conv(x, need_conv1=False)[1].float())
-                c1, c2 = self.flow_img_conv(x)
-                g1.append(c1.float())
-                g2.append(c2.float())
-        def unflat(ts):  # [N, C, h, w] pieces (B*V images in all) -> [B, V, C, h, w], channels-last
-            t = torch.cat(ts, 0) if len(ts) > 1 else ts[0]
-            return _stack_views(list(t.view(b, v, *t.shape[1:]).unbind(1)))
-        return FeatureSet(unflat(coarse), unflat(g1), unflat(g2))
+        groups = [(i, i + 1) for i in range(n)] if one_by_one else [(0, n)]
+        # outputs written in place, channels-last: [B*V, h, w, C] buffers seen as [B, V, C, h, w]
+        dtype = torch.float32
+        bufs = {"coarse": images.new_empty(n, h // 4, w // 4, 32, dtype=dtype),
+                "gn_conv1": images.new_empty(n, h // 2, w // 2, 16, dtype=dtype),
+                "gn_conv2": images.new_empty(n, h // 4, w // 4, 32, dtype=dtype)}
+
+        def job(item):
+            net_name, (i0, i1) = item
+            with self._autocast(images.device):
+                x = self.normalize(flat[i0:i1]).contiguous(memory_format=torch.channels_last)
+                if net_name == "coarse":
+                    bufs["coarse"][i0:i1] = self.coarse_img_conv(x, need_conv1=False)[1].permute(0, 2, 3, 1)
+                else:
+                    c1, c2 = self.flow_img_conv(x)
+                    bufs["gn_conv1"][i0:i1] = c1.permute(0, 2, 3, 1)
+                    bufs["gn_conv2"][i0:i1] = c2.permute(0, 2, 3, 1)
+
+        workers = None if images.device.type == "cpu" else 1
+        map_chunks(job, [(net, g) for g in groups for net in ("coarse", "flow")], workers)
+
+        def unflat(t):  # [B*V, h, w, C] -> [B, V, C, h, w] view
+            return t.view(b, v, *t.shape[1:]).permute(0, 1, 4, 2, 3)
+        return FeatureSet(unflat(bufs["coarse"]), unflat(bufs["gn_conv1"]), unflat(bufs["gn_conv2"]))
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
                 depth_values: torch.Tensor) -> dict[str, torch.Tensor]:

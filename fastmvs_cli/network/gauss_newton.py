@@ -25,8 +25,9 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from fastmvs_cli.geometry import (pad_hwc, padded_coords, pixel_grid, project_normalized, sample_hwc, transform,
-                                  transform_inverse)
+from fastmvs_cli.geometry import (SAMPLE_PAD, bilinear_taps, pad_hwc, padded_coords, pixel_grid, project_normalized,
+                                  transform, transform_inverse)
+from fastmvs_cli.network.parallel import map_chunks
 
 
 def gn_feature_map(conv1: torch.Tensor, conv2: torch.Tensor) -> torch.Tensor:
@@ -36,104 +37,131 @@ def gn_feature_map(conv1: torch.Tensor, conv2: torch.Tensor) -> torch.Tensor:
     return torch.cat([conv1.permute(0, 2, 3, 1), up.permute(0, 2, 3, 1)], -1)
 
 
-# The 4x4 stencil around (x0, y0) of a bilinear sample and its central differences: (dy, dx) in
-# -1..2 x -1..2 (row-major); the 4 corners always get weight 0 and are left out.
-_STENCIL = [(dy, dx) for dy in (-1, 0, 1, 2) for dx in (-1, 0, 1, 2)]
-_J_KEEP = [k for k, (dy, dx) in enumerate(_STENCIL) if dy in (0, 1) or dx in (0, 1)]
+# The 12 taps of the Jacobian stencil around (x0, y0): (dy, dx) in -1..2 x -1..2 without the 4
+# corners (which always get weight 0).
+_J_TAPS = [(dy, dx) for dy in (-1, 0, 1, 2) for dx in (-1, 0, 1, 2) if dy in (0, 1) or dx in (0, 1)]
 
 
-def jacobian_taps(uv: torch.Tensor, duv: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
+def jacobian_taps(uv: torch.Tensor, duv: torch.Tensor, h: int, w: int, coords=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Taps of J = dF/du * du/dd + dF/dv * dv/dd with central differences of bilinear samples.
 
     (F(u+1, v) - F(u-1, v)) / 2 is a bilinear sample's weights shifted by +-1 column: along u the
     columns x0-1, x0, x0+1, x0+2 get (-(1-fx), -fx, 1-fx, fx) / 2 on rows y0, y0+1 ((1-fy), fy);
     along v the same with rows and columns swapped. uv, duv: [B, 2, N] (pixels, pixels per unit
     depth) -> (index [B*N, 12] into the padded table of geometry.pad_hwc, weight [B*N, 12]).
+    coords: geometry.padded_coords(uv, h, w) when already computed.
     """
-    index, fx, fy, wp = padded_coords(uv, h, w)
-    ax = torch.stack([1 - fx, fx], -1)                            # [B, N, 2] bilinear column weights
-    ay = torch.stack([1 - fy, fy], -1)
-    zx, zy = torch.zeros_like(ax[..., :1]), torch.zeros_like(ay[..., :1])
-    diff_x = torch.cat([-ax, ax], -1) * 0.5                       # columns -1..2 of d/du
-    diff_y = torch.cat([-ay, ay], -1) * 0.5                       # rows -1..2 of d/dv
-    bil_x = torch.cat([zx, ax, zx], -1)                           # columns -1..2 of the plain sample
-    bil_y = torch.cat([zy, ay, zy], -1)
-    du, dv = duv[:, 0, :, None, None], duv[:, 1, :, None, None]
-    weight = (du * bil_y.unsqueeze(-1)) * diff_x.unsqueeze(-2) + (dv * diff_y.unsqueeze(-1)) * bil_x.unsqueeze(-2)
-    keep = torch.tensor(_J_KEEP, device=uv.device)
-    offsets = torch.tensor([dy * wp + dx for dy, dx in _STENCIL], device=uv.device)[keep]
-    weight = weight.reshape(-1, 16).index_select(1, keep)
-    return index.reshape(-1, 1) + offsets, weight
+    index, fx, fy, wp = padded_coords(uv, h, w) if coords is None else coords
+    gx, gy = 1 - fx, 1 - fy
+    hu, hv = duv[:, 0] * 0.5, duv[:, 1] * 0.5
+    # d/du: rows y0, y0+1 weighted (1-fy, fy), columns x0-1..x0+2 weighted (-(1-fx), -fx, 1-fx, fx)
+    ru = {0: hu * gy, 1: hu * fy}
+    cu = {-1: -gx, 0: -fx, 1: gx, 2: fx}
+    # d/dv: columns x0, x0+1 weighted (1-fx, fx), rows y0-1..y0+2 weighted (-(1-fy), -fy, 1-fy, fy)
+    cv = {0: hv * gx, 1: hv * fx}
+    rv = {-1: -gy, 0: -fy, 1: gy, 2: fy}
+    weights = []
+    for dy, dx in _J_TAPS:
+        wt = ru[dy] * cu[dx] if dy in ru else None
+        if dx in cv:
+            wt = cv[dx] * rv[dy] if wt is None else torch.addcmul(wt, cv[dx], rv[dy])
+        weights.append(wt)
+    offsets = torch.tensor([dy * wp + dx for dy, dx in _J_TAPS], device=uv.device)
+    return index.reshape(-1, 1) + offsets, torch.stack(weights, -1).reshape(-1, len(_J_TAPS))
 
 
 def _projection(rays: torch.Tensor, depth: torch.Tensor, cam_ref: torch.Tensor, cam_src: torch.Tensor,
                 K_src: torch.Tensor, derivative: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Project reference pixels at ``depth`` into a source view.
+    """Project reference pixels at ``depth`` into all S source views.
 
-    rays: [B, 3, N] = K_ref^-1 (u, v, 1); depth: [B, 1, N]; cam_*: [B, 4, 4]; K_src: [B, 3, 3]
-    -> (uv [B, 2, N], d uv / d depth [B, 2, N] or None).
+    rays: [B, 3, N] = K_ref^-1 (u, v, 1); depth: [B, 1, N]; cam_ref: [B, 4, 4]; cam_src: [B, S, 4, 4];
+    K_src: [B, S, 3, 3] -> (uv [B*S, 2, N], d uv / d depth [B*S, 2, N] or None).
     """
-    xyz = transform(cam_src, transform_inverse(cam_ref, rays * depth))          # [B, 3, N]
-    uv = project_normalized(xyz, K_src)
+    b, s = cam_src.shape[:2]
+    n = rays.shape[-1]
+    world = transform_inverse(cam_ref, rays * depth)                            # [B, 3, N]
+    world = world.unsqueeze(1).expand(b, s, 3, n).reshape(b * s, 3, n)
+    xyz = transform(cam_src.reshape(b * s, 4, 4), world)                        # [B*S, 3, N]
+    Ks = K_src.reshape(b * s, 3, 3)
+    uv = project_normalized(xyz, Ks)
     if not derivative:
         return uv, None
-    a = cam_src[:, :3, :3] @ (torch.linalg.inv(cam_ref[:, :3, :3]) @ rays)      # d xyz / d depth
+    src_from_ref_rot = cam_src[:, :, :3, :3] @ torch.linalg.inv(cam_ref[:, :3, :3]).unsqueeze(1)   # [B, S, 3, 3]
+    a = (src_from_ref_rot @ rays.unsqueeze(1)).reshape(b * s, 3, n)           # d xyz / d depth
     z = xyz[:, 2:3].clamp(min=1e-6)
     dn = (a[:, :2] * z - xyz[:, :2] * a[:, 2:3]) / (z * z)                      # d (x/z, y/z) / d depth
-    return uv, K_src[:, :2, :2] @ dn
+    return uv, Ks[:, :2, :2] @ dn
+
+
+def padded_source(src_feats, i: int, pad: int = SAMPLE_PAD) -> torch.Tensor:
+    """Source view i's zero-padded channels-last features [B, h + 2 pad, w + 2 pad, C].
+
+    src_feats: [B, S, h, w, C], or a sequence of S tensors [B, h, w, C] or callables returning
+    them (called each time a view's table is needed, so only one view's table exists at a time)."""
+    if isinstance(src_feats, torch.Tensor):
+        return pad_hwc(src_feats[:, i], pad)
+    f = src_feats[i]
+    return pad_hwc(f() if callable(f) else f, pad)
 
 
 def gauss_newton_step(depth: torch.Tensor, feat_ref: torch.Tensor, src_feats, K: torch.Tensor,
-                      cam_from_world: torch.Tensor, chunk_points: int = 20_480, eps: float = 1e-6) -> torch.Tensor:
+                      cam_from_world: torch.Tensor, chunk_points: int = 10_240, eps: float = 1e-6,
+                      workers: int | None = None) -> torch.Tensor:
     """Refine depth by one Gauss-Newton step.
 
-    depth: [B, 1, h, w]; feat_ref: channels-last [B, h, w, C]; src_feats: sequence of S callables
-    (or tensors) giving each source's channels-last features [B, h, w, C], evaluated one view at a
-    time to save memory; K: [B, V, 3, 3] at this resolution (V = S + 1, reference first);
-    cam_from_world: [B, V, 4, 4]; chunk_points: pixels handled at once. -> refined depth [B, 1, h, w].
+    depth: [B, 1, h, w]; feat_ref: channels-last [B, h, w, C]; src_feats: the S source views'
+    channels-last features (see padded_source); K: [B, V, 3, 3] at this resolution (V = S + 1,
+    reference first); cam_from_world: [B, V, 4, 4]; chunk_points: pixels handled at once;
+    workers: threads sharing the chunks (network/parallel.py; default torch's thread count on CPU,
+    1 on CUDA). -> refined depth [B, 1, h, w].
     """
     b, h, w, c = feat_ref.shape
-    s = len(src_feats)
+    s = src_feats.shape[1] if isinstance(src_feats, torch.Tensor) else len(src_feats)
     rays = torch.linalg.inv(K[:, 0]) @ pixel_grid(h, w, depth.device, K.dtype)    # [B, 3, h*w]
     d = depth.to(K.dtype).reshape(b, 1, h * w)
-    f0 = feat_ref.reshape(b, h * w, c)
+    f0 = feat_ref.reshape(b, h * w, c).float()
     row_chunk = max(1, chunk_points // w)
     rows = [(r0 * w, min(h, r0 + row_chunk) * w) for r0 in range(0, h, row_chunk)]
     cam_ref = cam_from_world[:, 0]
+    workers = 1 if depth.device.type != "cpu" else workers
 
-    def feats(i):
-        return src_feats[i]() if callable(src_feats[i]) else src_feats[i]
+    def residual_and_jacobian(i: int, depth_now: torch.Tensor, jacobian: bool):
+        """Per row chunk of view i: (sum_c J r, sum_c J J, sum_c |r|) or (sum_c |r|,), each [B, n]."""
+        table = padded_source(src_feats, i)                                      # [B, hp, wp, C]
+        flat = table.reshape(-1, c)
+        cam, Ks = cam_from_world[:, i + 1:i + 2], K[:, i + 1:i + 2]
 
-    # Pass 1: residual, Jacobian and the sums of J r, J J and |r| at the current depth.
-    tables = []
-    acc: list[list[torch.Tensor | None]] = [[None, None, None] for _ in rows]
+        def fetch(index, weight, n):  # -> [B, n, C]
+            out = F.embedding_bag(index, flat, per_sample_weights=weight.to(flat.dtype), mode="sum")
+            return out.view(b, n, c).float()
+
+        def chunk(rng):
+            n0, n1 = rng
+            uv, duv = _projection(rays[:, :, n0:n1], depth_now[:, :, n0:n1], cam_ref, cam, Ks, jacobian)
+            coords = padded_coords(uv, h, w)
+            r = fetch(*bilinear_taps(uv, h, w), n1 - n0) - f0[:, n0:n1]         # [B, n, C]
+            if not jacobian:
+                return (r.abs().sum(-1),)
+            jac = fetch(*jacobian_taps(uv, duv, h, w, coords), n1 - n0)
+            return (jac * r).sum(-1), (jac * jac).sum(-1), r.abs().sum(-1)
+
+        parts = map_chunks(chunk, rows, workers)
+        return [torch.cat([p[j] for p in parts], 1) for j in range(len(parts[0]))]
+
+    # Pass 1: residual, Jacobian and their sums over channels and views at the current depth,
+    # one source view (and its feature table) at a time.
+    totals = None
     for i in range(s):
-        tab = pad_hwc(feats(i))                                                  # [B, h+2p, w+2p, C]
-        tables.append(tab)
-        flat = tab.reshape(-1, c)
-        for k, (n0, n1) in enumerate(rows):
-            uv, duv = _projection(rays[:, :, n0:n1], d[:, :, n0:n1], cam_ref, cam_from_world[:, i + 1],
-                                  K[:, i + 1], derivative=True)
-            uv = uv.to(tab.dtype)
-            r = sample_hwc(tab, uv, padded=True).float() - f0[:, n0:n1].float()  # [B, n, C]
-            ji, jw = jacobian_taps(uv, duv.to(tab.dtype), h, w)
-            jac = F.embedding_bag(ji, flat, per_sample_weights=jw, mode="sum").view(b, n1 - n0, c).float()
-            new = (torch.linalg.vecdot(jac, r), torch.linalg.vecdot(jac, jac),
-                   r.abs().sum(-1))                            # [B, n] each
-            acc[k] = [t if old is None else old + t for old, t in zip(acc[k], new)]
-            del r, jac
-    jtr, jtj, res_old = (torch.cat([x[j] for x in acc], 1) for j in range(3))   # [B, h*w] each
+        sums = residual_and_jacobian(i, d, True)
+        totals = sums if totals is None else [a + x for a, x in zip(totals, sums)]
+    jtr, jtj, res_old = totals                                                   # [B, h*w] each
     d_new = d.squeeze(1).float() - jtr / (jtj + eps)
 
     # Pass 2: summed |r| at the updated depth; keep the update where it is smaller.
-    res_new = torch.zeros_like(res_old)
     dn = d_new.detach().to(K.dtype).unsqueeze(1)
+    res_new = None
     for i in range(s):
-        for n0, n1 in rows:
-            uv, _ = _projection(rays[:, :, n0:n1], dn[:, :, n0:n1], cam_ref, cam_from_world[:, i + 1],
-                                K[:, i + 1], derivative=False)
-            r = sample_hwc(tables[i], uv.to(tables[i].dtype), padded=True).float() - f0[:, n0:n1].float()
-            res_new[:, n0:n1] += r.abs().sum(-1)
-    del tables
+        (l1,) = residual_and_jacobian(i, dn, False)
+        res_new = l1 if res_new is None else res_new + l1
     keep = res_new < res_old
     return torch.where(keep, d_new, d.squeeze(1).float()).view(b, 1, h, w).to(depth.dtype)

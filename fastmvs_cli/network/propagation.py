@@ -28,7 +28,7 @@ def two_bin_confidence(prob: torch.Tensor, depth: torch.Tensor, depth_values: to
     """
     d = prob.shape[1]
     d_min = depth_values[:, :1].view(-1, 1, 1, 1)
-    interval = (depth_values[:, 1:2] - depth_values[:, :1]).view(-1, 1, 1, 1) if d > 1 else torch.ones_like(d_min)
+    interval = ((depth_values[:, -1:] - depth_values[:, :1]) / (d - 1)).view(-1, 1, 1, 1) if d > 1 else torch.ones_like(d_min)
     idx = ((depth - d_min) / interval).detach()
     lo = idx.floor().long().clamp(0, d - 1)
     hi = idx.ceil().long().clamp(0, d - 1)
