@@ -56,7 +56,8 @@ def fastmvs_loss(outputs: dict[str, torch.Tensor], depth_gt: torch.Tensor, depth
     [B, 1, H/2, W/2], ``coarse_depth`` [B, 1, H/8, W/8]); depth_gt: [B, 1, H, W]; depth_values: [B, D].
     stage 1: propagated term only; stage 2: propagated + lambda * refined.
     Returns (loss, parts) where parts holds floats: ``loss``, ``prop``, ``refined`` (when computed),
-    ``coarse`` (monitor only, never in the loss) and ``valid`` (share of valid 1/4-grid pixels).
+    ``coarse`` and ``gn_input`` (the propagated depth nearest-upsampled to the refined size: what
+    the Gauss-Newton step starts from) as monitors, never in the loss, and ``valid`` (share of valid 1/4-grid pixels).
     """
     prop, n_prop = interval_l1(outputs["propagated_depth"], depth_gt, depth_values)
     loss = prop
@@ -65,10 +66,15 @@ def fastmvs_loss(outputs: dict[str, torch.Tensor], depth_gt: torch.Tensor, depth
         ref, _ = interval_l1(outputs["refined_depth"], depth_gt, depth_values)
         loss = loss + loss_lambda * ref
         parts["refined"] = float(ref.detach())
-    if "coarse_depth" in outputs:
-        with torch.no_grad():
+    with torch.no_grad():
+        if "coarse_depth" in outputs:
             c, _ = interval_l1(outputs["coarse_depth"].detach(), depth_gt, depth_values)
-        parts["coarse"] = float(c)
+            parts["coarse"] = float(c)
+        if "refined_depth" in outputs:  # the Gauss-Newton input (propagated, nearest x2): does GN help?
+            up = F.interpolate(outputs["propagated_depth"].detach(), size=outputs["refined_depth"].shape[-2:],
+                               mode="nearest")
+            g, _ = interval_l1(up, depth_gt, depth_values)
+            parts["gn_input"] = float(g)
     p = outputs["propagated_depth"]
     parts["valid"] = n_prop / float(p.shape[0] * p.shape[-1] * p.shape[-2])
     parts["loss"] = float(loss.detach())
