@@ -12,7 +12,7 @@ import torch
 
 from fastmvs_cli.config import ModelSettings, NetworkTuning
 from fastmvs_cli.errors import ViewError
-from fastmvs_cli.geometry import sample, sample_hwc
+from fastmvs_cli.geometry import pad_hwc, sample, sample_hwc
 from fastmvs_cli.network import FastMVSNet, FeatureSet
 from fastmvs_cli.network.cost_volume import variance_cost_volume
 from fastmvs_cli.network.gauss_newton import gauss_newton_step
@@ -152,13 +152,14 @@ def test_gauss_newton_step_moves_towards_true_depth():
     feats = _render_plane_features(K, cams, h, w, max_freq=0.4).permute(0, 1, 3, 4, 2)   # [1, V, h, w, C]
     true = torch.full((1, 1, h, w), Z0)
     start = true + 0.04 * torch.sign(torch.randn(1, 1, h, w, generator=torch.Generator().manual_seed(0)))
-    refined = gauss_newton_step(start, feats[:, 0], list(feats[:, 1:].unbind(1)), K, cams, chunk_points=700)
+    refined = gauss_newton_step(start, feats[:, 0], feats[:, 1:], K, cams, chunk_points=700)
     err0 = (start - true).abs()[0, 0, 4:-4, 4:-4]
     err1 = (refined - true).abs()[0, 0, 4:-4, 4:-4]
     assert (err1 < err0).float().mean() >= 0.9
     assert err1.median() < 0.1 * err0.median()
     # started at the truth it stays there (up to the bilinear interpolation error of the features)
-    again = gauss_newton_step(true, feats[:, 0], list(feats[:, 1:].unbind(1)), K, cams)
+    tables = [pad_hwc(f) for f in feats[:, 1:].unbind(1)]          # the other accepted form
+    again = gauss_newton_step(true, feats[:, 0], tables, K, cams)
     assert ((again - true).abs()[0, 0, 4:-4, 4:-4] < 0.01).float().mean() >= 0.99
 
 

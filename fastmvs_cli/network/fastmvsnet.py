@@ -33,7 +33,7 @@ from fastmvs_cli.errors import ViewError
 from fastmvs_cli.geometry import scale_intrinsics
 from fastmvs_cli.network.cost_volume import variance_cost_volume
 from fastmvs_cli.network.features import FeatureNet
-from fastmvs_cli.network.gauss_newton import gauss_newton_step, gn_feature_map
+from fastmvs_cli.network.gauss_newton import gauss_newton_step, gn_feature_map, gn_table
 from fastmvs_cli.network.layers import set_batch_stats
 from fastmvs_cli.network.parallel import map_chunks
 from fastmvs_cli.network.propagation import PropagationNet, propagate, soft_argmax, two_bin_confidence
@@ -239,7 +239,7 @@ class FastMVSNet(nn.Module):
         # 5. Gauss-Newton refinement (1/2)
         with self._stage("gauss_newton", dev):
             ref_feat = gn_feature_map(features.gn_conv1[:, 0], features.gn_conv2[:, 0])
-            src = [(lambda i=i: gn_feature_map(features.gn_conv1[:, i], features.gn_conv2[:, i])) for i in range(1, v)]
+            src = [(lambda i=i: gn_table(features.gn_conv1[:, i], features.gn_conv2[:, i])) for i in range(1, v)]
             depth_half = F.interpolate(propagated, scale_factor=2, mode="nearest")
             out["refined_depth"] = gauss_newton_step(depth_half, ref_feat, src, scale_intrinsics(K, 0.5),
                                                      cam_from_world, self.tuning.gn_chunk_points, self.tuning.gn_eps)

@@ -37,6 +37,24 @@ def gn_feature_map(conv1: torch.Tensor, conv2: torch.Tensor) -> torch.Tensor:
     return torch.cat([conv1.permute(0, 2, 3, 1), up.permute(0, 2, 3, 1)], -1)
 
 
+def gn_table(conv1: torch.Tensor, conv2: torch.Tensor, pad: int = SAMPLE_PAD) -> torch.Tensor:
+    """gn_feature_map zero-padded by ``pad`` (geometry.pad_hwc), built in place:
+    -> [B, h2 + 2 pad, w2 + 2 pad, 48]."""
+    if torch.is_grad_enabled() and (conv1.requires_grad or conv2.requires_grad):
+        return pad_hwc(gn_feature_map(conv1, conv2), pad)
+    b, c1, h, w = conv1.shape
+    c2 = conv2.shape[1]
+    t = conv1.new_empty(b, h + 2 * pad, w + 2 * pad, c1 + c2)
+    t[:, :pad].zero_()
+    t[:, h + pad:].zero_()
+    t[:, pad:h + pad, :pad].zero_()
+    t[:, pad:h + pad, w + pad:].zero_()
+    inner = t[:, pad:h + pad, pad:w + pad]
+    inner[..., :c1] = conv1.permute(0, 2, 3, 1)
+    inner[..., c1:] = F.interpolate(conv2, size=(h, w), mode="bilinear", align_corners=False).permute(0, 2, 3, 1)
+    return t
+
+
 # The 12 taps of the Jacobian stencil around (x0, y0): (dy, dx) in -1..2 x -1..2 without the 4
 # corners (which always get weight 0).
 _J_TAPS = [(dy, dx) for dy in (-1, 0, 1, 2) for dx in (-1, 0, 1, 2) if dy in (0, 1) or dx in (0, 1)]
@@ -96,12 +114,12 @@ def _projection(rays: torch.Tensor, depth: torch.Tensor, cam_ref: torch.Tensor, 
 def padded_source(src_feats, i: int, pad: int = SAMPLE_PAD) -> torch.Tensor:
     """Source view i's zero-padded channels-last features [B, h + 2 pad, w + 2 pad, C].
 
-    src_feats: [B, S, h, w, C], or a sequence of S tensors [B, h, w, C] or callables returning
-    them (called each time a view's table is needed, so only one view's table exists at a time)."""
+    src_feats: unpadded features [B, S, h, w, C], or a sequence of S padded tables (geometry.pad_hwc
+    / gn_table) or callables returning them (called when the table is first needed)."""
     if isinstance(src_feats, torch.Tensor):
         return pad_hwc(src_feats[:, i], pad)
     f = src_feats[i]
-    return pad_hwc(f() if callable(f) else f, pad)
+    return f() if callable(f) else f
 
 
 def gauss_newton_step(depth: torch.Tensor, feat_ref: torch.Tensor, src_feats, K: torch.Tensor,
@@ -110,7 +128,7 @@ def gauss_newton_step(depth: torch.Tensor, feat_ref: torch.Tensor, src_feats, K:
     """Refine depth by one Gauss-Newton step.
 
     depth: [B, 1, h, w]; feat_ref: channels-last [B, h, w, C]; src_feats: the S source views'
-    channels-last features (see padded_source); K: [B, V, 3, 3] at this resolution (V = S + 1,
+    channels-last features (see padded_source; the S padded tables are kept for the second pass); K: [B, V, 3, 3] at this resolution (V = S + 1,
     reference first); cam_from_world: [B, V, 4, 4]; chunk_points: pixels handled at once;
     workers: threads sharing the chunks (network/parallel.py; default torch's thread count on CPU,
     1 on CUDA). -> refined depth [B, 1, h, w].
@@ -125,10 +143,13 @@ def gauss_newton_step(depth: torch.Tensor, feat_ref: torch.Tensor, src_feats, K:
     cam_ref = cam_from_world[:, 0]
     workers = 1 if depth.device.type != "cpu" else workers
 
+    tables: list[torch.Tensor] = []                # each view's table, made once, kept for pass 2
+
     def residual_and_jacobian(i: int, depth_now: torch.Tensor, jacobian: bool):
         """Per row chunk of view i: (sum_c J r, sum_c J J, sum_c |r|) or (sum_c |r|,), each [B, n]."""
-        table = padded_source(src_feats, i)                                      # [B, hp, wp, C]
-        flat = table.reshape(-1, c)
+        if i == len(tables):
+            tables.append(padded_source(src_feats, i))                          # [B, hp, wp, C]
+        flat = tables[i].reshape(-1, c)
         cam, Ks = cam_from_world[:, i + 1:i + 2], K[:, i + 1:i + 2]
 
         def fetch(index, weight, n):  # -> [B, n, C]
@@ -163,5 +184,6 @@ def gauss_newton_step(depth: torch.Tensor, feat_ref: torch.Tensor, src_feats, K:
     for i in range(s):
         (l1,) = residual_and_jacobian(i, dn, False)
         res_new = l1 if res_new is None else res_new + l1
+    del tables
     keep = res_new < res_old
     return torch.where(keep, d_new, d.squeeze(1).float()).view(b, 1, h, w).to(depth.dtype)
