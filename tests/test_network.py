@@ -15,7 +15,8 @@ from fastmvs_cli.errors import ViewError
 from fastmvs_cli.geometry import pad_hwc, sample, sample_hwc
 from fastmvs_cli.network import FastMVSNet, FeatureSet
 from fastmvs_cli.network.cost_volume import variance_cost_volume
-from fastmvs_cli.network.gauss_newton import gauss_newton_step
+from fastmvs_cli.network.gauss_newton import gauss_newton_step, jacobian_taps
+from fastmvs_cli.network.parallel import map_chunks
 from fastmvs_cli.network.propagation import propagate, soft_argmax, two_bin_confidence
 from tests.shared_data import GOLDEN_SMALL, OFFICIAL, need
 
@@ -171,6 +172,36 @@ def test_sample_hwc_matches_grid_sample():
     ref = sample(img, uv.unsqueeze(-1))[..., 0].transpose(1, 2)
     ours = sample_hwc(img.permute(0, 2, 3, 1).contiguous(), uv)
     assert torch.allclose(ours, torch.nan_to_num(ref, nan=0.0), atol=1e-12)
+
+
+def test_jacobian_taps_are_central_differences_of_bilinear_samples():
+    g = torch.Generator().manual_seed(2)
+    h, w, c = 11, 14, 8
+    img = torch.randn(2, h, w, c, generator=g, dtype=torch.float64)
+    uv = torch.rand(2, 2, 500, generator=g, dtype=torch.float64) * torch.tensor([w + 4.0, h + 4.0]).view(1, 2, 1) - 2
+    duv = torch.randn(2, 2, 500, generator=g, dtype=torch.float64)
+    index, weight = jacobian_taps(uv, duv, h, w)
+    jac = torch.nn.functional.embedding_bag(index, pad_hwc(img).reshape(-1, c), per_sample_weights=weight,
+                                            mode="sum").view(2, 500, c)
+    ex, ey = torch.tensor([1.0, 0.0]).view(1, 2, 1), torch.tensor([0.0, 1.0]).view(1, 2, 1)
+    du = (sample_hwc(img, uv + ex) - sample_hwc(img, uv - ex)) / 2
+    dv = (sample_hwc(img, uv + ey) - sample_hwc(img, uv - ey)) / 2
+    expect = du * duv[:, 0, :, None] + dv * duv[:, 1, :, None]
+    assert torch.allclose(jac, expect, atol=1e-12)
+
+
+def test_map_chunks_keeps_order_and_inference_mode():
+    def work(i):
+        t = torch.full((3,), float(i))
+        return i, torch.is_inference_mode_enabled(), t.is_inference(), torch.get_num_threads()
+
+    with torch.inference_mode():
+        out = map_chunks(work, list(range(7)), workers=2)
+    assert [o[0] for o in out] == list(range(7))
+    assert all(o[1] and o[2] for o in out)
+    assert all(o[3] == 1 for o in out)                   # workers run their ops single-threaded
+    with torch.enable_grad():                            # recording gradients: sequential, in this thread
+        assert [o[0] for o in map_chunks(work, [0, 1], workers=2)] == [0, 1]
 
 
 def test_propagation_taps_and_soft_argmax():

@@ -94,8 +94,8 @@ class FastMVSNet(nn.Module):
         self.settings = settings
         self.apply_settings(settings)
         self.stage_times: dict[str, float] = {}
-        """Seconds per stage of the last forward (extract_features, cost_volume, regularizer,
-        propagation, gauss_newton); on CUDA only when record_times is set (it synchronises)."""
+        """Seconds per stage of the last forward: features (forward only), cost_volume, regularizer,
+        propagation, gauss_newton; on CUDA exact only when record_times is set (it synchronises)."""
         self.record_times = False
 
     @contextlib.contextmanager
@@ -191,12 +191,16 @@ class FastMVSNet(nn.Module):
         self.stage_times = {}
         with self._stage("features", images.device):
             features = self.extract_features(images)
-        return self.forward_from_features(images[:, 0], features, K, cam_from_world, depth_values)
+        t_features = self.stage_times["features"]
+        out = self.forward_from_features(images[:, 0], features, K, cam_from_world, depth_values)
+        self.stage_times = {"features": t_features, **self.stage_times}
+        return out
 
     def forward_from_features(self, ref_images: torch.Tensor, features: FeatureSet, K: torch.Tensor,
                               cam_from_world: torch.Tensor, depth_values: torch.Tensor) -> dict[str, torch.Tensor]:
         """Like forward, from precomputed features. ref_images: [B, 3, H, W] raw (for the propagation
         net); features: FeatureSet with V views, reference first; other arguments as in forward."""
+        self.stage_times = {}
         b, _, h, w = ref_images.shape
         v = features.num_views
         if K.shape[:2] != (b, v) or cam_from_world.shape[:2] != (b, v):
@@ -204,6 +208,7 @@ class FastMVSNet(nn.Module):
                              f"{v} views of batch {b}")
         if v < 2:
             raise ViewError("Fast-MVSNet needs at least one source view besides the reference")
+        _check_size_and_depths(h, w, depth_values)
         K = K.float()
         cam_from_world = cam_from_world.float()
         depth_values = depth_values.float()
@@ -259,6 +264,10 @@ def check_inputs(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Te
         raise ValueError(f"cam_from_world must be [{b}, {v}, 4, 4], got {tuple(cam_from_world.shape)}")
     if depth_values.dim() != 2 or depth_values.shape[0] != b:
         raise ValueError(f"depth_values must be [B, D] with B = {b}, got {tuple(depth_values.shape)}")
+    _check_size_and_depths(h, w, depth_values)
+
+
+def _check_size_and_depths(h: int, w: int, depth_values: torch.Tensor) -> None:
     if h % 64 or w % 64:
         raise ViewError(f"network images must be multiples of 64 pixels, got {w}x{h}; "
                         "crop or resize them (SceneConfig.multiple)")

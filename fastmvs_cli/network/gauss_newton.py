@@ -16,8 +16,9 @@ For each reference pixel p at depth d and each source view i, the projection is
 J is gathered directly: the central differences of bilinear samples are fixed weights on a 4x4
 stencil around the sample, so J is one weighted sum of 12 feature vectors (jacobian_taps) and r
 one of 4 (geometry.sample_hwc), each a channels-last gather of whole 48-vectors. The update is
-kept where sum_i,c |r| at d + delta is smaller than at d. Rows are processed in chunks; the
-per-pixel sums are all that is kept between views.
+kept where sum_i,c |r| at d + delta is smaller than at d. Views are handled one at a time (each
+view's zero-padded table, gn_table, is made once and kept for the second pass) and rows in
+chunks shared out among worker threads (network/parallel.py).
 """
 
 from __future__ import annotations
