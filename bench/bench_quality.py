@@ -309,7 +309,7 @@ def table_rows(spec: SceneSpec, res: dict) -> list[tuple[str, str]]:
         rows += [("depth vs GT: median abs / rel", f"{_num(d.get('median_abs'))} / {_pct(d.get('median_rel'), 2)}"),
                  ("depth vs GT: <=0.5 / 1 / 2 %", " / ".join(_pct(d.get(k)) for k in
                                                         ("within_0.5pct", "within_1pct", "within_2pct"))),
-                 ("depth vs GT: completeness", _pct(d.get("completeness")))]
+                 ("depth vs GT: mean abs", _num(d.get("mean_abs")))]
         c = a.get("cloud_vs_gt", {})
         if c:
             rows += [("cloud: points", f"{c['pred_points']:,}"),
