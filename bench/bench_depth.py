@@ -91,7 +91,9 @@ def main() -> None:
 
         d = maps["refined_depth"]
         cam = depth_camera(plan, d.shape)
-        pairs, _ = sparse_pairs(d, cam.K, cam.cam_from_world, scene.points_xyz)
+        # the points this view observes (keypoints with a 3D point), as `fastmvs eval` scores them
+        idx = np.searchsorted(scene.point_ids, plan.ref.point3D_ids)
+        pairs, _ = sparse_pairs(d, cam.K, cam.cam_from_world, scene.points_xyz[idx])
         s = summarize(pairs, rel_thresholds=(0.01,), abs_thresholds=(1.0, 2.0, 10.0))
         print(f"vs triangulated points: {s['count']} points, median |error| {s['median_abs']:.3f} mm, "
               f"within 1 mm {100 * s['within_abs'][1.0]:.1f} %, within 2 mm {100 * s['within_abs'][2.0]:.1f} %, "
