@@ -51,6 +51,7 @@ def variance_cost_volume(feat_ref: torch.Tensor, feat_src: torch.Tensor, K: torc
     d = depth_values.shape[1]
     rays = torch.linalg.inv(K[:, 0]) @ sparse_grid_uv(h4, w4, feat_ref.device, K.dtype)  # [B, 3, N]
     f_ref = feat_ref[:, :, ::2, ::2].permute(0, 2, 3, 1).reshape(b, 1, n, c)         # [B, 1, N, C]
+    f_ref_sq = f_ref * f_ref
     # every source's zero-padded channels-last map in one table (rows of [B, S, h4+2p, w4+2p])
     table = pad_hwc(feat_src.permute(0, 1, 3, 4, 2).reshape(b * s, h4, w4, c)).reshape(-1, c)
     cam_src = cam_from_world[:, 1:].reshape(b * s, 4, 4)
@@ -74,10 +75,10 @@ def variance_cost_volume(feat_ref: torch.Tensor, feat_src: torch.Tensor, K: torc
         for i in range(s):                             # view by view
             f = fetched[:, i]
             if grad:
-                acc_sq = (acc * acc if acc_sq is None else acc_sq) + f * f
+                acc_sq = (f_ref_sq if acc_sq is None else acc_sq) + f * f
                 acc = acc + f
             elif acc_sq is None:
-                acc_sq = torch.addcmul(acc * acc, f, f)
+                acc_sq = torch.addcmul(f_ref_sq.expand(b, dc, n, c), f, f)
                 acc = f + acc
             else:
                 acc_sq.addcmul_(f, f)
