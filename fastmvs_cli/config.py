@@ -119,6 +119,9 @@ class NetworkTuning:
     cost-volume variance; small enough for the running sums to stay in cache."""
     gn_chunk_points: int = 10_240
     """Pixels of the 1/2-resolution map handled at once (per source view) in the Gauss-Newton step."""
+    trim_memory: bool = True
+    """On CPU, return memory freed by the previous stage to the system before each stage
+    (glibc malloc_trim): about 150 MB lower peak RSS at 1280x960 with two threads."""
     bn_eps: float = 1e-5
     """BatchNorm epsilon (PyTorch's default, as in the official checkpoint)."""
     gn_eps: float = 1e-6

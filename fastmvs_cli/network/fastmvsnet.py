@@ -35,7 +35,7 @@ from fastmvs_cli.network.cost_volume import variance_cost_volume
 from fastmvs_cli.network.features import FeatureNet
 from fastmvs_cli.network.gauss_newton import gauss_newton_step, gn_feature_map, gn_table
 from fastmvs_cli.network.layers import set_batch_stats
-from fastmvs_cli.network.parallel import map_chunks
+from fastmvs_cli.network.parallel import map_chunks, release_free_memory
 from fastmvs_cli.network.propagation import PropagationNet, propagate, soft_argmax, two_bin_confidence
 from fastmvs_cli.network.regularizer import CostRegularizer
 
@@ -100,6 +100,8 @@ class FastMVSNet(nn.Module):
 
     @contextlib.contextmanager
     def _stage(self, name: str, device: torch.device):
+        if device.type == "cpu" and self.tuning.trim_memory:
+            release_free_memory()
         sync = device.type == "cuda" and self.record_times
         if sync:
             torch.cuda.synchronize(device)

@@ -10,6 +10,8 @@ Only for inference (autograd graphs are built sequentially).
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Sequence, TypeVar
 
@@ -53,3 +55,21 @@ def _pool(workers: int) -> ThreadPoolExecutor:
     if workers not in _POOLS:
         _POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix="fastmvs-chunks")
     return _POOLS[workers]
+
+
+_LIBC = None
+
+
+def release_free_memory() -> None:
+    """Hand memory that malloc keeps after frees (in every thread's arena) back to the system
+    (glibc's malloc_trim; a no-op elsewhere). Called between stages it keeps the peak RSS down:
+    the worker threads' arenas otherwise hold on to their chunk buffers."""
+    global _LIBC
+    if _LIBC is None:
+        try:
+            _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            _LIBC.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _LIBC = False
+    if _LIBC:
+        _LIBC.malloc_trim(0)
