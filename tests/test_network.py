@@ -202,6 +202,11 @@ def test_map_chunks_keeps_order_and_inference_mode():
     assert all(o[3] == 1 for o in out)                   # workers run their ops single-threaded
     with torch.enable_grad():                            # recording gradients: sequential, in this thread
         assert [o[0] for o in map_chunks(work, [0, 1], workers=2)] == [0, 1]
+    before = torch.get_num_threads()
+    with torch.inference_mode():                         # nested calls run inline (no deadlock)
+        nested = map_chunks(lambda i: map_chunks(lambda j: i * 10 + j, [0, 1, 2], workers=2), [1, 2, 3], workers=2)
+    assert nested == [[10, 11, 12], [20, 21, 22], [30, 31, 32]]
+    assert torch.get_num_threads() == before
 
 
 def test_propagation_taps_and_soft_argmax():

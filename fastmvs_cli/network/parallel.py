@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Sequence, TypeVar
 
@@ -21,21 +22,35 @@ T = TypeVar("T")
 R = TypeVar("R")
 
 
+_LOCK = threading.Lock()
+_ACTIVE = 0          # map_chunks calls in flight (they may come from several threads)
+_SAVED_THREADS = 1
+
+
 @contextlib.contextmanager
-def _intra_op_threads(n: int):
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
+def _single_threaded_ops():
+    """torch intra-op threads = 1 while any map_chunks call runs; restored by the last one out."""
+    global _ACTIVE, _SAVED_THREADS
+    with _LOCK:
+        if _ACTIVE == 0:
+            _SAVED_THREADS = torch.get_num_threads()
+            torch.set_num_threads(1)
+        _ACTIVE += 1
     try:
         yield
     finally:
-        torch.set_num_threads(before)
+        with _LOCK:
+            _ACTIVE -= 1
+            if _ACTIVE == 0:
+                torch.set_num_threads(_SAVED_THREADS)
 
 
 def map_chunks(fn: Callable[[T], R], items: Sequence[T], workers: int | None = None) -> list[R]:
     """[fn(x) for x in items], shared out among ``workers`` threads (default: torch's thread count)
     when no gradients are recorded and the work is on the CPU; else sequential."""
-    workers = torch.get_num_threads() if workers is None else workers
-    if workers <= 1 or len(items) < 2 or torch.is_grad_enabled():
+    workers = (torch.get_num_threads() if _ACTIVE == 0 else _SAVED_THREADS) if workers is None else workers
+    in_worker = threading.current_thread().name.startswith(_PREFIX)   # nested: no waiting on our own pool
+    if workers <= 1 or len(items) < 2 or torch.is_grad_enabled() or in_worker:
         return [fn(x) for x in items]
     inference = torch.is_inference_mode_enabled()
 
@@ -43,18 +58,20 @@ def map_chunks(fn: Callable[[T], R], items: Sequence[T], workers: int | None = N
         with torch.inference_mode(inference), torch.no_grad():
             return fn(x)
 
-    with _intra_op_threads(1):
+    with _single_threaded_ops():
         return list(_pool(workers).map(run, items))
 
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
+_PREFIX = "fastmvs-chunks"
 
 
 def _pool(workers: int) -> ThreadPoolExecutor:
     """One persistent pool per size: the same few threads (and their malloc arenas) every call."""
-    if workers not in _POOLS:
-        _POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix="fastmvs-chunks")
-    return _POOLS[workers]
+    with _LOCK:
+        if workers not in _POOLS:
+            _POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix=_PREFIX)
+        return _POOLS[workers]
 
 
 _LIBC = None
