@@ -611,9 +611,27 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
     nbs = neighbour_stems(scene, config, view_config) if neighbours is None else neighbours
     items = scene_inputs(scene, depth_dir, nbs)
     refs = None if views is None else [stem_of(str(v)) for v in views]
+    if refs is None:
+        # Fuse the views that have depth maps (a user may have run `fastmvs depth` on a few);
+        # neighbours without any depth file are left out of the check. A view with some of its
+        # files missing, or corrupt ones, still fails below with the file's name.
+        present = {it.stem for it in items if any(Path(p).is_file() for p in (it.depth, it.conf, it.camera))}
+        if not present:
+            raise DepthFileError(f"{depth_dir}: no depth maps of this project's views; run `fastmvs depth` or "
+                                 "`fastmvs reconstruct` first (or pass --output)")
+        missing = len(items) - len(present)
+        if missing:
+            log.warning("%d of %d views have no depth map in %s; fusing the other %d", missing, len(items),
+                        depth_dir, len(present))
+        keep = [(it, v) for it, v in zip(items, scene.views) if it.stem in present]
+        for it, _ in keep:
+            it.neighbours = [n for n in it.neighbours if n in present]
+        items, fuse_scene_views = [it for it, _ in keep], [v for _, v in keep]
+    else:
+        fuse_scene_views = list(scene.views)
     used = set(refs if refs is not None else [it.stem for it in items])
     used |= {n for s in list(used) for n in nbs.get(s, [])}
-    for it, v in zip(items, scene.views):
+    for it, v in zip(items, fuse_scene_views):
         if it.stem in used:
             check_depth_camera(read_cam_txt(it.camera), v, it.camera)
     cloud = fuse_views(items, config, device, refs=refs, progress=progress)

@@ -547,3 +547,15 @@ def test_depth_maps_of_another_network_size_are_refused(tmp_path):
     with pytest.raises(FusionError, match=r"_cam\.txt: this depth map was made for another network size.*--max-size"):
         run_fuse(other, FuseConfig(views=2), device=DEVICE)
     assert not (ws / "fused.ply").exists()
+
+
+def test_fuse_uses_the_views_that_have_depth_maps(tmp_path):
+    from fastmvs_cli.fusion import run_fuse
+
+    scene, ws = analytic_project(tmp_path / "proj")
+    full = run_fuse(scene, FuseConfig(views=2), device=DEVICE)
+    for p in (ws / "depth").glob("img__v05*"):  # one view never ran `fastmvs depth`
+        p.unlink()
+    part = run_fuse(scene, FuseConfig(views=2), device=DEVICE)
+    assert len(part.cloud_stats) == len(full.cloud_stats) - 1
+    assert 0 < part.totals["geometric"] < full.totals["geometric"]
