@@ -224,7 +224,9 @@ def run_scene(spec: SceneSpec, w: WeightsEntry, out: Path, device: torch.device,
     view_cfg = replace(ViewConfig(), num_depth=spec.num_depth)
     fuse_cfg = FuseConfig()
     eval_cfg = replace(EvalConfig(), thresholds=spec.thresholds)
-    key = {"bench": BENCH_VERSION, "weights_sha": w.sha, "scene": asdict(spec), "project": str(project),
+    # the key names a synthetic project by its folder name, so a cache folder can be moved
+    key = {"bench": BENCH_VERSION, "weights_sha": w.sha, "scene": asdict(spec),
+           "project": project.name if spec.kind == "synthetic" else str(project),
            "scene_config": to_dict(scene_cfg), "view_config": to_dict(view_cfg),
            "fuse_config": to_dict(fuse_cfg) if spec.fuse else None, "eval_config": to_dict(eval_cfg)}
     folder = out / w.folder / f"{spec.name}-{_short_hash({k: v for k, v in key.items() if k != 'eval_config'}, 6)}"
