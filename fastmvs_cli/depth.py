@@ -21,27 +21,13 @@ import torch
 
 from fastmvs_cli import depth_io
 from fastmvs_cli.errors import DepthFileError, ViewError
+from fastmvs_cli.devices import resolve_device  # noqa: F401  (re-exported for callers)
 from fastmvs_cli.geometry import scale_intrinsics
 
 log = logging.getLogger("fastmvs")
 
 #: Output stages saved with --save-stages: key in the network's outputs -> file suffix.
 STAGE_FILES = {"coarse_depth": ".coarse.pfm", "propagated_depth": ".propagated.pfm"}
-
-
-def resolve_device(name: str) -> torch.device:
-    """'auto' -> CUDA when present else CPU; 'cpu'; 'cuda' / 'cuda:k' (ViewError-free: plain ValueError for typos)."""
-    from fastmvs_cli.errors import FastMVSError
-
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(name)
-    except RuntimeError:
-        raise FastMVSError(f"--device {name!r}: unknown device; use auto, cpu or cuda[:k]") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise FastMVSError(f"--device {name}: CUDA is not available on this machine; use --device cpu")
-    return dev
 
 
 def depth_paths(out_dir: Path, view_name: str) -> dict[str, Path]:

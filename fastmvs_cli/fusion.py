@@ -42,6 +42,7 @@ import cv2
 import numpy as np
 import torch
 
+from fastmvs_cli.devices import resolve_device  # noqa: F401  (re-exported for callers)
 from fastmvs_cli import geometry
 from fastmvs_cli.config import FuseConfig, ViewConfig, to_dict
 from fastmvs_cli.depth_io import DepthCamera, atomic_path, commit, read_cam_txt, read_pfm, stem_of
@@ -393,16 +394,6 @@ def _fuse_reference(ref: _Maps, neighbours: list[_Maps], config: FuseConfig):
 
 # --------------------------------------------------------------------------------------------
 # public API
-
-
-def resolve_device(device: str | torch.device | None) -> torch.device:
-    """'auto' / None: CUDA when present, else CPU; otherwise the named torch device."""
-    if device is None or str(device) == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise FusionError(f"device {device!r} requested but CUDA is not available; use --device cpu")
-    return dev
 
 
 def check_config(config: FuseConfig) -> None:
