@@ -28,7 +28,8 @@ Cached and resumable: everything goes under ``--out`` (default runs/bench_qualit
 (weights content hash, scene and settings); each view's depth files are skipped when valid, and
 a scene's scores (``result.json``) are reused when its key matches, so a re-run only computes what
 is missing. ``--force`` recomputes the scores (not the depth maps; delete the folder for that).
-Writes ``OUT/results.json`` and ``OUT/table.md`` (the table as Markdown, for the model card).
+Writes ``OUT/results.json`` and ``OUT/table.md`` (the table as Markdown, for the model card; with
+``--full``: ``results_full.json``, ``table_full.md``).
 """
 
 from __future__ import annotations
@@ -398,7 +399,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     ap.add_argument("--force", action="store_true", help="recompute the scores (depth maps stay cached)")
     ap.add_argument("--plain", action="store_true", help="plain-text table instead of rich")
-    ap.add_argument("--json", type=Path, default=None, help="results JSON (default OUT/results.json)")
+    ap.add_argument("--json", type=Path, default=None, help="results JSON (default OUT/results.json; with --full "
+                    "OUT/results_full.json and OUT/table_full.md)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     torch.set_num_threads(args.threads)
@@ -431,12 +433,14 @@ def main() -> None:
         w.model = None  # free memory before the next weights
     md = print_table(specs, weights, results, args.plain)
     print(f"total {time.perf_counter() - t0:.0f} s, load average now {_loadavg()}")
-    (args.out / "table.md").write_text(md)
+    tag = "_full" if args.full else ""
+    table_md = args.out / f"table{tag}.md"
+    table_md.write_text(md)
     summary = {"weights": [{"label": w.label, "path": str(w.path), "sha256": w.sha} for w in weights],
                "full": args.full, "scenes": [asdict(s) for s in specs], "results": results}
-    out_json = args.json or args.out / "results.json"
+    out_json = args.json or args.out / f"results{tag}.json"
     _write_json(out_json, summary)
-    print(f"wrote {out_json} and {args.out / 'table.md'}")
+    print(f"wrote {out_json} and {table_md}")
 
 
 if __name__ == "__main__":
