@@ -13,18 +13,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fastmvs_cli.config import NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig
+from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig
 from fastmvs_cli.reconstruct import run_reconstruct
 from fastmvs_cli.render import read_cloud
 from shared_data import any_weights
 
 SCENE = SceneConfig(max_size=320)
 VIEWS = ViewConfig(num_depth=48, num_src=3)
+FUSE = FuseConfig(views=2)  # 8 small views: 2 consistent neighbours of 3
 
 
 def _run(project: Path, ws: Path, **kw):
     net = NetworkConfig(device="cpu", weights=str(any_weights()))
-    return run_reconstruct(project, workspace=ws, scene_config=SCENE, view_config=VIEWS, network=net, **kw)
+    return run_reconstruct(project, workspace=ws, scene_config=SCENE, view_config=VIEWS, network=net,
+                           fuse_config=FUSE, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +38,8 @@ def full_run(synthetic_scene, tmp_path_factory):
 def test_reconstruct_makes_a_cloud_on_the_surface(full_run, synthetic_scene):
     res = full_run
     assert res.views == res.computed == 8 and res.skipped == 0
-    assert res.points > 5000, res.fuse_totals
+    # at least 5 % of all depth pixels survive both filters (8 views of 160 x 128)
+    assert res.points > 0.05 * res.fuse_totals["pixels"], res.fuse_totals
     assert res.ply.is_file() and (res.workspace / "settings.json").is_file()
     # every image is a source of several views: its features were computed once (8 misses)
     hits, misses = res.feature_cache
@@ -58,7 +61,7 @@ def test_rerun_skips_finished_views(full_run, synthetic_scene):
 
 def _cli(project: Path, ws: Path) -> list[str]:
     return [sys.executable, "-m", "fastmvs_cli", "reconstruct", str(project), "--output", str(ws),
-            "--max-size", "320", "--num-depth", "48", "--num-src", "3", "--device", "cpu",
+            "--max-size", "320", "--num-depth", "48", "--num-src", "3", "--views", "2", "--device", "cpu",
             "--weights", str(any_weights())]
 
 
