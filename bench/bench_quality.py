@@ -116,7 +116,9 @@ class WeightsEntry:
 
     @property
     def folder(self) -> str:
-        return f"{self.label}-{self.sha[:10]}"
+        """Cache folder: the file's stem (or 'official') and content hash, whatever the table label."""
+        base = "official" if self.path.suffix not in (".safetensors", ".json") else self.path.stem
+        return f"{base}-{self.sha[:10]}"
 
     def load(self, device: torch.device):
         if self.model is None:
