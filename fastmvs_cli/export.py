@@ -42,7 +42,8 @@ from fastmvs_cli.config import FuseConfig, ViewConfig, to_dict
 from fastmvs_cli.depth_io import stem_of
 from fastmvs_cli.errors import DepthFileError
 from fastmvs_cli.fusion import (FuseInput, FusionError, _load_colour, _load_maps, _MapCache, check_config,
-                                cpu_threads, depth_normals, neighbour_stems, resolve_device, scene_inputs)
+                                cpu_threads, depth_normals, neighbour_stems, resolve_device, scene_inputs,
+                                workspace_inputs)
 
 log = logging.getLogger("fastmvs")
 
@@ -247,12 +248,7 @@ def run_export(scene, config: FuseConfig = FuseConfig(), workspace: Path | None 
     """Export ``WORKSPACE/depth/`` of a scene as a COLMAP dense workspace (default ``WORKSPACE/colmap``)."""
     from fastmvs_cli.depth_io import read_pfm
 
-    ws = Path(workspace) if workspace is not None else Path(scene.workspace)
-    depth_dir = ws / "depth"
-    if not depth_dir.is_dir():
-        raise DepthFileError(f"{depth_dir}: no depth maps folder; run `fastmvs depth` first (or pass --output)")
-    nbs = neighbour_stems(scene, config, view_config) if neighbours is None else neighbours
-    items = scene_inputs(scene, depth_dir, nbs)
+    ws, depth_dir, nbs, items = workspace_inputs(scene, config, workspace, view_config, neighbours)
     shapes = {it.stem: read_pfm(it.depth).shape for it in items}
     names = {stem_of(v.name): v.name for v in scene.views}
     return export_colmap_workspace(items, Path(out_dir) if out_dir else ws / "colmap", config, names,

@@ -571,6 +571,17 @@ def scene_inputs(scene, depth_dir: Path, neighbours: dict[str, list[str]]) -> li
     return items
 
 
+def workspace_inputs(scene, config: FuseConfig, workspace: Path | None, view_config: ViewConfig,
+                     neighbours: dict[str, list[str]] | None):
+    """(workspace, its depth/ folder, neighbour stems per view, a FuseInput per registered view)."""
+    ws = Path(workspace) if workspace is not None else Path(scene.workspace)
+    depth_dir = ws / "depth"
+    if not depth_dir.is_dir():
+        raise DepthFileError(f"{depth_dir}: no depth maps folder; run `fastmvs depth` first (or pass --output)")
+    nbs = neighbour_stems(scene, config, view_config) if neighbours is None else neighbours
+    return ws, depth_dir, nbs, scene_inputs(scene, depth_dir, nbs)
+
+
 def check_depth_camera(cam: DepthCamera, view, path: Path) -> None:
     """The depth map's camera must be the view's network camera scaled (the same --max-size and
     --upscale as the depth stage), or colours would come from the wrong pixels."""
@@ -595,12 +606,7 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
     DepthFileError before the PLY is touched (it is written to a temporary name and renamed).
     """
     check_config(config)
-    ws = Path(workspace) if workspace is not None else Path(scene.workspace)
-    depth_dir = ws / "depth"
-    if not depth_dir.is_dir():
-        raise DepthFileError(f"{depth_dir}: no depth maps folder; run `fastmvs depth` first (or pass --output)")
-    nbs = neighbour_stems(scene, config, view_config) if neighbours is None else neighbours
-    items = scene_inputs(scene, depth_dir, nbs)
+    ws, depth_dir, nbs, items = workspace_inputs(scene, config, workspace, view_config, neighbours)
     refs = None if views is None else [stem_of(str(v)) for v in views]
     if refs is None:
         # Fuse the views that have depth maps (a user may have run `fastmvs depth` on a few);
