@@ -40,9 +40,8 @@ import torch
 from fastmvs_cli import geometry
 from fastmvs_cli.config import FuseConfig, ViewConfig, to_dict
 from fastmvs_cli.depth_io import stem_of
-from fastmvs_cli.errors import DepthFileError
 from fastmvs_cli.fusion import (FuseInput, FusionError, _load_colour, _load_maps, _MapCache, check_config,
-                                cpu_threads, depth_normals, neighbour_stems, resolve_device, scene_inputs,
+                                cpu_threads, depth_normals, resolve_device,
                                 workspace_inputs)
 
 log = logging.getLogger("fastmvs")
