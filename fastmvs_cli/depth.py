@@ -83,12 +83,8 @@ def write_view_outputs(out_dir: Path, plan, outputs: dict[str, np.ndarray], save
     # The camera file goes last: outputs_valid() needs all three, so a kill mid-way leaves the view "not done".
     depth_io.write_pfm(p["depth"], depth)
     depth_io.write_pfm(p["conf"], conf)
-    tmp = depth_io.atomic_path(p["preview"])
-    try:
+    with depth_io.atomic_file(p["preview"]) as tmp:
         cv2.imwrite(str(tmp), preview_image(depth, conf, cam.depth_min, cam.depth_max))
-        depth_io.commit(tmp, p["preview"])
-    finally:
-        tmp.unlink(missing_ok=True)
     if save_stages:
         stem = depth_io.stem_of(plan.ref.name)
         for key, suffix in STAGE_FILES.items():

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,16 +48,24 @@ def commit(tmp: Path, final: Path) -> None:
     os.replace(tmp, final)
 
 
-def write_pfm(path: Path, array: np.ndarray) -> None:
-    """Write a float32 [H, W] map as PFM (OpenCV's writer: little-endian, bottom-up as the format says), atomically."""
-    path = Path(path)
-    tmp = atomic_path(path)
+@contextmanager
+def atomic_file(final: Path):
+    """Write ``final`` atomically: yields a temporary sibling path; on success it is renamed into
+    place (:func:`commit`), on any error it is removed and ``final`` is left as it was."""
+    final = Path(final)
+    tmp = atomic_path(final)
     try:
-        if not cv2.imwrite(str(tmp), np.ascontiguousarray(array, dtype=np.float32)):
-            raise DepthFileError(f"{path}: could not write the PFM file; check the folder is writable")
-        commit(tmp, path)
+        yield tmp
+        commit(tmp, final)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def write_pfm(path: Path, array: np.ndarray) -> None:
+    """Write a float32 [H, W] map as PFM (OpenCV's writer: little-endian, bottom-up as the format says), atomically."""
+    with atomic_file(path) as tmp:
+        if not cv2.imwrite(str(tmp), np.ascontiguousarray(array, dtype=np.float32)):
+            raise DepthFileError(f"{path}: could not write the PFM file; check the folder is writable")
 
 
 def read_pfm(path: Path) -> np.ndarray:
@@ -89,13 +98,8 @@ def write_cam_txt(path: Path, cam: DepthCamera) -> None:
     lines += ["", "intrinsic"]
     lines += [" ".join(f"{x:.10g}" for x in row) for row in cam.K]
     lines += ["", f"{cam.depth_min:.10g} {cam.depth_interval:.10g} {cam.num_depth:d} {cam.depth_max:.10g}", ""]
-    path = Path(path)
-    tmp = atomic_path(path)
-    try:
+    with atomic_file(path) as tmp:
         tmp.write_text("\n".join(lines))
-        commit(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def read_cam_txt(path: Path) -> DepthCamera:

@@ -130,9 +130,5 @@ def _write_summary(ws: Path, res: ReconstructResult) -> None:
 
 
 def _write_json(path: Path, data: dict) -> None:
-    tmp = depth_io.atomic_path(path)
-    try:
+    with depth_io.atomic_file(path) as tmp:
         tmp.write_text(json.dumps(data, indent=1, default=str))
-        depth_io.commit(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)

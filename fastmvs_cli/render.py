@@ -65,10 +65,6 @@ def render_cloud_png(ply: Path, depth_dir: Path, stem: str, out: Path, scale: fl
     h, w = depth_io.read_pfm(Path(depth_dir) / f"{stem}.pfm").shape
     size = (int(round(w * scale)), int(round(h * scale)))
     img = splat(xyz, rgb, scale_intrinsics(cam.K, size[0] / w, size[1] / h), cam.cam_from_world, size, radius)
-    tmp = depth_io.atomic_path(Path(out))
-    try:
+    with depth_io.atomic_file(Path(out)) as tmp:
         cv2.imwrite(str(tmp), img)
-        depth_io.commit(tmp, Path(out))
-    finally:
-        tmp.unlink(missing_ok=True)
     return Path(out)

@@ -34,7 +34,7 @@ import numpy as np
 import open3d as o3d
 
 from fastmvs_cli.config import SyntheticConfig
-from fastmvs_cli.depth_io import atomic_path, commit, read_pfm, stem_of, write_pfm
+from fastmvs_cli.depth_io import atomic_file, atomic_path, commit, read_pfm, stem_of, write_pfm
 from fastmvs_cli.errors import FastMVSError
 from fastmvs_cli.synthetic.colmap_writer import SparsePoints, sample_points, write_model
 from fastmvs_cli.synthetic.render import Light, Renderer
@@ -238,13 +238,9 @@ def _write_mesh(path: Path, layout: SceneLayout) -> None:
     col[m.triangles.ravel()] = np.repeat(mean[m.material], 3, axis=0)
     mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(col, 0, 1) ** (1 / 2.2))
     mesh.vertex_normals = o3d.utility.Vector3dVector(m.normals)
-    tmp = atomic_path(path)
-    try:
+    with atomic_file(path) as tmp:
         if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False):
             raise FastMVSError(f"{path}: could not write the GT mesh; check the folder is writable")
-        commit(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _write_dense_points(path: Path, renders, photos, layout: SceneLayout, stride: int = 2) -> None:
@@ -264,13 +260,9 @@ def _write_dense_points(path: Path, renders, photos, layout: SceneLayout, stride
         xyz, rgb = voxel_average(xyz, rgb, float(np.median(foot)) * stride)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
     pcd.colors = o3d.utility.Vector3dVector(rgb)
-    tmp = atomic_path(path)
-    try:
+    with atomic_file(path) as tmp:
         if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
             raise FastMVSError(f"{path}: could not write the GT point cloud; check the folder is writable")
-        commit(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _usual_modes(files: list[Path], *trees: Path) -> None:
