@@ -45,7 +45,7 @@ import torch
 from fastmvs_cli.devices import resolve_device  # noqa: F401  (re-exported for callers)
 from fastmvs_cli import geometry
 from fastmvs_cli.config import FuseConfig, ViewConfig, to_dict
-from fastmvs_cli.depth_io import DepthCamera, atomic_path, commit, read_cam_txt, read_pfm, stem_of
+from fastmvs_cli.depth_io import DepthCamera, atomic_file, read_cam_txt, read_pfm, stem_of
 from fastmvs_cli.errors import DepthFileError, FastMVSError
 
 log = logging.getLogger("fastmvs")
@@ -526,8 +526,7 @@ def write_ply(path: Path, cloud: FusedCloud) -> Path:
     import open3d as o3d
 
     path = Path(path)
-    tmp = atomic_path(path)
-    try:
+    with atomic_file(path) as tmp:
         pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(cloud.xyz, np.float32)))
         pcd.point.normals = o3d.core.Tensor(np.ascontiguousarray(cloud.normals, np.float32))
         pcd.point.colors = o3d.core.Tensor(np.ascontiguousarray(cloud.rgb, np.uint8))
@@ -536,19 +535,12 @@ def write_ply(path: Path, cloud: FusedCloud) -> Path:
         fmt, count, props = ply_header(tmp)
         if not fmt.startswith("binary") or count != cloud.num_points or not set(PLY_PROPERTIES) <= set(props):
             raise FusionError(f"{path}: the written PLY lacks binary x/y/z/normals/colours ({fmt}, {props})")
-        commit(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     return path
 
 
 def write_json(path: Path, data: dict) -> None:
-    tmp = atomic_path(Path(path))
-    try:
+    with atomic_file(path) as tmp:
         tmp.write_text(json.dumps(data, indent=2))
-        commit(tmp, Path(path))
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def neighbour_stems(scene, config: FuseConfig, view_config: ViewConfig = ViewConfig()) -> dict[str, list[str]]:

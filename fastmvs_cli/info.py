@@ -19,13 +19,12 @@ The JSON report (``views`` is the part scripts rely on)::
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
 from fastmvs_cli.config import SceneConfig, ViewConfig, to_dict
-from fastmvs_cli.depth_io import atomic_path, commit
+from fastmvs_cli.depth_io import atomic_file
 from fastmvs_cli.scene import Scene, load_scene, verify_images
 from fastmvs_cli.views import ViewPlan, plan_view, plan_views
 
@@ -101,15 +100,10 @@ def run_info(project: Path, images: Path | None = None, workspace: Path | None =
 def write_json(path: Path, report: dict) -> None:
     """Write the report atomically (temporary name, then rename)."""
     path = Path(path)
-    tmp = atomic_path(path)
-    try:
+    with atomic_file(path) as tmp:
         with open(tmp, "w") as f:
             json.dump(report, f, indent=1)
             f.write("\n")
-        commit(tmp, path)
-    finally:
-        if tmp.exists():
-            os.unlink(tmp)
 
 
 def render(report: dict) -> list:

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from fastmvs_cli.config import EvalConfig, SceneConfig, to_dict
-from fastmvs_cli.depth_io import atomic_path, commit, read_cam_txt, read_pfm, stem_of
+from fastmvs_cli.depth_io import atomic_file, read_cam_txt, read_pfm, stem_of
 from fastmvs_cli.errors import FastMVSError
 from fastmvs_cli.eval import cloud as cloud_mod
 from fastmvs_cli.eval.masks import MaskIndex, read_mask, read_point_ids, visual_hull
@@ -293,12 +293,8 @@ def _json_ready(x: Any) -> Any:
 def write_report(report: dict[str, Any], path: Path) -> Path:
     """Write the report as JSON (NaN -> null, threshold keys as '%g' strings), atomically."""
     path = Path(path)
-    tmp = atomic_path(path)
-    try:
+    with atomic_file(path) as tmp:
         tmp.write_text(json.dumps(_json_ready(report), indent=1, allow_nan=False))
-        commit(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     return path
 
 

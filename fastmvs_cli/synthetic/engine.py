@@ -34,7 +34,7 @@ import numpy as np
 import open3d as o3d
 
 from fastmvs_cli.config import SyntheticConfig
-from fastmvs_cli.depth_io import atomic_file, atomic_path, commit, read_pfm, stem_of, write_pfm
+from fastmvs_cli.depth_io import atomic_file, read_pfm, stem_of, write_pfm
 from fastmvs_cli.errors import FastMVSError
 from fastmvs_cli.synthetic.colmap_writer import SparsePoints, sample_points, write_model
 from fastmvs_cli.synthetic.render import Light, Renderer
@@ -191,9 +191,8 @@ def make_scene(out_dir: str | Path, kind: str = "object", num_views: int = 10, s
         t2 = time.perf_counter()
         data, _ = encode(photo, exposure)
         img_path = out / "images" / names[v]
-        tmp = atomic_path(img_path)
-        tmp.write_bytes(data)
-        commit(tmp, img_path)
+        with atomic_file(img_path) as tmp:
+            tmp.write_bytes(data)
         write_pfm(out / "gt" / "depth" / f"{stem_of(names[v])}.pfm", r.depth)
         if exposure.jpeg_quality is not None:  # the sparse colours come from what is on disk
             photo = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
@@ -304,12 +303,8 @@ def _write_json(scene: SyntheticScene, lights, exposures, layout: SceneLayout) -
         ],
     }
     path = scene.path / SCENE_JSON
-    tmp = atomic_path(path)
-    try:
+    with atomic_file(path) as tmp:
         tmp.write_text(json.dumps(doc, indent=1))
-        commit(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def load_scene(path: str | Path) -> SyntheticScene:
