@@ -335,3 +335,63 @@ def test_tuning_does_not_change_results():
         a, b = model(images, K, cams, dv), other(images, K, cams, dv)
     assert torch.allclose(a["refined_depth"], b["refined_depth"], atol=1e-4)
     assert torch.allclose(a["prob_volume"], b["prob_volume"], atol=1e-6)
+
+
+# -- the fused CPU kernels (network/kernels.c) against the pure-torch code ------------------------
+
+def _torch_path(monkeypatch):
+    monkeypatch.setenv("FASTMVS_KERNELS", "0")
+
+
+def test_fused_kernels_build_and_load():
+    from fastmvs_cli.network import kernels
+
+    assert kernels.library() is not None, "the C kernels did not build (is a C compiler installed?)"
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_fused_cost_volume_matches_torch(monkeypatch, seed):
+    g = torch.Generator().manual_seed(seed)
+    h4, w4 = 24, 40
+    K, cams = _plane_setup(h4, w4, f=30.0)
+    feats = torch.randn(1, 4, 32, h4, w4, generator=g)
+    feats = feats.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)      # channels-last memory
+    depth_values = (Z0 + torch.linspace(-3.0, 3.0, 16))[None]    # far enough to leave the images
+    with torch.inference_mode():
+        fused = variance_cost_volume(feats[:, 0], feats[:, 1:], K, cams, depth_values)
+        _torch_path(monkeypatch)
+        ref = variance_cost_volume(feats[:, 0], feats[:, 1:], K, cams, depth_values)
+    assert fused.shape == ref.shape == (1, 32, 16, h4 // 2, w4 // 2)
+    assert torch.allclose(fused, ref, atol=1e-5, rtol=1e-5)
+
+
+def test_fused_gauss_newton_matches_torch(monkeypatch):
+    from fastmvs_cli.network.gauss_newton import gauss_newton_fused, gn_feature_map
+
+    g = torch.Generator().manual_seed(3)
+    h, w = 32, 48
+    K, cams = _plane_setup(h, w, f=45.0)
+    conv1 = torch.randn(1, 4, 16, h, w, generator=g)
+    conv2 = torch.randn(1, 4, 32, h // 2, w // 2, generator=g)
+    depth = Z0 + 0.3 * torch.randn(1, 1, h, w, generator=g)
+    with torch.inference_mode():
+        fused = gauss_newton_fused(depth, conv1, conv2, K, cams)
+        maps = [gn_feature_map(conv1[:, i], conv2[:, i]) for i in range(4)]      # [1, h, w, 48] each
+        _torch_path(monkeypatch)
+        ref = gauss_newton_step(depth, maps[0], torch.stack(maps[1:], 1), K, cams)
+    moved = (ref - depth).abs() > 1e-4
+    assert moved.float().mean() > 0.3                  # the step really changes the depth
+    close = (fused - ref).abs() < 1e-3 * (ref - depth).abs().clamp(min=1e-3)
+    assert close.float().mean() > 0.995                # the rest: accept/reject near-ties
+
+
+def test_fused_and_torch_network_agree(monkeypatch):
+    model = _random_model()
+    images, K, cams, dv = _tiny_inputs(seed=11)
+    with torch.inference_mode():
+        fused = model(images, K, cams, dv)
+        _torch_path(monkeypatch)
+        ref = model(images, K, cams, dv)
+    assert torch.allclose(fused["prob_volume"], ref["prob_volume"], atol=1e-5)
+    diff = (fused["refined_depth"] - ref["refined_depth"]).abs()
+    assert (diff < 1e-3).float().mean() > 0.995

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from fastmvs_cli.geometry import bilinear_taps, pad_hwc, pixel_grid, project_normalized, transform, transform_inverse
+from fastmvs_cli.network import kernels
 from fastmvs_cli.network.parallel import map_chunks
 
 
@@ -42,7 +43,11 @@ def variance_cost_volume(feat_ref: torch.Tensor, feat_src: torch.Tensor, K: torc
     depths) warped at once; workers: threads sharing the chunks (network/parallel.py; default
     torch's thread count on CPU, 1 on CUDA).
     -> cost [B, C, D, h4 // 2, w4 // 2] in channels_last_3d memory.
+
+    At inference on CPU the fused kernel of kernels.c computes the same volume in one pass.
     """
+    if kernels.usable(feat_ref, feat_src, K, cam_from_world, depth_values, channels=feat_ref.shape[1]):
+        return _variance_fused(feat_ref, feat_src, K, cam_from_world, depth_values, workers)
     b, c, h4, w4 = feat_ref.shape
     s = feat_src.shape[1]
     v = s + 1
@@ -92,4 +97,22 @@ def variance_cost_volume(feat_ref: torch.Tensor, feat_src: torch.Tensor, K: torc
             torch.addcmul(acc_sq.div_(v), mean, mean, value=-1, out=cost[:, d0:d1])
 
     map_chunks(chunk, range(0, d, depth_chunk), workers)
+    return cost.view(b, d, h8, w8, c).permute(0, 4, 1, 2, 3)
+
+
+def _variance_fused(feat_ref: torch.Tensor, feat_src: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
+                    depth_values: torch.Tensor, workers: int | None) -> torch.Tensor:
+    """variance_cost_volume through kernels.cost_volume_variance (same arguments and result)."""
+    b, c, h4, w4 = feat_ref.shape
+    h8, w8 = h4 // 2, w4 // 2
+    d = depth_values.shape[1]
+    grid = sparse_grid_uv(h4, w4, feat_ref.device, K.dtype)
+    cost = feat_ref.new_empty(b, d, h8 * w8, c)
+    for i in range(b):
+        rays = (torch.linalg.inv(K[i, 0]) @ grid).t()                                  # [N, 3]
+        f_ref = feat_ref[i, :, ::2, ::2].permute(1, 2, 0).reshape(h8 * w8, c)           # [N, C]
+        tables = feat_src[i].permute(0, 2, 3, 1)                                        # [S, h4, w4, C]
+        m, t = kernels.relative_projection(cam_from_world[i, 0], cam_from_world[i, 1:])
+        kernels.cost_volume_variance(f_ref, rays, tables, m, t, K[i, 1:], depth_values[i], cost[i],
+                                     workers or torch.get_num_threads())
     return cost.view(b, d, h8, w8, c).permute(0, 4, 1, 2, 3)

@@ -33,7 +33,8 @@ from fastmvs_cli.errors import ViewError
 from fastmvs_cli.geometry import scale_intrinsics
 from fastmvs_cli.network.cost_volume import variance_cost_volume
 from fastmvs_cli.network.features import FeatureNet
-from fastmvs_cli.network.gauss_newton import gauss_newton_step, gn_feature_map, gn_table
+from fastmvs_cli.network import kernels
+from fastmvs_cli.network.gauss_newton import gauss_newton_fused, gauss_newton_step, gn_feature_map, gn_table
 from fastmvs_cli.network.layers import set_batch_stats
 from fastmvs_cli.network.parallel import map_chunks, release_free_memory
 from fastmvs_cli.network.propagation import PropagationNet, propagate, soft_argmax, two_bin_confidence
@@ -139,6 +140,8 @@ class FastMVSNet(nn.Module):
     def _autocast(self, device: torch.device):
         if self.half_precision and device.type == "cuda":
             return torch.autocast("cuda", dtype=torch.float16)
+        if self.half_precision and device.type == "cpu":
+            return torch.autocast("cpu", dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
     # -- stages ------------------------------------------------------------------------------------
@@ -245,13 +248,23 @@ class FastMVSNet(nn.Module):
 
         # 5. Gauss-Newton refinement (1/2)
         with self._stage("gauss_newton", dev):
-            ref_feat = gn_feature_map(features.gn_conv1[:, 0], features.gn_conv2[:, 0])
-            src = [(lambda i=i: gn_table(features.gn_conv1[:, i], features.gn_conv2[:, i])) for i in range(1, v)]
             depth_half = F.interpolate(propagated, scale_factor=2, mode="nearest")
-            out["refined_depth"] = gauss_newton_step(depth_half, ref_feat, src, scale_intrinsics(K, 0.5),
-                                                     cam_from_world, self.tuning.gn_chunk_points, self.tuning.gn_eps)
+            if kernels.usable(depth_half, features.gn_conv1, features.gn_conv2, K, cam_from_world,
+                              channels=features.gn_conv1.shape[2] + features.gn_conv2.shape[2]):
+                out["refined_depth"] = gauss_newton_fused(depth_half, features.gn_conv1, features.gn_conv2,
+                                                          scale_intrinsics(K, 0.5), cam_from_world, self.tuning.gn_eps)
+            else:
+                out["refined_depth"] = self._gauss_newton_torch(depth_half, features, K, cam_from_world)
         out["confidence"] = F.interpolate(out["coarse_prob"], scale_factor=2, mode="bilinear", align_corners=False)
         return out
+
+    def _gauss_newton_torch(self, depth_half, features: FeatureSet, K, cam_from_world) -> torch.Tensor:
+        """Stage 5 with the pure-torch gauss_newton_step (training, CUDA, no C compiler)."""
+        ref_feat = gn_feature_map(features.gn_conv1[:, 0], features.gn_conv2[:, 0])
+        src = [(lambda i=i: gn_table(features.gn_conv1[:, i], features.gn_conv2[:, i]))
+               for i in range(1, features.num_views)]
+        return gauss_newton_step(depth_half, ref_feat, src, scale_intrinsics(K, 0.5),
+                                 cam_from_world, self.tuning.gn_chunk_points, self.tuning.gn_eps)
 
 
 def check_inputs(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 
 from fastmvs_cli.geometry import (SAMPLE_PAD, bilinear_taps, pad_hwc, padded_coords, pixel_grid, project_normalized,
                                   transform, transform_inverse)
+from fastmvs_cli.network import kernels
 from fastmvs_cli.network.parallel import map_chunks
 
 
@@ -188,3 +189,28 @@ def gauss_newton_step(depth: torch.Tensor, feat_ref: torch.Tensor, src_feats, K:
     del tables
     keep = res_new < res_old
     return torch.where(keep, d_new, d.squeeze(1).float()).view(b, 1, h, w).to(depth.dtype)
+
+
+def gauss_newton_fused(depth: torch.Tensor, conv1: torch.Tensor, conv2: torch.Tensor, K: torch.Tensor,
+                       cam_from_world: torch.Tensor, eps: float = 1e-6, workers: int | None = None) -> torch.Tensor:
+    """gauss_newton_step through the fused CPU kernel (kernels.c), from the raw GN features.
+
+    depth: [B, 1, h, w]; conv1: [B, V, 16, h, w], conv2: [B, V, 32, h/2, w/2] (FeatureSet.gn_conv1 /
+    gn_conv2, reference first); K: [B, V, 3, 3] at this resolution; cam_from_world: [B, V, 4, 4].
+    -> refined depth [B, 1, h, w]. Only where kernels.usable(...) holds.
+    """
+    b, v, c1, h, w = conv1.shape
+    c = c1 + conv2.shape[2]
+    grid = pixel_grid(h, w, depth.device, K.dtype)
+    threads = workers or torch.get_num_threads()
+    out = []
+    for i in range(b):
+        maps = conv1.new_empty(v, h, w, c)                       # [V, h, w, C]: gn_feature_map of every view
+        for j in range(v):
+            kernels.gn_table(conv1[i, j].permute(1, 2, 0), conv2[i, j].permute(1, 2, 0), maps[j], threads)
+        rays = (torch.linalg.inv(K[i, 0]) @ grid).t()            # [P, 3]
+        m, t = kernels.relative_projection(cam_from_world[i, 0], cam_from_world[i, 1:])
+        refined = kernels.gauss_newton(depth[i].reshape(-1).float(), rays, maps[0].reshape(h * w, c), maps[1:],
+                                       m, t, K[i, 1:], eps, threads)
+        out.append(refined.view(1, 1, h, w))
+    return torch.cat(out).to(depth.dtype)

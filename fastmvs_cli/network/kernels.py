@@ -1,0 +1,177 @@
+"""The fused CPU kernels of kernels.c: built once per machine with the system C compiler, loaded
+with ctypes, used at inference on CPU when available (else the pure-torch code runs).
+
+The shared library is cached in ``$FASTMVS_CACHE`` (default ``~/.cache/fastmvs``) under a name
+that includes a hash of the source, the compiler flags and the CPU, built under a temporary name
+and renamed, so concurrent first runs are safe. ``FASTMVS_KERNELS=0`` turns the kernels off (the
+torch path then runs everywhere); ``kernels.main()`` builds them ahead of time (setup.sh does)
+and prints where the library is.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger("fastmvs")
+
+SOURCE = Path(__file__).with_name("kernels.c")
+FLAGS = ["-O3", "-march=native", "-fopenmp", "-fPIC", "-shared", "-std=gnu11"]
+_LIB: ctypes.CDLL | None | bool = None      # None: not tried yet; False: unavailable
+
+
+def enabled() -> bool:
+    return os.environ.get("FASTMVS_KERNELS", "1") not in ("0", "false", "no", "off")
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("FASTMVS_CACHE") or Path.home() / ".cache" / "fastmvs")
+
+
+def _cpu_tag() -> str:
+    try:
+        flags = next((ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("flags")), "")
+    except OSError:
+        flags = ""
+    return hashlib.sha256((platform.machine() + flags).encode()).hexdigest()[:8]
+
+
+def library_path(compiler: str) -> Path:
+    key = hashlib.sha256(SOURCE.read_bytes() + " ".join([compiler, *FLAGS]).encode()).hexdigest()[:12]
+    return cache_dir() / f"kernels-{key}-{_cpu_tag()}.so"
+
+
+def build() -> Path:
+    """Compile kernels.c (if not cached) -> the shared library's path. Raises RuntimeError."""
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        raise RuntimeError("no C compiler (cc/gcc) on PATH")
+    path = library_path(cc)
+    if path.exists():
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem + ".", suffix=".tmp")
+    os.close(fd)
+    try:
+        res = subprocess.run([cc, *FLAGS, str(SOURCE), "-o", tmp, "-lm"], capture_output=True, text=True)
+        if res.returncode != 0:
+            raise RuntimeError(f"{cc} failed: {res.stderr.strip()[:500]}")
+        os.chmod(tmp, 0o755)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def library() -> ctypes.CDLL | None:
+    """The loaded kernels, or None (disabled, no compiler, or the build failed: logged once)."""
+    global _LIB
+    if not enabled():
+        return None
+    if _LIB is None:
+        try:
+            lib = ctypes.CDLL(str(build()))
+            p, i, f = ctypes.c_void_p, ctypes.c_int, ctypes.c_float
+            lib.cost_volume_variance.argtypes = [p] * 7 + [i] * 6 + [p, i]
+            lib.cost_volume_variance.restype = None
+            lib.gauss_newton.argtypes = [p] * 7 + [i] * 4 + [f, p, i]
+            lib.gauss_newton.restype = None
+            lib.gn_table.argtypes = [p, p] + [i] * 4 + [p, i]
+            lib.gn_table.restype = None
+            _LIB = lib
+        except (RuntimeError, OSError) as e:
+            log.warning("fused CPU kernels unavailable (%s); using the slower torch code", e)
+            _LIB = False
+    return _LIB or None
+
+
+CMAX = 64
+"""Most channels a kernel handles (kernels.c's CMAX)."""
+
+
+def usable(*tensors: torch.Tensor, channels: int = 0) -> bool:
+    """True when the kernels can stand in for the torch code on these tensors: CPU, float32, no
+    autograd recording, at most CMAX channels, and the library loads."""
+    if channels > CMAX:
+        return False
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+        return False
+    if any(t.device.type != "cpu" or t.dtype != torch.float32 for t in tensors):
+        return False
+    return library() is not None
+
+
+def _ptr(t: torch.Tensor) -> ctypes.c_void_p:
+    if not t.is_contiguous() or t.dtype != torch.float32:
+        raise ValueError("kernel arguments must be contiguous float32")
+    return ctypes.c_void_p(t.data_ptr())
+
+
+def relative_projection(cam_ref: torch.Tensor, cam_src: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """cam_ref [4, 4], cam_src [S, 4, 4] (world->camera) -> src_from_ref rotation M [S, 3, 3] and
+    translation b [S, 3]: x_src = M x_ref + b, with the true inverse of R_ref (geometry.transform_inverse)."""
+    r_inv = torch.linalg.inv(cam_ref[:3, :3].double())
+    m = cam_src[:, :3, :3].double() @ r_inv
+    b = cam_src[:, :3, 3].double() - m @ cam_ref[:3, 3].double()
+    return m.float(), b.float()
+
+
+def cost_volume_variance(f_ref: torch.Tensor, rays: torch.Tensor, tables: torch.Tensor, m: torch.Tensor,
+                         b: torch.Tensor, K: torch.Tensor, depths: torch.Tensor, out: torch.Tensor,
+                         threads: int) -> None:
+    """f_ref [N, C], rays [N, 3], tables [S, h, w, C], m [S, 3, 3], b [S, 3], K [S, 3, 3],
+    depths [D] -> out [D, N, C] (written in place). See kernels.c."""
+    n, c = f_ref.shape
+    s, h, w, _ = tables.shape
+    d = depths.shape[0]
+    if out.shape != (d, n, c):
+        raise ValueError(f"out must be [{d}, {n}, {c}], got {tuple(out.shape)}")
+    args = [t.contiguous() for t in (f_ref, rays, tables, m, b, K, depths)]
+    library().cost_volume_variance(*map(_ptr, args), n, c, s, h, w, d, _ptr(out), max(1, threads))
+
+
+def gauss_newton(depth: torch.Tensor, rays: torch.Tensor, f_ref: torch.Tensor, tables: torch.Tensor,
+                 m: torch.Tensor, b: torch.Tensor, K: torch.Tensor, eps: float, threads: int) -> torch.Tensor:
+    """depth [P], rays [P, 3], f_ref [P, C], tables [S, h, w, C] (h * w = P), m, b, K as above
+    -> refined depth [P]. See kernels.c."""
+    s, h, w, c = tables.shape
+    if depth.shape != (h * w,) or f_ref.shape != (h * w, c):
+        raise ValueError("depth / f_ref do not match the tables")
+    args = [t.contiguous() for t in (depth, rays, f_ref, tables, m, b, K)]
+    out = torch.empty_like(args[0])
+    library().gauss_newton(*map(_ptr, args), h, w, c, s, float(eps), _ptr(out), max(1, threads))
+    return out
+
+
+def gn_table(conv1: torch.Tensor, conv2: torch.Tensor, out: torch.Tensor, threads: int) -> None:
+    """conv1 [h, w, C1], conv2 [h/2, w/2, C2] (channels-last) -> out [h, w, C1 + C2] in place:
+    gauss_newton.gn_feature_map of one view. See kernels.c."""
+    h, w, c1 = conv1.shape
+    c2 = conv2.shape[-1]
+    if conv2.shape[:2] != (h // 2, w // 2) or out.shape != (h, w, c1 + c2) or not out.is_contiguous():
+        raise ValueError("gn_table: shapes do not match")
+    a, b = conv1.contiguous(), conv2.contiguous()
+    library().gn_table(_ptr(a), _ptr(b), h, w, c1, c2, _ptr(out), max(1, threads))
+
+
+def main() -> None:
+    """Build (or find) the kernels and say where they are; exit 1 when they are unavailable."""
+    lib = library()
+    if lib is None:
+        raise SystemExit("fused CPU kernels not available (see the warning above); fastmvs will use the torch code")
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    print(f"fused CPU kernels: {library_path(cc)}")
+
+
+if __name__ == "__main__":
+    main()
