@@ -37,6 +37,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--weights", default=str(OFFICIAL))
+    ap.add_argument("--precision", default="float32", help="float32, bfloat16, float16 (CUDA) or auto")
     args = ap.parse_args()
     if not DTU.is_dir():
         sys.exit(f"{DTU} not found: this benchmark needs ../shared beside the repository")
@@ -47,7 +48,8 @@ def main() -> None:
         for _ in range(args.repeat):
             t0 = time.perf_counter()
             subprocess.run([sys.executable, "-m", "fastmvs_cli", "depth", str(DTU), "--view", args.view,
-                            "--weights", args.weights, "--output", ws, "--device", args.device],
+                            "--weights", args.weights, "--output", ws, "--device", args.device,
+                            "--precision", args.precision],
                            check=True, stdout=subprocess.DEVNULL)
             walls.append(time.perf_counter() - t0)
         rss = peak_rss_mb_children()
@@ -58,29 +60,54 @@ def main() -> None:
         from fastmvs_cli.eval.metrics import sparse_pairs, summarize
         from fastmvs_cli.scene import load_scene
         from fastmvs_cli.views import plan_view
+        from fastmvs_cli.network import kernels
         from fastmvs_cli.weights import load_model
 
         dev = resolve_device(args.device)
         scene = load_scene(DTU, workspace=Path(ws), config=SceneConfig())
         plan = plan_view(scene, args.view, ViewConfig())
+        from fastmvs_cli.depth import image_tensor
+        from fastmvs_cli.devices import resolve_precision
+
         model, _ = load_model(args.weights, dev)
+        model.precision = resolve_precision(args.precision, dev)
         model.record_times = True
-        stages, totals = [], []
+        stages, totals, forwards = [], [], []
         if dev.type == "cuda":
             torch.cuda.reset_peak_memory_stats(dev)
         for _ in range(args.repeat):
             t0 = time.perf_counter()
             maps = infer_view(model, scene, plan, dev)
             totals.append(time.perf_counter() - t0)
+        # the network alone: decoded images in memory, model(...) timed (stage seconds from it)
+        pairs = [image_tensor(scene, v, plan.ref.camera.size) for v in plan.views]
+        images = torch.stack([p[0] for p in pairs])[None].to(dev)
+        K = torch.from_numpy(np.stack([p[1] for p in pairs])).float()[None].to(dev)
+        T = torch.from_numpy(np.stack([v.cam_from_world for v in plan.views])).float()[None].to(dev)
+        dv = torch.from_numpy(plan.depth.values()).float()[None].to(dev)
+        for _ in range(args.repeat):
+            with torch.inference_mode():
+                if dev.type == "cuda":
+                    torch.cuda.synchronize(dev)
+                t0 = time.perf_counter()
+                model(images, K, T, dv)
+                if dev.type == "cuda":
+                    torch.cuda.synchronize(dev)
+            forwards.append(time.perf_counter() - t0)
             stages.append(dict(model.stage_times))
         print(f"DTU scan65 view {args.view}: input {plan.ref.camera.width}x{plan.ref.camera.height}, "
               f"{len(plan.views)} views, D={plan.depth.num_depth}, depth {plan.depth.depth_min:.1f}.."
-              f"{plan.depth.depth_max:.1f} mm, device {dev}, torch threads {torch.get_num_threads()}")
+              f"{plan.depth.depth_max:.1f} mm, device {dev}, torch threads {torch.get_num_threads()}, "
+              f"precision {str(model.precision).replace('torch.', '')}, fused CPU kernels "
+              f"{'on' if kernels.library() is not None else 'off'}")
         print("seconds per stage (min / median over repeats):")
         for k in stages[0]:
             xs = [s[k] for s in stages]
             print(f"  {k:<14} {min(xs):7.3f} / {np.median(xs):7.3f}")
-        print(f"forward pass (images -> refined depth): min {min(totals):.3f} s, median {np.median(totals):.3f} s")
+        print(f"network forward pass (decoded images -> refined depth): min {min(forwards):.3f} s, "
+              f"median {np.median(forwards):.3f} s")
+        print(f"one view in process (JPEG decode, resize, forward): min {min(totals):.3f} s, "
+              f"median {np.median(totals):.3f} s")
         print(f"whole `fastmvs depth` process: min {min(walls):.2f} s, median {np.median(walls):.2f} s; "
               f"peak RSS {rss:.0f} MB")
         if dev.type == "cuda":

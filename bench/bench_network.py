@@ -42,7 +42,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--half", action="store_true", help="half precision (CUDA only)")
+    ap.add_argument("--precision", default="float32", help="float32, bfloat16 or float16 (CUDA)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -55,7 +55,8 @@ def main() -> None:
               (float(g["depth_start"]) + torch.arange(d, dtype=torch.float32) * float(g["depth_interval"]))[None])
     inputs = tuple(t.to(dev) for t in inputs)
     model, settings = load_model(args.weights, dev)
-    model.half_precision = args.half
+    from fastmvs_cli.devices import resolve_precision
+    model.precision = resolve_precision(args.precision, dev)
     model.record_times = True
     _, v, _, h, w = inputs[0].shape
     print(f"{args.golden.name}: {w}x{h}, {v} views, D={d}; weights {args.weights.name} ({settings.source}); "

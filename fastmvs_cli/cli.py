@@ -16,7 +16,7 @@ from rich.console import Console
 
 from fastmvs_cli import __version__
 from fastmvs_cli.errors import FastMVSError
-from fastmvs_cli.config import DEFAULT_WORKSPACE_NAME, FuseConfig, SceneConfig, ViewConfig, replace_some
+from fastmvs_cli.config import DEFAULT_WORKSPACE_NAME, FuseConfig, NetworkConfig, SceneConfig, ViewConfig, replace_some
 
 app = typer.Typer(
     name="fastmvs",
@@ -250,17 +250,22 @@ def info(
 DEVICE_OPT = typer.Option("auto", "--device", help="'auto' (CUDA when present), 'cpu' or 'cuda[:k]'.")
 WEIGHTS_OPT = typer.Option(None, "--weights", help="Weights: the official Fast-MVSNet checkpoint (.pth) or ours "
                            "(.safetensors + .json).", show_default="the project's weights/")
-HALF_OPT = typer.Option(False, "--half/--no-half", help="Half precision on CUDA (feature nets and regulariser).")
+PRECISION_OPT = typer.Option(NetworkConfig.precision, "--precision",
+                             help="Convolutions in float32, bfloat16 (CPU with AMX/AVX512-BF16, CUDA), float16 "
+                             "(CUDA) or auto (bfloat16 on a CPU with bfloat16 units, float32 for the official "
+                             "checkpoint and elsewhere).")
 
 
-def load_network(weights: Optional[Path], device_name: str, half: bool = False):
-    """(model, settings, device) for the CLI's --weights/--device/--half options."""
+def load_network(weights: Optional[Path], device_name: str, precision: str = NetworkConfig.precision):
+    """(model, settings, device) for the CLI's --weights/--device/--precision options."""
+    from fastmvs_cli.devices import resolve_precision
     from fastmvs_cli.depth import resolve_device
     from fastmvs_cli.weights import load_model
 
     device = resolve_device(device_name)
+    resolve_precision(precision, device)          # bad values fail before the weights are read
     model, settings = load_model(weights, device)
-    model.half_precision = bool(half and device.type == "cuda")
+    model.precision = resolve_precision(precision, device, settings.source)
     return model, settings, device
 
 
@@ -272,7 +277,7 @@ def depth(
     output: Optional[Path] = OUTPUT_OPT,
     weights: Optional[Path] = WEIGHTS_OPT,
     device: str = DEVICE_OPT,
-    half: bool = HALF_OPT,
+    precision: str = PRECISION_OPT,
     save_stages: bool = typer.Option(False, "--save-stages", help="Also write the coarse and propagated depth maps."),
     max_size: int = MAX_SIZE_OPT,
     upscale: bool = UPSCALE_OPT,
@@ -297,13 +302,14 @@ def depth(
                           f"{scene.workspace / 'undistorted'}", highlight=False, soft_wrap=True)
     plan = plan_view(scene, view, view_config(num_src, num_depth, depth_min, depth_max, depth_interval),
                      sources=view_keys(sources))
-    model, settings, dev = load_network(weights, device, half)
+    model, settings, dev = load_network(weights, device, precision)
     res = run_depth(scene, plan, model, scene.workspace, dev, save_stages=save_stages)
     r = plan.depth
     console.print(f"view {plan.ref.name} (id {plan.ref.image_id}), sources "
                   f"{', '.join(v.name for v, _ in plan.sources)}; depth {r.depth_min:.4g}..{r.depth_max:.4g} "
                   f"in {r.num_depth} planes; {res.seconds['network']:.2f} s network, "
-                  f"{time.perf_counter() - t0:.2f} s total on {dev}", highlight=False)
+                  f"{time.perf_counter() - t0:.2f} s total on {dev} "
+                  f"({str(model.precision).replace('torch.', '')})", highlight=False)
     console.print(f"wrote {res.paths['depth']} (+ .conf.pfm, _cam.txt, .png)", highlight=False)
 
 
@@ -334,7 +340,7 @@ def reconstruct(
     output: Optional[Path] = OUTPUT_OPT,
     weights: Optional[Path] = WEIGHTS_OPT,
     device: str = DEVICE_OPT,
-    half: bool = HALF_OPT,
+    precision: str = PRECISION_OPT,
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute views whose depth files already exist."),
     save_stages: bool = typer.Option(False, "--save-stages", help="Also write the coarse and propagated depth maps."),
     max_size: int = MAX_SIZE_OPT,
@@ -360,7 +366,7 @@ def reconstruct(
         res = run_reconstruct(
             project, images, output, scene_config(max_size, upscale),
             view_config(num_src, num_depth, depth_min, depth_max, depth_interval),
-            replace_some(NetworkConfig(), device=device, half=half, weights=str(weights) if weights else None),
+            replace_some(NetworkConfig(), device=device, precision=precision, weights=str(weights) if weights else None),
             _fuse_config(eta, views, prob, check_views),
             replace_some(ReconstructConfig(), overwrite=overwrite, save_stages=save_stages), progress=tell)
     table = Table(title=f"fastmvs reconstruct: {res.workspace}", title_justify="left")

@@ -77,8 +77,13 @@ class NetworkConfig:
 
     device: str = "auto"
     """'auto' (CUDA when present), 'cpu' or 'cuda[:k]'."""
-    half: bool = False
-    """Half precision on CUDA where it keeps accuracy."""
+    precision: str = "auto"
+    """Arithmetic of the feature nets, the regulariser and the propagation net (devices.resolve_precision):
+    'float32'; 'bfloat16' (fast on CPUs with AMX / AVX512-BF16 and on CUDA); 'float16' (CUDA only);
+    'auto': bfloat16 on a CPU with bfloat16 units, except for the official checkpoint (float32: its
+    golden reference outputs are float32 and bfloat16 moves 16 % of the depths by > 0.05 mm, although
+    the accuracy is the same), else float32. The cost volume, softmax, soft argmax and Gauss-Newton
+    step always run in float32."""
     weights: str | None = None
     """Weights file; None: the project's own default weights in weights/."""
 

@@ -171,7 +171,8 @@ def infer_view(model, scene, plan, device: torch.device, cache: FeatureCache | N
         items = [cache.get(v, size) for v in views]
         model.stage_times = {"features": time.perf_counter() - t0}
         K = torch.from_numpy(np.stack([k for _, _, k in items])).float()[None].to(device)  # [1, V, 3, 3]
-        out = model.forward_from_features(items[0][0], FeatureSet.cat([f for _, f, _ in items]), K, T, dv)
+        features = FeatureSet.cat([f for _, f, _ in items], model.scratch)
+        out = model.forward_from_features(items[0][0], features, K, T, dv)
     else:
         pairs = [image_tensor(scene, v, size) for v in views]
         images = torch.stack([p[0] for p in pairs])[None].to(device)  # [1, V, 3, H, W]

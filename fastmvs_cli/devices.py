@@ -7,6 +7,32 @@ import torch
 from fastmvs_cli.errors import FastMVSError
 
 
+PRECISIONS = ("auto", "float32", "bfloat16", "float16")
+
+
+def cpu_has_bf16_units() -> bool:
+    """True when this CPU has bfloat16 matrix/dot-product instructions (Intel AMX-BF16 or AVX512-BF16),
+    which oneDNN uses to run bfloat16 convolutions about twice as fast as float32."""
+    try:
+        flags = next((ln for ln in open("/proc/cpuinfo") if ln.startswith("flags")), "").split()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_precision(name: str, device: torch.device, source: str = "fastmvs") -> torch.dtype:
+    """--precision -> the dtype of the convolutional parts (config.NetworkConfig.precision); source:
+    ModelSettings.source of the weights ('official' keeps float32 under 'auto'). One-line errors."""
+    if name not in PRECISIONS:
+        raise FastMVSError(f"--precision {name!r}: unknown; use one of {', '.join(PRECISIONS)}")
+    if name == "auto":
+        fast = device.type == "cpu" and cpu_has_bf16_units() and source != "official"
+        return torch.bfloat16 if fast else torch.float32
+    if name == "float16" and device.type != "cuda":
+        raise FastMVSError("--precision float16 needs a CUDA device; on a CPU use bfloat16 or float32")
+    return {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}[name]
+
+
 def resolve_device(name: str | torch.device | None) -> torch.device:
     """'auto' / None -> CUDA when present, else CPU; 'cpu'; 'cuda' / 'cuda:k'. One-line errors."""
     if name is None or str(name) == "auto":

@@ -9,6 +9,7 @@ maps are computed once per run and kept in a bounded cache (:class:`fastmvs_cli.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -19,6 +20,8 @@ from typing import Callable
 from fastmvs_cli import depth_io
 from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig, to_dict
 from fastmvs_cli.depth import FeatureCache, resolve_device, run_depth
+from fastmvs_cli.devices import resolve_precision
+from fastmvs_cli.network.fastmvsnet import Scratch
 
 log = logging.getLogger("fastmvs")
 
@@ -75,9 +78,14 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
     t = time.perf_counter()
     device = resolve_device(network.device)
     cache = None
+    where = str(device)
     if todo:
-        model, _ = load_model(network.weights, device)
-        model.half_precision = bool(network.half and device.type == "cuda")
+        resolve_precision(network.precision, device)
+        model, settings = load_model(network.weights, device)
+        model.precision = resolve_precision(network.precision, device, settings.source)
+        where = f"{device}, {str(model.precision).replace('torch.', '')}"
+        model.scratch = Scratch()        # the same buffers for every view (no page-fault churn)
+        model.tuning = dataclasses.replace(model.tuning, trim_memory=False)
         cache = FeatureCache(model, scene, device, config.feature_cache)
     seconds["load_weights"] = time.perf_counter() - t
     tell("depth", 0, len(todo), f"{skipped} views already done" if skipped else "")
@@ -105,7 +113,7 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
                      progress=fuse_progress)
     seconds["fuse"] = time.perf_counter() - t
     res = ReconstructResult(ws, fused.path, len(plans), len(todo), skipped, int(fused.totals["geometric"]),
-                            seconds, per_view, str(device), fused.totals,
+                            seconds, per_view, where, fused.totals,
                             (cache.hits, cache.misses) if cache else (0, 0), scene.undistorted)
     _write_summary(ws, res)
     return res

@@ -34,20 +34,21 @@ def sparse_grid_uv(h4: int, w4: int, device=None, dtype=torch.float32) -> torch.
 
 def variance_cost_volume(feat_ref: torch.Tensor, feat_src: torch.Tensor, K: torch.Tensor,
                          cam_from_world: torch.Tensor, depth_values: torch.Tensor,
-                         chunk_points: int = 160_000, workers: int | None = None) -> torch.Tensor:
+                         chunk_points: int = 160_000, workers: int | None = None, buffer=None) -> torch.Tensor:
     """Variance cost volume on the 1/8 grid.
 
     feat_ref: [B, C, h4, w4] reference features (1/4 res); feat_src: [B, S, C, h4, w4] (any memory
     layout; channels-last avoids a copy); K: [B, V, 3, 3] at 1/4 resolution (V = S + 1, reference
     first); cam_from_world: [B, V, 4, 4]; depth_values: [B, D]; chunk_points: samples (pixels x
     depths) warped at once; workers: threads sharing the chunks (network/parallel.py; default
-    torch's thread count on CPU, 1 on CUDA).
+    torch's thread count on CPU, 1 on CUDA); buffer: optional ``(shape, dtype) -> tensor`` giving
+    the memory of the (fused path's) output, for reuse across calls.
     -> cost [B, C, D, h4 // 2, w4 // 2] in channels_last_3d memory.
 
     At inference on CPU the fused kernel of kernels.c computes the same volume in one pass.
     """
     if kernels.usable(feat_ref, feat_src, K, cam_from_world, depth_values, channels=feat_ref.shape[1]):
-        return _variance_fused(feat_ref, feat_src, K, cam_from_world, depth_values, workers)
+        return _variance_fused(feat_ref, feat_src, K, cam_from_world, depth_values, workers, buffer)
     b, c, h4, w4 = feat_ref.shape
     s = feat_src.shape[1]
     v = s + 1
@@ -101,13 +102,14 @@ def variance_cost_volume(feat_ref: torch.Tensor, feat_src: torch.Tensor, K: torc
 
 
 def _variance_fused(feat_ref: torch.Tensor, feat_src: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
-                    depth_values: torch.Tensor, workers: int | None) -> torch.Tensor:
+                    depth_values: torch.Tensor, workers: int | None, buffer=None) -> torch.Tensor:
     """variance_cost_volume through kernels.cost_volume_variance (same arguments and result)."""
     b, c, h4, w4 = feat_ref.shape
     h8, w8 = h4 // 2, w4 // 2
     d = depth_values.shape[1]
     grid = sparse_grid_uv(h4, w4, feat_ref.device, K.dtype)
-    cost = feat_ref.new_empty(b, d, h8 * w8, c)
+    shape = (b, d, h8 * w8, c)
+    cost = feat_ref.new_empty(shape) if buffer is None else buffer(shape, feat_ref.dtype)
     for i in range(b):
         rays = (torch.linalg.inv(K[i, 0]) @ grid).t()                                  # [N, 3]
         f_ref = feat_ref[i, :, ::2, ::2].permute(1, 2, 0).reshape(h8 * w8, c)           # [N, C]

@@ -64,18 +64,44 @@ class FeatureSet:
         return FeatureSet(*(_stack_views([t[:, i] for i in index]) for t in (self.coarse, self.gn_conv1, self.gn_conv2)))
 
     @staticmethod
-    def cat(sets: list["FeatureSet"]) -> "FeatureSet":
-        """Concatenate along the view axis (e.g. cached single-image sets -> one [B, V, ...] set)."""
-        return FeatureSet(*(_stack_views([x for s in sets for x in getattr(s, k).unbind(1)])
+    def cat(sets: list["FeatureSet"], buffer=None) -> "FeatureSet":
+        """Concatenate along the view axis (e.g. cached single-image sets -> one [B, V, ...] set).
+        buffer: optional ``(name, shape, dtype) -> tensor`` giving reusable output memory (Scratch)."""
+        return FeatureSet(*(_stack_views([x for s in sets for x in getattr(s, k).unbind(1)], buffer and
+                                         (lambda shape, dtype, k=k: buffer("features." + k, shape, dtype)))
                             for k in ("coarse", "gn_conv1", "gn_conv2")))
 
     def to(self, *args, **kwargs) -> "FeatureSet":
         return FeatureSet(*(t.to(*args, **kwargs) for t in (self.coarse, self.gn_conv1, self.gn_conv2)))
 
 
-def _stack_views(maps: list[torch.Tensor]) -> torch.Tensor:
-    """[B, C, H, W] maps -> [B, V, C, H, W] with channels-last memory ([B, V, H, W, C] contiguous)."""
-    return torch.stack([m.permute(0, 2, 3, 1) for m in maps], 1).permute(0, 1, 4, 2, 3)
+def _stack_views(maps: list[torch.Tensor], buffer=None) -> torch.Tensor:
+    """[B, C, H, W] maps -> [B, V, C, H, W] with channels-last memory ([B, V, H, W, C] contiguous).
+    buffer: optional ``(shape, dtype) -> tensor`` for the output memory."""
+    hwc = [m.permute(0, 2, 3, 1) for m in maps]
+    if buffer is None:
+        return torch.stack(hwc, 1).permute(0, 1, 4, 2, 3)
+    b, h, w, c = hwc[0].shape
+    out = buffer((b, len(hwc), h, w, c), hwc[0].dtype)
+    return torch.stack(hwc, 1, out=out).permute(0, 1, 4, 2, 3)
+
+
+class Scratch:
+    """Reusable inference buffers by name: the same memory for the same-sized tensor in every view
+    of a run. Large tensors otherwise come fresh from the OS each time (glibc maps them), and
+    first-touch page faults cost about as much as the arithmetic (measured on a 49-view DTU run:
+    21 M minor faults, 34 s of system time). Only for buffers whose contents do not outlive a view."""
+
+    def __init__(self):
+        self._buffers: dict[str, torch.Tensor] = {}
+
+    def __call__(self, name: str, shape, dtype, device=None) -> torch.Tensor:
+        t = self._buffers.get(name)
+        if t is None or tuple(t.shape) != tuple(shape) or t.dtype != dtype or (device and t.device != torch.device(device)):
+            with torch.inference_mode(False):   # a plain tensor, usable inside and outside inference mode
+                t = torch.empty(shape, dtype=dtype, device=device)
+            self._buffers[name] = t
+        return t
 
 
 class FastMVSNet(nn.Module):
@@ -90,14 +116,18 @@ class FastMVSNet(nn.Module):
         self.propagation = PropagationNet(eps)
         self.flow_img_conv = FeatureNet(eps)
         self.tuning = tuning
-        self.half_precision = False
-        """On CUDA: run the feature nets and the regulariser in float16 (variance, softmax and GN stay float32)."""
+        self.precision = torch.float32
+        """dtype of the feature nets, the regulariser and the propagation net at inference (autocast;
+        bfloat16 on CPU or CUDA, float16 on CUDA); the cost volume, softmax and GN stay float32."""
         self.settings = settings
         self.apply_settings(settings)
         self.stage_times: dict[str, float] = {}
         """Seconds per stage of the last forward: features (forward only), cost_volume, regularizer,
         propagation, gauss_newton; on CUDA exact only when record_times is set (it synchronises)."""
         self.record_times = False
+        self.scratch: Scratch | None = None
+        """Reusable buffers for the cost volume, the Gauss-Newton tables and concatenated cached
+        features at inference (reconstruct sets one); None: fresh memory each forward (lower peak)."""
 
     @contextlib.contextmanager
     def _stage(self, name: str, device: torch.device):
@@ -138,11 +168,11 @@ class FastMVSNet(nn.Module):
         return (images - mean) / (std + 1e-8)
 
     def _autocast(self, device: torch.device):
-        if self.half_precision and device.type == "cuda":
-            return torch.autocast("cuda", dtype=torch.float16)
-        if self.half_precision and device.type == "cpu":
-            return torch.autocast("cpu", dtype=torch.bfloat16)
-        return contextlib.nullcontext()
+        if self.precision == torch.float32 or self.training:
+            return contextlib.nullcontext()
+        if self.precision == torch.float16 and device.type != "cuda":
+            raise ValueError("float16 inference needs CUDA; use bfloat16 on a CPU")
+        return torch.autocast(device.type, dtype=self.precision)
 
     # -- stages ------------------------------------------------------------------------------------
     def extract_features(self, images: torch.Tensor) -> FeatureSet:
@@ -223,8 +253,11 @@ class FastMVSNet(nn.Module):
         # 2. sparse cost volume, 3. regularisation and soft argmax (1/8 grid)
         with self._stage("cost_volume", dev):
             cost = variance_cost_volume(features.coarse[:, 0], features.coarse[:, 1:], scale_intrinsics(K, 0.25),
-                                        cam_from_world, depth_values, self.tuning.cost_chunk_points)
+                                        cam_from_world, depth_values, self.tuning.cost_chunk_points,
+                                        buffer=self.scratch and (lambda shape, dtype: self.scratch("cost", shape, dtype)))
         with self._stage("regularizer", dev), self._autocast(dev):
+            if self.precision != torch.float32 and not self.training:
+                cost = cost.to(self.precision)   # once, not once per first-layer convolution
             reg = self.coarse_vol_conv(cost)
             del cost
             prob = torch.softmax(-reg.float().squeeze(1), dim=1)      # [B, D, h8, w8]
@@ -251,8 +284,9 @@ class FastMVSNet(nn.Module):
             depth_half = F.interpolate(propagated, scale_factor=2, mode="nearest")
             if kernels.usable(depth_half, features.gn_conv1, features.gn_conv2, K, cam_from_world,
                               channels=features.gn_conv1.shape[2] + features.gn_conv2.shape[2]):
-                out["refined_depth"] = gauss_newton_fused(depth_half, features.gn_conv1, features.gn_conv2,
-                                                          scale_intrinsics(K, 0.5), cam_from_world, self.tuning.gn_eps)
+                out["refined_depth"] = gauss_newton_fused(
+                    depth_half, features.gn_conv1, features.gn_conv2, scale_intrinsics(K, 0.5), cam_from_world,
+                    self.tuning.gn_eps, buffer=self.scratch and (lambda shape, dtype: self.scratch("gn", shape, dtype)))
             else:
                 out["refined_depth"] = self._gauss_newton_torch(depth_half, features, K, cam_from_world)
         out["confidence"] = F.interpolate(out["coarse_prob"], scale_factor=2, mode="bilinear", align_corners=False)

@@ -192,11 +192,13 @@ def gauss_newton_step(depth: torch.Tensor, feat_ref: torch.Tensor, src_feats, K:
 
 
 def gauss_newton_fused(depth: torch.Tensor, conv1: torch.Tensor, conv2: torch.Tensor, K: torch.Tensor,
-                       cam_from_world: torch.Tensor, eps: float = 1e-6, workers: int | None = None) -> torch.Tensor:
+                       cam_from_world: torch.Tensor, eps: float = 1e-6, workers: int | None = None,
+                       buffer=None) -> torch.Tensor:
     """gauss_newton_step through the fused CPU kernel (kernels.c), from the raw GN features.
 
     depth: [B, 1, h, w]; conv1: [B, V, 16, h, w], conv2: [B, V, 32, h/2, w/2] (FeatureSet.gn_conv1 /
     gn_conv2, reference first); K: [B, V, 3, 3] at this resolution; cam_from_world: [B, V, 4, 4].
+    buffer: optional ``(shape, dtype) -> tensor`` for the feature tables (reused across calls).
     -> refined depth [B, 1, h, w]. Only where kernels.usable(...) holds.
     """
     b, v, c1, h, w = conv1.shape
@@ -205,7 +207,8 @@ def gauss_newton_fused(depth: torch.Tensor, conv1: torch.Tensor, conv2: torch.Te
     threads = workers or torch.get_num_threads()
     out = []
     for i in range(b):
-        maps = conv1.new_empty(v, h, w, c)                       # [V, h, w, C]: gn_feature_map of every view
+        shape = (v, h, w, c)                                     # [V, h, w, C]: gn_feature_map of every view
+        maps = conv1.new_empty(shape) if buffer is None else buffer(shape, conv1.dtype)
         for j in range(v):
             kernels.gn_table(conv1[i, j].permute(1, 2, 0), conv2[i, j].permute(1, 2, 0), maps[j], threads)
         rays = (torch.linalg.inv(K[i, 0]) @ grid).t()            # [P, 3]
