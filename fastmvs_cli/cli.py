@@ -378,7 +378,7 @@ def reconstruct(
                   f"{res.views} views" + (" (undistorted by pycolmap)" if res.undistorted else ""))
     table.add_row("weights", f"{s['load_weights']:.1f}", f"device {res.device}")
     table.add_row("depth", f"{s['depth']:.1f}", f"{res.computed} computed ({res.seconds_per_view:.2f} s/view), "
-                  f"{res.skipped} already done")
+                  f"{res.skipped} already done; features of {res.feature_cache[1]} images computed")
     t = res.fuse_totals
     table.add_row("fuse", f"{s['fuse']:.1f}", f"{t.get('with_depth', 0):,} px -> photometric {t.get('photometric', 0):,}"
                   f" -> geometric {t.get('geometric', 0):,}")

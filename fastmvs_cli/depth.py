@@ -122,16 +122,44 @@ def image_tensor(scene, view, size: tuple[int, int] | None = None) -> tuple[torc
 
 class FeatureCache:
     """Per-image feature maps, computed once per run and reused by every reference view that
-    uses that image (bounded: least recently used images are dropped first).
+    uses that image (bounded to ``capacity`` images).
 
-    Only valid with running BatchNorm statistics (bn_mode 'eval'): with batch statistics the
-    features of an image depend on the other images of its batch, so the cache is not used.
+    Eviction: when the coming requests are known (``expect``, as reconstruct does), the image
+    needed again furthest in the future goes first (Belady's rule, optimal for a known order);
+    otherwise the least recently used one. Only valid with running BatchNorm statistics (bn_mode
+    'eval'): with batch statistics the features of an image depend on the other images of its
+    batch, so the cache is not used.
     """
 
     def __init__(self, model, scene, device: torch.device, capacity: int = 12):
         self.model, self.scene, self.device, self.capacity = model, scene, device, capacity
         self._items: dict[tuple[int, tuple[int, int]], tuple] = {}
+        self._future: list[int] = []      # image ids of the coming requests, in order
+        self._pos = 0
         self.hits = self.misses = 0
+
+    def expect(self, plans) -> None:
+        """The plans that will be run, in order (their views are the coming requests)."""
+        self._future = [v.image_id for p in plans for v in p.views]
+        self._pos = 0
+
+    def _compute(self, view, size: tuple[int, int]):
+        img, K = image_tensor(self.scene, view, size)
+        img = img[None].to(self.device)
+        return img, self.model.extract_features(img[:, None]), K
+
+    def _victim(self):
+        """Key to drop: needed furthest ahead (or never again) per expect(), else the oldest."""
+        if self._pos >= len(self._future):
+            return next(iter(self._items))
+        ahead = self._future[self._pos:]
+
+        def next_use(key):
+            try:
+                return ahead.index(key[0])
+            except ValueError:
+                return len(ahead)
+        return max(self._items, key=next_use)       # ties: the least recently used (dict order)
 
     @property
     def usable(self) -> bool:
@@ -140,17 +168,17 @@ class FeatureCache:
     def get(self, view, size: tuple[int, int]):
         """(image [1, 3, H, W], FeatureSet of 1 view, K [3, 3]) for a view at network size ``size``."""
         key = (view.image_id, tuple(size))
+        if self._pos < len(self._future) and self._future[self._pos] == view.image_id:
+            self._pos += 1
         if key in self._items:
             self.hits += 1
             item = self._items.pop(key)
         else:
             self.misses += 1
-            img, K = image_tensor(self.scene, view, size)
-            img = img[None].to(self.device)
-            item = (img, self.model.extract_features(img[:, None]), K)
+            item = self._compute(view, size)
         self._items[key] = item  # most recent last
         while len(self._items) > self.capacity:
-            self._items.pop(next(iter(self._items)))
+            self._items.pop(self._victim())
         return item
 
 

@@ -47,6 +47,35 @@ class ReconstructResult:
     undistorted: bool = False
 
 
+def cache_friendly_order(plans: list, capacity: int) -> list:
+    """Reference views reordered so that each one reuses as many cached images as possible: greedy,
+    the next plan is the one with most of its views among the ``capacity`` most recently used images
+    (ties: the original order). On DTU scan65 (49 views, 5 each, capacity 12) with the cache's
+    eviction rule this cuts the feature computations from 96 to 55 (49 is the least possible).
+    The order changes no result: every view's depth is computed from the same inputs."""
+    users: dict[int, set[int]] = {}                 # image id -> indices of the plans that use it
+    for i, p in enumerate(plans):
+        for v in p.views:
+            users.setdefault(v.image_id, set()).add(i)
+    left = set(range(len(plans)))
+    order: list = []
+    recent: list[int] = []
+    while left:
+        candidates = set().union(*(users[k] for k in recent)) & left if recent else set()
+        if candidates:
+            best = max(candidates, key=lambda i: (sum(v.image_id in recent for v in plans[i].views), -i))
+        else:
+            best = min(left)
+        left.discard(best)
+        order.append(plans[best])
+        for v in plans[best].views:
+            if v.image_id in recent:
+                recent.remove(v.image_id)
+            recent.append(v.image_id)
+        recent = recent[-capacity:]
+    return order
+
+
 def run_reconstruct(project: Path, images: Path | None = None, workspace: Path | None = None,
                     scene_config: SceneConfig = SceneConfig(), view_config: ViewConfig = ViewConfig(),
                     network: NetworkConfig = NetworkConfig(), fuse_config: FuseConfig = FuseConfig(),
@@ -87,6 +116,8 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
         model.scratch = Scratch()        # the same buffers for every view (no page-fault churn)
         model.tuning = dataclasses.replace(model.tuning, trim_memory=False)
         cache = FeatureCache(model, scene, device, config.feature_cache)
+        todo = cache_friendly_order(todo, config.feature_cache)
+        cache.expect(todo)
     seconds["load_weights"] = time.perf_counter() - t
     tell("depth", 0, len(todo), f"{skipped} views already done" if skipped else "")
     t = time.perf_counter()

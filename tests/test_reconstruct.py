@@ -90,3 +90,38 @@ def test_killed_run_resumes_to_the_same_cloud(full_run, synthetic_scene, tmp_pat
 def test_overwrite_recomputes(full_run, synthetic_scene):
     res = _run(synthetic_scene.path, full_run.workspace, config=ReconstructConfig(overwrite=True))
     assert res.computed == 8 and res.skipped == 0
+
+
+def test_cache_friendly_order_and_eviction_need_fewer_feature_computations():
+    """On a ring of 30 images where each view uses its 2 neighbours on either side, processed in a
+    scrambled order: the reordering plus Belady eviction computes each image about once, plain LRU
+    in the given order far more often; every plan is still run exactly once."""
+    from types import SimpleNamespace as NS
+
+    from fastmvs_cli.depth import FeatureCache
+    from fastmvs_cli.reconstruct import cache_friendly_order
+
+    n, cap = 30, 6
+    plans = [NS(views=[NS(image_id=(i + d) % n) for d in (0, 1, -1, 2, -2)], ref=NS(name=str(i)))
+             for i in np.random.default_rng(0).permutation(n)]
+
+    class Counting(FeatureCache):                    # the real cache; only the network is left out
+        def __init__(self):
+            super().__init__(model=None, scene=None, device="cpu", capacity=cap)
+
+        def _compute(self, view, size):
+            return None
+
+    def misses(order, expect):
+        c = Counting()
+        if expect:
+            c.expect(order)
+        for p in order:
+            for v in p.views:
+                c.get(v, (64, 64))
+        return c.misses
+
+    order = cache_friendly_order(plans, cap)
+    assert sorted(p.ref.name for p in order) == sorted(p.ref.name for p in plans)
+    lru, smart = misses(plans, False), misses(order, True)
+    assert smart <= n + 3 and lru > 2 * n, (lru, smart)
