@@ -5,7 +5,7 @@ checkpoint. Prints seconds per network stage and per forward pass (in-process, r
 median), the whole `fastmvs depth` process (wall seconds and peak RSS, as a user sees it), and the
 depth error of that view against the project's triangulated points.
 
-    python bench/bench_depth.py [--view 000010.jpg] [--repeat 3] [--device cpu]
+    python bench/bench_depth.py [--view 000010.jpg] [--repeat 3] [--device cpu] [--precision float32]
 """
 
 from __future__ import annotations
