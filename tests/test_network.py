@@ -343,10 +343,19 @@ def _torch_path(monkeypatch):
     monkeypatch.setenv("FASTMVS_KERNELS", "0")
 
 
-def test_fused_kernels_build_and_load():
+def test_fused_kernels_build_and_load(tmp_path, monkeypatch):
+    import shutil
+
     from fastmvs_cli.network import kernels
 
-    assert kernels.library() is not None, "the C kernels did not build (is a C compiler installed?)"
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        pytest.skip("no C compiler on PATH: fastmvs runs its pure-torch code here")
+    monkeypatch.setenv("FASTMVS_CACHE", str(tmp_path))       # a build from nothing
+    path = kernels.build()
+    assert path.parent == tmp_path and path.is_file()
+    assert kernels.build() == path                            # cached: not rebuilt
+    assert kernels.library() is not None
 
 
 @pytest.mark.parametrize("seed", [0, 1])
