@@ -530,6 +530,9 @@ def train(
     bn_samples: int = typer.Option(TrainConfig.bn_recalibration_samples, "--bn-samples", help="Training samples "
                                    "the exported weights' BatchNorm statistics are averaged over (0: keep the "
                                    "running averages)."),
+    scale_jitter: float = typer.Option(TrainConfig.scale_jitter, "--scale-jitter", help="Training images are "
+                                       "resized by 1 to 1 + this times the smallest scale that covers the crop "
+                                       "(larger: more zoomed-in crops, larger untextured areas)."),
 ) -> None:
     """Train Fast-MVSNet weights (paper loss and schedule) on synthetic scenes and/or DTU; resumable."""
     import time
@@ -543,7 +546,7 @@ def train(
                        accumulate=accumulate, lr=lr, epochs=epochs, epoch_samples=epoch_samples,
                        stage1_epochs=stage1_epochs, max_steps=max_steps, checkpoint_minutes=checkpoint_minutes,
                        device=device, threads=threads, workers=workers, seed=seed,
-                       bn_recalibration_samples=bn_samples)
+                       bn_recalibration_samples=bn_samples, scale_jitter=scale_jitter)
     sources = TrainSources(synthetic=synthetic, generate=generate, dtu=dtu)
     bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("eta"),
                    TimeRemainingColumn(), TextColumn("{task.description}"), console=console, transient=False)

@@ -113,7 +113,8 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
         model, settings = load_model(network.weights, device)
         model.precision = resolve_precision(network.precision, device, settings.source)
         where = f"{device}, {str(model.precision).replace('torch.', '')}"
-        model.scratch = Scratch()        # the same buffers for every view (no page-fault churn)
+        if device.type == "cpu":         # the same buffers for every view (no page-fault churn)
+            model.scratch = Scratch()
         model.tuning = dataclasses.replace(model.tuning, trim_memory=False)
         cache = FeatureCache(model, scene, device, config.feature_cache)
         todo = cache_friendly_order(todo, config.feature_cache)

@@ -434,3 +434,21 @@ def test_bfloat16_keeps_accuracy_on_golden(golden_run):
         model.precision = torch.float32
     diff = np.abs(bf["refined_depth"][0, 0].float().numpy() - g["refined_depth"])
     assert np.median(diff) < 0.05 and (diff < 1.0).mean() > 0.97
+
+
+def test_scratch_buffers_change_no_result():
+    from fastmvs_cli.network.fastmvsnet import Scratch
+
+    model = _random_model()
+    images, K, cams, dv = _tiny_inputs(seed=5)
+    other_images, _, _, _ = _tiny_inputs(seed=6)
+    with torch.inference_mode():
+        plain = model(images, K, cams, dv)
+        model.scratch = Scratch()
+        try:
+            model(other_images, K, cams, dv)          # fills the buffers with another view's data
+            again = model(images, K, cams, dv)
+        finally:
+            model.scratch = None
+    for k in ("prob_volume", "refined_depth", "confidence"):
+        assert torch.equal(plain[k], again[k]), k

@@ -66,9 +66,9 @@ class FeatureSet:
     @staticmethod
     def cat(sets: list["FeatureSet"], buffer=None) -> "FeatureSet":
         """Concatenate along the view axis (e.g. cached single-image sets -> one [B, V, ...] set).
-        buffer: optional ``(name, shape, dtype) -> tensor`` giving reusable output memory (Scratch)."""
+        buffer: optional ``(name, shape, dtype, device) -> tensor`` giving reusable output memory (Scratch)."""
         return FeatureSet(*(_stack_views([x for s in sets for x in getattr(s, k).unbind(1)], buffer and
-                                         (lambda shape, dtype, k=k: buffer("features." + k, shape, dtype)))
+                                         (lambda shape, dtype, device, k=k: buffer("features." + k, shape, dtype, device)))
                             for k in ("coarse", "gn_conv1", "gn_conv2")))
 
     def to(self, *args, **kwargs) -> "FeatureSet":
@@ -77,12 +77,12 @@ class FeatureSet:
 
 def _stack_views(maps: list[torch.Tensor], buffer=None) -> torch.Tensor:
     """[B, C, H, W] maps -> [B, V, C, H, W] with channels-last memory ([B, V, H, W, C] contiguous).
-    buffer: optional ``(shape, dtype) -> tensor`` for the output memory."""
+    buffer: optional ``(shape, dtype, device) -> tensor`` for the output memory."""
     hwc = [m.permute(0, 2, 3, 1) for m in maps]
     if buffer is None:
         return torch.stack(hwc, 1).permute(0, 1, 4, 2, 3)
     b, h, w, c = hwc[0].shape
-    out = buffer((b, len(hwc), h, w, c), hwc[0].dtype)
+    out = buffer((b, len(hwc), h, w, c), hwc[0].dtype, hwc[0].device)
     return torch.stack(hwc, 1, out=out).permute(0, 1, 4, 2, 3)
 
 
@@ -97,7 +97,8 @@ class Scratch:
 
     def __call__(self, name: str, shape, dtype, device=None) -> torch.Tensor:
         t = self._buffers.get(name)
-        if t is None or tuple(t.shape) != tuple(shape) or t.dtype != dtype or (device and t.device != torch.device(device)):
+        device = torch.device(device or "cpu")
+        if t is None or tuple(t.shape) != tuple(shape) or t.dtype != dtype or t.device != device:
             with torch.inference_mode(False):   # a plain tensor, usable inside and outside inference mode
                 t = torch.empty(shape, dtype=dtype, device=device)
             self._buffers[name] = t
