@@ -13,6 +13,10 @@ Synthetic: scenes of the held-out seeds fastmvs_cli.train.variety.EVAL_SEEDS (ne
 training seeds start at TRAIN_SEED_START), default make_scene options, 10 views at 640x512, D = 48,
 4 sources; the refined depth (320x256) against the exact GT depth where the GT lies inside the
 view's depth range: median relative error and shares within 0.5 / 1 / 2 %.
+
+Validation (``--validation``): the same measure on the scenes of VALIDATION_SEEDS, rendered with
+the training variety (glossy and untextured materials, lighting and exposure changes, sensor
+noise); for choosing between training runs, so that no choice is made on the test scenes above.
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ from fastmvs_cli.depth_io import read_pfm, stem_of
 from fastmvs_cli.eval.metrics import sparse_pairs
 from fastmvs_cli.geometry import scale_intrinsics
 from fastmvs_cli.scene import load_scene
-from fastmvs_cli.train.variety import EVAL_SEEDS
+from fastmvs_cli.train.variety import EVAL_SEEDS, VALIDATION_SEEDS, scene_options
 from fastmvs_cli.views import plan_views
 from fastmvs_cli.weights import load_model
 
@@ -89,10 +93,24 @@ def synthetic_scene(root: Path, seed: int, kind: str) -> Path:
     return path
 
 
-def eval_synthetic(model, device, root: Path, every: int = 1) -> dict:
+def validation_scene(root: Path, seed: int) -> Path:
+    """Scene ``seed`` of VALIDATION_SEEDS with the training variety (scene_options)."""
+    from fastmvs_cli.synthetic import make_scene
+
+    opts = scene_options(seed)
+    kind = opts.pop("kind")
+    path = root / f"val_{seed}_{kind}"
+    if not (path / "gt" / "scene.json").is_file():
+        make_scene(path, kind=kind, num_views=10, size=(640, 512), seed=seed, **opts)
+    return path
+
+
+def eval_synthetic(model, device, root: Path, every: int = 1, validation: bool = False) -> dict:
     rels, per_scene = [], {}
-    for seed, kind in zip(EVAL_SEEDS, EVAL_KINDS):
-        path = synthetic_scene(root, seed, kind)
+    scenes = ([validation_scene(root, s) for s in VALIDATION_SEEDS] if validation
+              else [synthetic_scene(root, s, k) for s, k in zip(EVAL_SEEDS, EVAL_KINDS)])
+    for path in scenes:
+        seed, kind = path.name.split("_")[1:3]
         with tempfile.TemporaryDirectory(prefix="fastmvs_eval_syn_") as ws:
             scene = load_scene(path, workspace=Path(ws), config=SceneConfig(max_size=640))
             plans = plan_views(scene, ViewConfig(num_src=4, num_depth=48))[::every]
@@ -127,7 +145,11 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--validation", action="store_true", help="score on VALIDATION_SEEDS (for choosing between "
+                    "runs) instead of the test scenes; implies --no-dtu")
     args = ap.parse_args()
+    if args.validation:
+        args.no_dtu = True
     torch.set_num_threads(args.threads)
     results = {}
     for w in args.weights:
@@ -153,9 +175,10 @@ def main() -> None:
                       f">10mm {m['beyond_10mm']:.1%}", flush=True)
         if not args.no_synthetic:
             args.scenes.mkdir(parents=True, exist_ok=True)
-            r["synthetic"] = eval_synthetic(model, torch.device(args.device), args.scenes, args.every)
-            s = r["synthetic"]
-            print(f"{w}: synthetic median rel {s['median_rel']:.4f}, <=1% {s['within_1pct']:.1%}, "
+            key = "validation" if args.validation else "synthetic"
+            r[key] = eval_synthetic(model, torch.device(args.device), args.scenes, args.every, args.validation)
+            s = r[key]
+            print(f"{w}: {key} median rel {s['median_rel']:.4f}, <=1% {s['within_1pct']:.1%}, "
                   f">10% {s['beyond_10pct']:.1%} ({s['pixels']} px)", flush=True)
         results[str(w)] = r
     if args.json:

@@ -20,6 +20,9 @@ import numpy as np
 TRAIN_SEED_START = 100_000
 #: Held-out synthetic seeds of the evaluation (never trained on).
 EVAL_SEEDS = tuple(range(900, 906))
+#: Held-out synthetic seeds for choosing between training runs (never trained on, never reported as
+#: a test): rendered with the training variety of scene_options, so they are as hard as training.
+VALIDATION_SEEDS = tuple(range(800, 808))
 
 
 def scene_options(seed: int) -> dict:
