@@ -67,10 +67,9 @@ def main() -> None:
         scene = load_scene(DTU, workspace=Path(ws), config=SceneConfig())
         plan = plan_view(scene, args.view, ViewConfig())
         from fastmvs_cli.depth import image_tensor
-        from fastmvs_cli.devices import resolve_precision
+        from fastmvs_cli.devices import precision_name
 
-        model, _ = load_model(args.weights, dev)
-        model.precision = resolve_precision(args.precision, dev)
+        model, _ = load_model(args.weights, dev, precision=args.precision)
         model.record_times = True
         stages, totals, forwards = [], [], []
         if dev.type == "cuda":
@@ -98,7 +97,7 @@ def main() -> None:
         print(f"DTU scan65 view {args.view}: input {plan.ref.camera.width}x{plan.ref.camera.height}, "
               f"{len(plan.views)} views, D={plan.depth.num_depth}, depth {plan.depth.depth_min:.1f}.."
               f"{plan.depth.depth_max:.1f} mm, device {dev}, torch threads {torch.get_num_threads()}, "
-              f"precision {str(model.precision).replace('torch.', '')}, fused CPU kernels "
+              f"precision {precision_name(model.precision)}, fused CPU kernels "
               f"{'on' if kernels.library() is not None else 'off'}")
         print("seconds per stage (min / median over repeats):")
         for k in stages[0]:

@@ -54,9 +54,7 @@ def main() -> None:
               torch.from_numpy(g["extrinsics"])[None],
               (float(g["depth_start"]) + torch.arange(d, dtype=torch.float32) * float(g["depth_interval"]))[None])
     inputs = tuple(t.to(dev) for t in inputs)
-    model, settings = load_model(args.weights, dev)
-    from fastmvs_cli.devices import resolve_precision
-    model.precision = resolve_precision(args.precision, dev)
+    model, settings = load_model(args.weights, dev, precision=args.precision)
     model.record_times = True
     _, v, _, h, w = inputs[0].shape
     print(f"{args.golden.name}: {w}x{h}, {v} views, D={d}; weights {args.weights.name} ({settings.source}); "

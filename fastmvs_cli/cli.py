@@ -258,14 +258,11 @@ PRECISION_OPT = typer.Option(NetworkConfig.precision, "--precision",
 
 def load_network(weights: Optional[Path], device_name: str, precision: str = NetworkConfig.precision):
     """(model, settings, device) for the CLI's --weights/--device/--precision options."""
-    from fastmvs_cli.devices import resolve_precision
     from fastmvs_cli.depth import resolve_device
     from fastmvs_cli.weights import load_model
 
     device = resolve_device(device_name)
-    resolve_precision(precision, device)          # bad values fail before the weights are read
-    model, settings = load_model(weights, device)
-    model.precision = resolve_precision(precision, device, settings.source)
+    model, settings = load_model(weights, device, precision=precision)
     return model, settings, device
 
 
@@ -292,6 +289,7 @@ def depth(
     import time
 
     from fastmvs_cli.depth import run_depth
+    from fastmvs_cli.devices import precision_name
     from fastmvs_cli.scene import load_scene
     from fastmvs_cli.views import plan_view
 
@@ -309,7 +307,7 @@ def depth(
                   f"{', '.join(v.name for v, _ in plan.sources)}; depth {r.depth_min:.4g}..{r.depth_max:.4g} "
                   f"in {r.num_depth} planes; {res.seconds['network']:.2f} s network, "
                   f"{time.perf_counter() - t0:.2f} s total on {dev} "
-                  f"({str(model.precision).replace('torch.', '')})", highlight=False)
+                  f"({precision_name(model.precision)})", highlight=False)
     console.print(f"wrote {res.paths['depth']} (+ .conf.pfm, _cam.txt, .png)", highlight=False)
 
 

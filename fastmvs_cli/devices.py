@@ -1,6 +1,8 @@
-"""The one place where a --device string becomes a torch device."""
+"""The one place where --device and --precision strings become a torch device and dtype."""
 
 from __future__ import annotations
+
+import functools
 
 import torch
 
@@ -10,14 +12,25 @@ from fastmvs_cli.errors import FastMVSError
 PRECISIONS = ("auto", "float32", "bfloat16", "float16")
 
 
+@functools.lru_cache(maxsize=1)
+def cpu_flags() -> tuple[str, ...]:
+    """The CPU's feature flags from /proc/cpuinfo (empty where there is none)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return tuple(next((ln for ln in f if ln.startswith("flags")), "").split(":", 1)[-1].split())
+    except OSError:
+        return ()
+
+
 def cpu_has_bf16_units() -> bool:
     """True when this CPU has bfloat16 matrix/dot-product instructions (Intel AMX-BF16 or AVX512-BF16),
     which oneDNN uses to run bfloat16 convolutions about twice as fast as float32."""
-    try:
-        flags = next((ln for ln in open("/proc/cpuinfo") if ln.startswith("flags")), "").split()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
+    return "amx_bf16" in cpu_flags() or "avx512_bf16" in cpu_flags()
+
+
+def precision_name(dtype: torch.dtype) -> str:
+    """torch.bfloat16 -> 'bfloat16' (the --precision spelling)."""
+    return str(dtype).removeprefix("torch.")
 
 
 def resolve_precision(name: str, device: torch.device, source: str = "fastmvs") -> torch.dtype:

@@ -20,7 +20,7 @@ from typing import Callable
 from fastmvs_cli import depth_io
 from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig, to_dict
 from fastmvs_cli.depth import FeatureCache, resolve_device, run_depth
-from fastmvs_cli.devices import resolve_precision
+from fastmvs_cli.devices import precision_name
 from fastmvs_cli.network.fastmvsnet import Scratch
 
 log = logging.getLogger("fastmvs")
@@ -109,13 +109,11 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
     cache = None
     where = str(device)
     if todo:
-        resolve_precision(network.precision, device)
-        model, settings = load_model(network.weights, device)
-        model.precision = resolve_precision(network.precision, device, settings.source)
-        where = f"{device}, {str(model.precision).replace('torch.', '')}"
+        model, _ = load_model(network.weights, device, precision=network.precision)
+        where = f"{device}, {precision_name(model.precision)}"
         if device.type == "cpu":         # the same buffers for every view (no page-fault churn)
             model.scratch = Scratch()
-        model.tuning = dataclasses.replace(model.tuning, trim_memory=False)
+            model.tuning = dataclasses.replace(model.tuning, trim_memory=False)
         cache = FeatureCache(model, scene, device, config.feature_cache)
         todo = cache_friendly_order(todo, config.feature_cache)
         cache.expect(todo)

@@ -28,6 +28,7 @@ import torch
 
 from fastmvs_cli import config
 from fastmvs_cli.config import FASTMVSNET_ARCH, OFFICIAL_SETTINGS, ModelSettings, NetworkTuning
+from fastmvs_cli.devices import resolve_precision
 from fastmvs_cli.errors import WeightsError
 from fastmvs_cli.network import FastMVSNet
 
@@ -126,14 +127,18 @@ def _read_ours(path: Path) -> tuple[dict[str, torch.Tensor], ModelSettings]:
 
 
 def load_model(path: str | Path | None, device: str | torch.device = "cpu",
-               tuning: NetworkTuning = NetworkTuning()) -> tuple[FastMVSNet, ModelSettings]:
+               tuning: NetworkTuning = NetworkTuning(),
+               precision: str = "float32") -> tuple[FastMVSNet, ModelSettings]:
     """Build FastMVSNet from a weights file -> (model in eval mode on ``device``, its settings).
 
     path: the official checkpoint (any name not ending in .safetensors/.json), our
     ``<name>.safetensors`` (+ ``<name>.json``), or None for the project's default weights
-    (config.DEFAULT_WEIGHTS). Raises WeightsError (one line) when the file is missing, corrupt,
-    holds pickled code, or does not fit the architecture.
+    (config.DEFAULT_WEIGHTS). precision: --precision (devices.resolve_precision, which needs the
+    weights' source for 'auto'); a bad value fails before the file is read. Raises WeightsError
+    (one line) when the file is missing, corrupt, holds pickled code, or does not fit the architecture.
     """
+    device = torch.device(device)
+    resolve_precision(precision, device)
     if path is None:
         path = config.DEFAULT_WEIGHTS
         if not path.is_file():
@@ -158,6 +163,7 @@ def load_model(path: str | Path | None, device: str | torch.device = "cpu",
                                f"{tuple(expected[k].shape)}; these weights are for another network")
     model.load_state_dict(state, strict=True)
     log.info("loaded %s weights from %s (%d tensors)", settings.source, path, len(state))
+    model.precision = resolve_precision(precision, device, settings.source)
     return model.to(device).eval(), settings
 
 

@@ -12,7 +12,7 @@ import torch
 
 from fastmvs_cli import config
 from fastmvs_cli.config import OFFICIAL_SETTINGS, ModelSettings
-from fastmvs_cli.errors import WeightsError
+from fastmvs_cli.errors import FastMVSError, WeightsError
 from fastmvs_cli.network import FastMVSNet
 from fastmvs_cli.weights import OFFICIAL_UNUSED_PREFIXES, load_model, map_official_state, save_weights
 from tests.shared_data import OFFICIAL, need
@@ -185,3 +185,19 @@ def test_pickled_code_is_refused_without_running(tmp_path, legacy):
         assert not marker.exists()
         pickle.loads(raw.read_bytes())
         assert marker.exists()
+
+
+def test_load_model_sets_the_precision_per_source(tmp_path):
+    """--precision auto: float32 for the official checkpoint (golden parity), bfloat16 for ours on a
+    CPU with bfloat16 units; a bad value fails before any file is read."""
+    from fastmvs_cli.devices import cpu_has_bf16_units
+
+    ours = tmp_path / "w.safetensors"
+    save_weights(FastMVSNet(ModelSettings()), ModelSettings(), ours)
+    model, _ = load_model(ours, "cpu", precision="auto")
+    assert model.precision == (torch.bfloat16 if cpu_has_bf16_units() else torch.float32)
+    assert load_model(ours, "cpu")[0].precision == torch.float32           # the default: float32
+    official, settings = load_model(need(OFFICIAL), "cpu", precision="auto")
+    assert settings.source == "official" and official.precision == torch.float32
+    with pytest.raises(FastMVSError, match="--precision 'fp8'"):
+        load_model(tmp_path / "missing.safetensors", "cpu", precision="fp8")

@@ -210,7 +210,7 @@ def gauss_newton_fused(depth: torch.Tensor, conv1: torch.Tensor, conv2: torch.Te
         shape = (v, h, w, c)                                     # [V, h, w, C]: gn_feature_map of every view
         maps = conv1.new_empty(shape) if buffer is None else buffer(shape, conv1.dtype)
         for j in range(v):
-            kernels.gn_table(conv1[i, j].permute(1, 2, 0), conv2[i, j].permute(1, 2, 0), maps[j], threads)
+            kernels.gn_feature_map(conv1[i, j].permute(1, 2, 0), conv2[i, j].permute(1, 2, 0), maps[j], threads)
         rays = (torch.linalg.inv(K[i, 0]) @ grid).t()            # [P, 3]
         m, t = kernels.relative_projection(cam_from_world[i, 0], cam_from_world[i, 1:])
         refined = kernels.gauss_newton(depth[i].reshape(-1).float(), rays, maps[0].reshape(h * w, c), maps[1:],

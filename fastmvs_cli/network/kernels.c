@@ -192,7 +192,7 @@ INLINE void gauss_newton_body(const float *depth, const float *rays, const float
 /* The Gauss-Newton feature table of one view: conv1 [h, w, C1] beside conv2 [h/2, w/2, C2]
  * resized to h x w bilinearly (F.interpolate, align_corners=False: source y = (i + 0.5) / 2 - 0.5,
  * clamped at 0, in PyTorch's order of operations) -> out [h, w, C1 + C2]. */
-void gn_table(const float *conv1, const float *conv2, int h, int w, int C1, int C2, float *out, int threads) {
+void gn_feature_map(const float *conv1, const float *conv2, int h, int w, int C1, int C2, float *out, int threads) {
     const int h2 = h / 2, w2 = w / 2, C = C1 + C2;
     #pragma omp parallel for schedule(static) num_threads(threads)
     for (int i = 0; i < h; i++) {

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import torch
 
+from fastmvs_cli.devices import cpu_flags
+
 log = logging.getLogger("fastmvs")
 
 SOURCE = Path(__file__).with_name("kernels.c")
@@ -38,11 +40,11 @@ def cache_dir() -> Path:
 
 
 def _cpu_tag() -> str:
-    try:
-        flags = next((ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("flags")), "")
-    except OSError:
-        flags = ""
-    return hashlib.sha256((platform.machine() + flags).encode()).hexdigest()[:8]
+    return hashlib.sha256((platform.machine() + " ".join(cpu_flags())).encode()).hexdigest()[:8]
+
+
+def _compiler() -> str | None:
+    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
 
 
 def library_path(compiler: str) -> Path:
@@ -52,7 +54,7 @@ def library_path(compiler: str) -> Path:
 
 def build() -> Path:
     """Compile kernels.c (if not cached) -> the shared library's path. Raises RuntimeError."""
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    cc = _compiler()
     if not cc:
         raise RuntimeError("no C compiler (cc/gcc) on PATH")
     path = library_path(cc)
@@ -86,8 +88,8 @@ def library() -> ctypes.CDLL | None:
             lib.cost_volume_variance.restype = None
             lib.gauss_newton.argtypes = [p] * 7 + [i] * 4 + [f, p, i]
             lib.gauss_newton.restype = None
-            lib.gn_table.argtypes = [p, p] + [i] * 4 + [p, i]
-            lib.gn_table.restype = None
+            lib.gn_feature_map.argtypes = [p, p] + [i] * 4 + [p, i]
+            lib.gn_feature_map.restype = None
             _LIB = lib
         except (RuntimeError, OSError) as e:
             log.warning("fused CPU kernels unavailable (%s); using the slower torch code", e)
@@ -153,15 +155,15 @@ def gauss_newton(depth: torch.Tensor, rays: torch.Tensor, f_ref: torch.Tensor, t
     return out
 
 
-def gn_table(conv1: torch.Tensor, conv2: torch.Tensor, out: torch.Tensor, threads: int) -> None:
+def gn_feature_map(conv1: torch.Tensor, conv2: torch.Tensor, out: torch.Tensor, threads: int) -> None:
     """conv1 [h, w, C1], conv2 [h/2, w/2, C2] (channels-last) -> out [h, w, C1 + C2] in place:
     gauss_newton.gn_feature_map of one view. See kernels.c."""
     h, w, c1 = conv1.shape
     c2 = conv2.shape[-1]
     if conv2.shape[:2] != (h // 2, w // 2) or out.shape != (h, w, c1 + c2) or not out.is_contiguous():
-        raise ValueError("gn_table: shapes do not match")
+        raise ValueError("gn_feature_map: shapes do not match")
     a, b = conv1.contiguous(), conv2.contiguous()
-    library().gn_table(_ptr(a), _ptr(b), h, w, c1, c2, _ptr(out), max(1, threads))
+    library().gn_feature_map(_ptr(a), _ptr(b), h, w, c1, c2, _ptr(out), max(1, threads))
 
 
 def main() -> None:
@@ -169,8 +171,7 @@ def main() -> None:
     lib = library()
     if lib is None:
         raise SystemExit("fused CPU kernels not available (see the warning above); fastmvs will use the torch code")
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    print(f"fused CPU kernels: {library_path(cc)}")
+    print(f"fused CPU kernels: {library_path(_compiler())}")
 
 
 if __name__ == "__main__":
