@@ -15,10 +15,8 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import pickle
 import re
-import tempfile
 import warnings
 import zipfile
 from dataclasses import asdict, fields
@@ -28,6 +26,7 @@ import torch
 
 from fastmvs_cli import config
 from fastmvs_cli.config import FASTMVSNET_ARCH, OFFICIAL_SETTINGS, ModelSettings, NetworkTuning
+from fastmvs_cli.depth_io import atomic_file
 from fastmvs_cli.devices import resolve_precision
 from fastmvs_cli.errors import WeightsError
 from fastmvs_cli.network import FastMVSNet
@@ -167,17 +166,6 @@ def load_model(path: str | Path | None, device: str | torch.device = "cpu",
     return model.to(device).eval(), settings
 
 
-def _atomic_write(final: Path, write) -> None:
-    final.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, final)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
-
-
 def save_weights(model: FastMVSNet, settings: ModelSettings, path: str | Path) -> Path:
     """Write ``<name>.safetensors`` (state dict) and ``<name>.json`` (settings), each atomically.
 
@@ -189,7 +177,9 @@ def save_weights(model: FastMVSNet, settings: ModelSettings, path: str | Path) -
     if path.suffix != ".safetensors":
         path = path.with_name(path.name + ".safetensors")
     state = {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
-    _atomic_write(path, lambda tmp: save_file(state, tmp, metadata={"arch": settings.arch}))
+    with atomic_file(path) as tmp:
+        save_file(state, str(tmp), metadata={"arch": settings.arch})
     text = json.dumps(asdict(settings), indent=1) + "\n"
-    _atomic_write(_settings_path(path), lambda tmp: Path(tmp).write_text(text))
+    with atomic_file(_settings_path(path)) as tmp:
+        tmp.write_text(text)
     return path

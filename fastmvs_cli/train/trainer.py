@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import signal
 import threading
 import time
@@ -32,6 +31,7 @@ import torch.nn as nn
 from torch.utils.data import DataLoader
 
 from fastmvs_cli.config import ModelSettings, TrainConfig, to_dict
+from fastmvs_cli.depth_io import atomic_file
 from fastmvs_cli.train.dataset import StreamSampler
 from fastmvs_cli.train.loss import fastmvs_loss
 
@@ -202,9 +202,8 @@ class Trainer:
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
             "config": json.dumps(to_dict(self.config)),
         }
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        torch.save(ckpt, tmp)
-        os.replace(tmp, path)
+        with atomic_file(path) as tmp:
+            torch.save(ckpt, tmp)
         self._last_ckpt = time.monotonic()
         self.log_event("checkpoint", path=str(path))
         return path
