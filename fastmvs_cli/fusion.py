@@ -465,7 +465,7 @@ def fuse_views(items: Sequence[FuseInput], config: FuseConfig = FuseConfig(),
     if missing:
         raise FusionError(f"reference view {missing[0]!r} has no depth map input")
     refs = cache_friendly_order(refs, {s: by_stem[s].neighbours for s in refs})
-    max_nb = max((len(by_stem[s].neighbours) for s in refs if s in by_stem), default=0)
+    max_nb = max((len(by_stem[s].neighbours) for s in refs), default=0)
     cache = _MapCache(by_stem, config.prob, dev, max(config.cache_maps, max_nb + 1))
     t0 = time.perf_counter()
     xyz_parts, rgb_parts, nrm_parts, pix_parts, stats = [], [], [], [], []

@@ -47,10 +47,11 @@ class ReconstructResult:
     undistorted: bool = False
 
 
-def cache_friendly_order(plans: list, capacity: int) -> list:
-    """Reference views reordered so that each one reuses as many cached images as possible: greedy,
-    the next plan is the one with most of its views among the ``capacity`` most recently used images
-    (ties: the original order). On DTU scan65 (49 views, 5 each, capacity 12) with the cache's
+def feature_cache_order(plans: list, capacity: int) -> list:
+    """Reference views reordered for the depth stage's FeatureCache, so that each one reuses as
+    many cached images as possible (fusion.cache_friendly_order does this for fusion's depth-map
+    cache by walking neighbours): greedy, the next plan is the one with most of its views among the
+    ``capacity`` most recently used images (ties: the original order). On DTU scan65 (49 views, 5 each, capacity 12) with the cache's
     eviction rule this cuts the feature computations from 96 to 55 (49 is the least possible).
     The order changes no result: every view's depth is computed from the same inputs."""
     users: dict[int, set[int]] = {}                 # image id -> indices of the plans that use it
@@ -115,7 +116,7 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
             model.scratch = Scratch()
             model.tuning = dataclasses.replace(model.tuning, trim_memory=False)
         cache = FeatureCache(model, scene, device, config.feature_cache)
-        todo = cache_friendly_order(todo, config.feature_cache)
+        todo = feature_cache_order(todo, config.feature_cache)
         cache.expect(todo)
     seconds["load_weights"] = time.perf_counter() - t
     tell("depth", 0, len(todo), f"{skipped} views already done" if skipped else "")

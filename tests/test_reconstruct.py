@@ -99,7 +99,7 @@ def test_cache_friendly_order_and_eviction_need_fewer_feature_computations():
     from types import SimpleNamespace as NS
 
     from fastmvs_cli.depth import FeatureCache
-    from fastmvs_cli.reconstruct import cache_friendly_order
+    from fastmvs_cli.reconstruct import feature_cache_order
 
     n, cap = 30, 6
     plans = [NS(views=[NS(image_id=(i + d) % n) for d in (0, 1, -1, 2, -2)], ref=NS(name=str(i)))
@@ -121,7 +121,7 @@ def test_cache_friendly_order_and_eviction_need_fewer_feature_computations():
                 c.get(v, (64, 64))
         return c.misses
 
-    order = cache_friendly_order(plans, cap)
+    order = feature_cache_order(plans, cap)
     assert sorted(p.ref.name for p in order) == sorted(p.ref.name for p in plans)
     lru, smart = misses(plans, False), misses(order, True)
     assert smart <= n + 3 and lru > 2 * n, (lru, smart)
