@@ -518,6 +518,8 @@ def train(
     checkpoint_minutes: float = typer.Option(TrainConfig.checkpoint_minutes, "--checkpoint-minutes",
                                              help="Write a resumable checkpoint at least this often."),
     resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue from OUT/checkpoint.pt when it exists."),
+    init: Optional[Path] = typer.Option(None, "--init", help="Start a new run (step 0, fresh schedule) from "
+                                        "weights written by fastmvs train: fine-tuning (ignored when resuming)."),
     export: Optional[Path] = typer.Option(None, "--export", help="Also write the final weights here "
                                           "(e.g. weights/fastmvsnet.safetensors)."),
     device: str = DEVICE_OPT,
@@ -567,7 +569,8 @@ def train(
 
     t0 = time.perf_counter()
     with bar:
-        trainer, path = run_train(cfg, sources, out, resume=resume, export=export, on_start=on_start, on_step=on_step)
+        trainer, path = run_train(cfg, sources, out, resume=resume, export=export, on_start=on_start, on_step=on_step,
+                                  init=init)
     console.print(f"step {trainer.state.step} after {trainer.state.wall_s / 60:.1f} min of training "
                   f"({(time.perf_counter() - t0) / 60:.1f} min this run); weights {path}"
                   + (f" and {export}" if export else ""), highlight=False)

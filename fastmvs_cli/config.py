@@ -218,6 +218,15 @@ class SyntheticConfig:
     """Write gt/points.ply: the union of the unprojected GT depth maps, voxel-downsampled."""
     background: tuple[float, float, float] = (0.08, 0.08, 0.09)
     """Colour (linear RGB 0..1) of pixels where no surface is hit (depth 0)."""
+    table: bool = True
+    """Object scenes: the objects stand on a textured table; False: they float in front of the
+    background (a turntable shot on black cloth, like Middlebury's temple)."""
+    relief: float = 0.0
+    """Object scenes: amplitude (share of the radius) of fine geometric relief on blobs and columns:
+    texture from shading alone, like carved white stone; 0: smooth surfaces."""
+    colonnade_fraction: float = 0.0
+    """Object scenes: chance that an object is a temple-like colonnade (stepped base, fluted columns,
+    roof) instead of a blob, box, cylinder, ..."""
 
 
 @dataclass(frozen=True)

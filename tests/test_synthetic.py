@@ -190,6 +190,32 @@ def test_untextured_and_glossy_materials(tmp_path):
     assert diff.min() >= 0 and np.mean(diff >= 30) > 0.001
 
 
+def test_temple_like_options(tmp_path):
+    """table=False: objects over the background (depth 0 there, the background colour in the photo);
+    colonnades and relief change the geometry, and GT depth still agrees across views exactly."""
+    kw = dict(num_views=3, size=(160, 128), texture_size=64, dense_points=False, seed=2, num_objects=1,
+              untextured_fraction=1.0, view_step_deg=22.0)
+    on_table = make_scene(tmp_path / "table", **kw)
+    floating = make_scene(tmp_path / "float", table=False, background=(0.0, 0.0, 0.0), noise_sigma=0.0, **kw)
+    d0, d1 = on_table.depth(on_table.names[0]), floating.depth(floating.names[0])
+    assert (d0 > 0).mean() > 0.95 and 0.02 < (d1 > 0).mean() < 0.6
+    assert np.array_equal(d0[d1 > 0] > 0, np.ones(int((d1 > 0).sum()), bool))  # same objects, table gone
+    img = floating.image(floating.names[0])
+    assert img[cv2.dilate((d1 > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) == 0].max() <= 2
+    temple = make_scene(tmp_path / "temple", table=False, colonnade_fraction=1.0, relief=0.02, **kw)
+    dt = temple.depth(temple.names[0])
+    assert 0.02 < (dt > 0).mean() < 0.8 and not np.array_equal(dt > 0, d1 > 0)
+    h, w = dt.shape
+    Da = torch.tensor(dt, dtype=torch.float64)[None, None]
+    Db = torch.tensor(temple.depth(temple.names[1]), dtype=torch.float64)[None, None]
+    b_from_a = G.relative_pose(torch.tensor(temple.cam_from_world[1])[None], torch.tensor(temple.cam_from_world[0])[None])
+    uv, z = G.project(G.transform(b_from_a, G.unproject(Da, torch.tensor(temple.K[0])[None])), torch.tensor(temple.K[1])[None])
+    sampled = G.sample(Db, uv.reshape(1, 2, h, w)).reshape(-1)
+    ok = (Da.reshape(-1) > 0) & (sampled > 0)
+    rel = ((sampled - z[0, 0]) / z[0, 0]).abs()[ok]
+    assert ok.sum() > 200 and rel.median() < 1e-4
+
+
 def test_render_time_small_scene(tmp_path):
     t = time.perf_counter()
     s = make_scene(tmp_path / "timed", num_views=8, size=(320, 256), texture_size=256, seed=7)

@@ -236,6 +236,39 @@ def test_train_command_writes_weights_that_depth_loads(scene_dir, tmp_path):
     assert d.shape == (96, 128) and np.isfinite(d).all()
 
 
+def test_init_starts_a_new_run_from_our_weights_only(scene_dir, tmp_path):
+    from typer.testing import CliRunner
+
+    from fastmvs_cli.cli import app
+    from fastmvs_cli.weights import load_model
+
+    data = tmp_path / "scenes"
+    data.mkdir()
+    (data / "scene_a").symlink_to(scene_dir, target_is_directory=True)
+    base = ["train", "--synthetic", str(data), "--size", "128x128", "--threads", "1", "--device", "cpu",
+            "--stage1-epochs", "0", "--bn-samples", "0"]
+    runner = CliRunner()
+    res = runner.invoke(app, base + ["--out", str(tmp_path / "a"), "--max-steps", "2"])
+    assert res.exit_code == 0, res.output
+    src = tmp_path / "a" / "fastmvsnet.safetensors"
+    # zero steps from --init: the new run's weights are the source's, at step 0 of a fresh schedule
+    res = runner.invoke(app, base + ["--out", str(tmp_path / "b"), "--max-steps", "0", "--init", str(src)])
+    assert res.exit_code == 0, res.output
+    a, _ = load_model(src, "cpu")
+    b, _ = load_model(tmp_path / "b" / "fastmvsnet.safetensors", "cpu")
+    assert all(torch.equal(v, b.state_dict()[k]) for k, v in a.state_dict().items())
+    assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)["step"] == 0
+    fresh = runner.invoke(app, base + ["--out", str(tmp_path / "c"), "--max-steps", "0"])
+    assert fresh.exit_code == 0
+    c, _ = load_model(tmp_path / "c" / "fastmvsnet.safetensors", "cpu")
+    assert not all(torch.equal(v, c.state_dict()[k]) for k, v in a.state_dict().items())
+    # the official checkpoint (or any non-safetensors file) is refused with one line, nothing written
+    fake = tmp_path / "pretrained.pth"
+    fake.write_bytes(b"not used")
+    res = runner.invoke(app, base + ["--out", str(tmp_path / "d"), "--max-steps", "1", "--init", str(fake)])
+    assert res.exit_code != 0 and not (tmp_path / "d" / "fastmvsnet.safetensors").exists()
+
+
 def depth_io_read(path):
     from fastmvs_cli.depth_io import read_pfm
 

@@ -112,7 +112,7 @@ def box(half: np.ndarray, material: int, tile: float, rng: np.random.Generator |
 
 def blob(radius: float, material: int, tile: float, rng: np.random.Generator | None = None,
          bumpiness: float = 0.0, squash: tuple[float, float, float] = (1.0, 1.0, 1.0),
-         n_lat: int = 48, n_lon: int = 96) -> Mesh:
+         n_lat: int = 48, n_lon: int = 96, relief: float = 0.0) -> Mesh:
     """Sphere (bumpiness 0) or a smooth random blob centred at the origin; smooth normals.
 
     The radius is modulated by a few random low-frequency waves: r = radius * (1 + bumpiness * w(dir)).
@@ -130,6 +130,13 @@ def blob(radius: float, material: int, tile: float, rng: np.random.Generator | N
             k *= rng.uniform(1.0, 3.5) / np.linalg.norm(k)
             w += np.sin(d @ k + rng.uniform(0, 2 * np.pi)) / 6 ** 0.5
         r = 1.0 + bumpiness * w
+    if relief > 0 and rng is not None:  # fine relief: many short waves (texture from shading alone)
+        w = np.zeros(th.shape)
+        for _ in range(24):
+            k = rng.normal(size=3)
+            k *= rng.uniform(8.0, 30.0) / np.linalg.norm(k)
+            w += np.sin(d @ k + rng.uniform(0, 2 * np.pi)) / 24 ** 0.5
+        r = r + relief * w
     pts = d * (radius * r)[..., None] * np.asarray(squash)
     pts[:, -1] = pts[:, 0]  # close the seam exactly
     uv = np.stack([ph * radius, (np.pi - th) * radius], -1) / tile  # rows along -theta: outward normals
@@ -144,13 +151,13 @@ def blob(radius: float, material: int, tile: float, rng: np.random.Generator | N
     return m
 
 
-def _seam_normals(vertices: np.ndarray, triangles: np.ndarray, rows: int, cols: int) -> np.ndarray:
+def _seam_normals(vertices: np.ndarray, triangles: np.ndarray, rows: int, cols: int, poles: bool = True) -> np.ndarray:
     n = vertex_normals(vertices, triangles).reshape(rows, cols, 3)
     s = n[:, 0] + n[:, -1]
     s /= np.maximum(np.linalg.norm(s, axis=1, keepdims=True), 1e-12)
     n[:, 0] = s
     n[:, -1] = s
-    for row in (0, rows - 1):  # poles: one direction for the whole row
+    for row in ((0, rows - 1) if poles else ()):  # poles: one direction for the whole row
         p = n[row].sum(0)
         n[row] = p / max(np.linalg.norm(p), 1e-12)
     return n.reshape(-1, 3)
@@ -167,6 +174,23 @@ def cylinder(radius: float, height: float, material: int, tile: float, n_seg: in
     uv = np.stack([ph * radius, zz], -1) / tile
     side = grid_surface(pts[::-1], uv[::-1], material, 1.0 / tile, normals=d[::-1].copy())
     caps = [_disc(radius, height, +1.0, material, tile, n_seg), _disc(radius, 0.0, -1.0, material, tile, n_seg)]
+    return merge([side] + caps)
+
+
+def column(radius: float, height: float, material: int, tile: float, flutes: int = 0, flute_depth: float = 0.0,
+           n_seg: int = 192, n_rows: int = 2) -> Mesh:
+    """Upright column, base at z = 0, with caps: a cylinder whose radius is cut by ``flutes`` grooves
+    of depth ``flute_depth`` (share of the radius); normals from the geometry."""
+    phi = np.linspace(0.0, 2 * np.pi, n_seg + 1)
+    z = np.linspace(height, 0.0, n_rows)
+    ph, zz = np.meshgrid(phi, z, indexing="xy")  # rows from the top down, so du x dv points outward
+    r = radius * (1.0 - flute_depth * 0.5 * (1.0 - np.cos(flutes * ph))) if flutes else np.full(ph.shape, radius)
+    pts = np.stack([r * np.cos(ph), r * np.sin(ph), zz], -1)
+    pts[:, -1] = pts[:, 0]
+    uv = np.stack([ph * radius, zz], -1) / tile
+    side = grid_surface(pts, uv, material, 1.0 / tile)
+    side.normals = _seam_normals(side.vertices, side.triangles, n_rows, n_seg + 1, poles=False)
+    caps = [_disc(radius, height, +1.0, material, tile, 64), _disc(radius, 0.0, -1.0, material, tile, 64)]
     return merge([side] + caps)
 
 

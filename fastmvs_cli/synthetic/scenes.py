@@ -1,7 +1,8 @@
 """Random scene layouts: geometry, materials and camera paths for each scene kind.
 
-- ``object``: one to three objects (blobs, spheres, boxes, cylinders) on a table, seen from rings of
-  views about 10 degrees apart (or a hemisphere) with a ~30 degree field of view, like DTU.
+- ``object``: one to three objects (blobs, spheres, boxes, cylinders, optionally small colonnades and
+  fine relief) on a table (or floating over the background), seen from rings of views about 10
+  degrees apart (or a hemisphere) with a ~30 degree field of view, like DTU.
 - ``facade``: a house front with windows, frames, balconies and pilasters over a street, seen while
   walking past it.
 - ``room``: the inside of a room with furniture and pictures, seen from a camera that walks a short
@@ -84,7 +85,8 @@ def _object(rng, cam_rng, mats: _Materials, num_views: int, cfg: SyntheticConfig
     parts = []
     half = rng.uniform(2.5, 4.0)
     table = M.box(np.array([half, half, 0.1]), mats.new(), tile=rng.uniform(0.8, 2.0), rng=rng)
-    parts.append(table.transformed(np.eye(3), np.array([0.0, 0.0, -0.1])))
+    if cfg.table:  # drawn either way, so the objects of a seed do not depend on the table
+        parts.append(table.transformed(np.eye(3), np.array([0.0, 0.0, -0.1])))
     n = cfg.num_objects if cfg.num_objects is not None else int(rng.integers(1, 4))
     tops = []
     for i in range(n):
@@ -95,7 +97,7 @@ def _object(rng, cam_rng, mats: _Materials, num_views: int, cfg: SyntheticConfig
             a = rng.uniform(0, 2 * np.pi)
             xy = rng.uniform(0.8, 1.3) * np.array([np.cos(a), np.sin(a)])
             size = rng.uniform(0.3, 0.6)
-        part = _random_object(rng, mats, size)
+        part = _random_object(rng, mats, size, cfg)
         zmin = part.vertices[:, 2].min()
         part = part.transformed(M.rotation_z(rng.uniform(0, 2 * np.pi)), np.array([xy[0], xy[1], -zmin - 0.02 * size]))
         tops.append(part.vertices[:, 2].max())
@@ -109,14 +111,20 @@ def _object(rng, cam_rng, mats: _Materials, num_views: int, cfg: SyntheticConfig
     return mesh, poses
 
 
-def _random_object(rng, mats: _Materials, size: float) -> M.Mesh:
+def _random_object(rng, mats: _Materials, size: float, cfg: SyntheticConfig) -> M.Mesh:
     """An object about ``size`` in radius, centred near the origin (not yet on the table)."""
     kind = rng.choice(["blob", "blob", "sphere", "box", "cylinder", "torus", "frustum"])
+    # the options below draw random numbers only when they are on, so older scenes stay the same
+    if cfg.colonnade_fraction > 0 and rng.uniform() < cfg.colonnade_fraction:
+        kind = "colonnade"
     tile = size * rng.uniform(0.6, 2.0)
     mat = mats.new()
+    if kind == "colonnade":
+        return _colonnade(rng, mat, size, tile, cfg.relief)
     if kind == "blob":  # random orientation, so the texture's poles are not always on top
         squash = tuple(rng.uniform(0.7, 1.2, 3))
-        b = M.blob(size, mat, tile, rng, bumpiness=rng.uniform(0.08, 0.25), squash=squash)
+        extra = {"relief": cfg.relief * rng.uniform(0.3, 1.0), "n_lat": 128, "n_lon": 256} if cfg.relief > 0 else {}
+        b = M.blob(size, mat, tile, rng, bumpiness=rng.uniform(0.08, 0.25), squash=squash, **extra)
         return b.transformed(M.random_rotation(rng), np.zeros(3))
     if kind == "sphere":
         return M.blob(size * 0.9, mat, tile).transformed(M.random_rotation(rng), np.zeros(3))
@@ -134,6 +142,36 @@ def _random_object(rng, mats: _Materials, size: float) -> M.Mesh:
         return M.frustum(rb, rt, size * rng.uniform(0.8, 2.0), mat, tile)
     r = size * rng.uniform(0.4, 0.7)
     return M.cylinder(r, size * rng.uniform(1.0, 2.2), mat, tile)
+
+
+def _colonnade(rng, mat: int, size: float, tile: float, relief: float) -> M.Mesh:
+    """A small temple: stepped base, rows of (fluted) columns along both long sides, a two-layer
+    roof; about ``size`` in radius, base at z = 0, long axis along x. One material for all."""
+    length = 2 * size * rng.uniform(0.9, 1.2)
+    width = length * rng.uniform(0.4, 0.65)
+    parts, z = [], 0.0
+    for k in range(int(rng.integers(1, 4))):  # steps, each a little smaller
+        h = size * rng.uniform(0.04, 0.08)
+        shrink = 1.0 - 0.06 * k
+        parts.append(M.box(np.array([length / 2 * shrink, width / 2 * shrink, h / 2]), mat, tile).transformed(
+            np.eye(3), np.array([0.0, 0.0, z + h / 2])))
+        z += h
+    n_cols = int(rng.integers(5, 11))
+    r_col = length / (n_cols * rng.uniform(3.5, 5.0))
+    h_col = size * rng.uniform(0.8, 1.4)
+    flutes = int(rng.integers(8, 21))
+    depth = rng.uniform(0.04, 0.12) if relief > 0 else 0.0
+    xs = (np.arange(n_cols) - (n_cols - 1) / 2) * (length * 0.85 / max(n_cols - 1, 1))
+    for y in (-width / 2 * 0.78, width / 2 * 0.78):
+        for x in xs:
+            parts.append(M.column(r_col, h_col, mat, tile, flutes, depth).transformed(np.eye(3), np.array([x, y, z])))
+    z += h_col
+    for k, f in enumerate((1.0, rng.uniform(0.85, 0.97))):  # architrave, then cornice
+        h = size * rng.uniform(0.04, 0.08)
+        parts.append(M.box(np.array([length / 2 * f, width / 2 * f, h / 2]), mat, tile).transformed(
+            np.eye(3), np.array([0.0, 0.0, z + h / 2])))
+        z += h
+    return M.merge(parts).transformed(np.eye(3), np.array([0.0, 0.0, -z / 2]))
 
 
 # -- facade seen while walking past --------------------------------------------------------------------------

@@ -403,10 +403,14 @@ def _make_scene(out_dir: Path, seed: int, views: int, size: tuple[int, int]):
 
 def run_train(config: TrainConfig, sources: TrainSources, out_dir: Path, resume: bool = True,
               export: Path | None = None, on_start: Callable[["Trainer"], None] | None = None,
-              on_step: Callable[[StepResult, "Trainer"], None] | None = None) -> tuple[Trainer, Path]:
+              on_step: Callable[[StepResult, "Trainer"], None] | None = None,
+              init: Path | None = None) -> tuple[Trainer, Path]:
     """Train (resuming from ``out_dir/checkpoint.pt`` when present and ``resume``), then write the
     weights to ``out_dir/fastmvsnet.safetensors`` (and to ``export`` too when given).
 
+    init: start a new run (step 0, fresh optimizer and schedule) from these weights of ours
+    (``fastmvs train`` output, safetensors); ignored when resuming. The official checkpoint is
+    refused: the project's weights are trained by the project only.
     -> (trainer, weights path).
     """
     from fastmvs_cli.depth import resolve_device
@@ -424,8 +428,11 @@ def run_train(config: TrainConfig, sources: TrainSources, out_dir: Path, resume:
     torch.manual_seed(config.seed)
     model = FastMVSNet(model_settings(config))
     out_dir = Path(out_dir)
+    resuming = resume and (out_dir / "checkpoint.pt").is_file()
+    if init is not None and not resuming:
+        _init_from(model, Path(init), config)
     trainer = Trainer(model, dataset, config, out_dir, device)
-    if resume and trainer.checkpoint_path.is_file():
+    if resuming:
         trainer.load_checkpoint()
         log.info("resumed from %s at step %d", trainer.checkpoint_path, trainer.state.step)
     if on_start is not None:
@@ -436,3 +443,19 @@ def run_train(config: TrainConfig, sources: TrainSources, out_dir: Path, resume:
     if export is not None:
         trainer.export(export, model=final)
     return trainer, path
+
+
+def _init_from(model: nn.Module, path: Path, config: TrainConfig) -> None:
+    """Copy the weights of ``path`` (ours, safetensors) into ``model`` (fine-tuning start)."""
+    from fastmvs_cli.train.dataset import TrainDataError
+    from fastmvs_cli.weights import load_model
+
+    if path.suffix not in (".safetensors", ".json"):
+        raise TrainDataError(f"{path}: --init takes weights written by fastmvs train (.safetensors); "
+                             "the official checkpoint may only be evaluated, not trained from")
+    src, settings = load_model(path, "cpu")
+    if settings.input_norm != config.input_norm:
+        raise TrainDataError(f"{path}: weights use input_norm {settings.input_norm!r}, training uses "
+                             f"{config.input_norm!r}; pick weights trained the same way")
+    model.load_state_dict(src.state_dict(), strict=True)
+    log.info("initialised from %s", path)

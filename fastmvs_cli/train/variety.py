@@ -22,7 +22,18 @@ TRAIN_SEED_START = 100_000
 EVAL_SEEDS = tuple(range(900, 906))
 #: Held-out synthetic seeds for choosing between training runs (never trained on, never reported as
 #: a test): rendered with the training variety of scene_options, so they are as hard as training.
-VALIDATION_SEEDS = tuple(range(800, 808))
+VALIDATION_SEEDS = tuple(range(800, 808)) + tuple(range(810, 818))
+#: Seeds drawn with the second variety (see scene_options): training seeds from TRAIN_V2_START on,
+#: and the validation seeds 810-817.
+TRAIN_V2_START = 100_200
+VALIDATION_V2 = range(810, 818)
+
+
+def variety_version(seed: int) -> int:
+    """1: the first sessions' variety; 2: adds wide baselines, objects without a table in front of a
+    dark (or bright) background, fine relief and colonnades (templeSparseRing's failure: our weights
+    were trained on neighbours 6-14 degrees apart; the temple ring's are 22.5 degrees apart)."""
+    return 2 if seed >= TRAIN_V2_START or seed in VALIDATION_V2 else 1
 
 
 def scene_options(seed: int) -> dict:
@@ -52,7 +63,31 @@ def scene_options(seed: int) -> dict:
         o["jpeg_quality"] = int(rng.integers(80, 98))
     o["supersample"] = 2 if rng.random() < 0.3 else 1
     o["dense_points"] = False
+    if variety_version(seed) == 2:
+        _second_variety(np.random.default_rng([seed, 4242]), o)
     return o
+
+
+def _second_variety(rng: np.random.Generator, o: dict) -> None:
+    """Variety 2 on top of ``o`` (in place): most scenes are objects; wider view steps (8-30
+    degrees); 40 % without a table, in front of a dark (mostly) or bright background; fine relief
+    on half of the scenes; colonnades; more plain white materials."""
+    if o["kind"] != "object" and rng.random() < 0.6:
+        o["kind"] = "object"  # the lighting, sensor and material options drawn above stay
+        o["fov_deg"] = float(rng.uniform(24, 40))
+        o["distance"] = float(rng.uniform(4.0, 6.5))
+        o["hemisphere"] = bool(rng.random() < 0.25)
+    if o["kind"] != "object":
+        return
+    o["view_step_deg"] = float(rng.uniform(8, 30))
+    o["untextured_fraction"] = float(rng.uniform(0.2, 0.6))
+    if rng.random() < 0.4:
+        o["table"] = False
+        grey = float(rng.uniform(0.0, 0.04)) if rng.random() < 0.8 else float(rng.uniform(0.5, 0.9))
+        o["background"] = (grey, grey, grey)
+    if rng.random() < 0.5:
+        o["relief"] = float(rng.uniform(0.005, 0.03))
+    o["colonnade_fraction"] = float(rng.choice([0.0, 0.3, 0.6]))
 
 
 def make_training_scene(out_dir: Path, seed: int, num_views: int = 10, size: tuple[int, int] = (640, 512),
