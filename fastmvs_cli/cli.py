@@ -526,6 +526,8 @@ def train(
     threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads for torch (1 is fastest on a busy "
                                           "machine).", show_default="torch's default"),
     workers: int = typer.Option(TrainConfig.workers, "--workers", help="Data-loading worker processes."),
+    precision: str = typer.Option(TrainConfig.precision, "--precision", help="auto, float32, bfloat16 or float16 "
+                                  "(CUDA) for the convolutional parts; auto: bfloat16 on a CPU with bfloat16 units."),
     seed: int = typer.Option(TrainConfig.seed, "--seed", help="Seed of the data order, augmentation and init."),
     bn_samples: int = typer.Option(TrainConfig.bn_recalibration_samples, "--bn-samples", help="Training samples "
                                    "the exported weights' BatchNorm statistics are averaged over (0: keep the "
@@ -545,7 +547,7 @@ def train(
     cfg = replace_some(TrainConfig(), width=w, height=h, num_views=views, num_depth=num_depth, batch_size=batch_size,
                        accumulate=accumulate, lr=lr, epochs=epochs, epoch_samples=epoch_samples,
                        stage1_epochs=stage1_epochs, max_steps=max_steps, checkpoint_minutes=checkpoint_minutes,
-                       device=device, threads=threads, workers=workers, seed=seed,
+                       device=device, threads=threads, workers=workers, seed=seed, precision=precision,
                        bn_recalibration_samples=bn_samples, scale_jitter=scale_jitter)
     sources = TrainSources(synthetic=synthetic, generate=generate, dtu=dtu)
     bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("eta"),

@@ -74,12 +74,16 @@ def test_killed_run_resumes_to_the_same_cloud(full_run, synthetic_scene, tmp_pat
     cmd = _cli(synthetic_scene.path, ws)
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 300
-    while time.time() < deadline and len(list((ws / "depth").glob("*_cam.txt"))) < 3:
-        time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGKILL)  # kill -9 in the middle of the depth stage
+    # kill -9 in the middle of the depth stage: right after the first finished view (at 320 px a
+    # view takes ~50 ms, so waiting for 3 with a 50 ms poll once let all 8 finish first)
+    while not (ws / "depth").is_dir() or not any((ws / "depth").glob("*_cam.txt")):
+        if time.time() > deadline:
+            break
+        time.sleep(0.002)
+    os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     done = len(list((ws / "depth").glob("*_cam.txt")))
-    assert 3 <= done < 8, f"{done} views finished before the kill"
+    assert 1 <= done < 8, f"{done} views finished before the kill"
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr
     assert "already done" in res.stdout

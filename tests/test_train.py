@@ -269,6 +269,19 @@ def test_init_starts_a_new_run_from_our_weights_only(scene_dir, tmp_path):
     assert res.exit_code != 0 and not (tmp_path / "d" / "fastmvsnet.safetensors").exists()
 
 
+def test_train_precision_is_resolved_like_inference(scene_dir, tmp_path):
+    from fastmvs_cli.devices import cpu_has_bf16_units
+    from fastmvs_cli.errors import FastMVSError
+
+    ds = MVSTrainDataset([load_synthetic_scene(scene_dir)], SMALL)
+    auto = Trainer(_model(), ds, SMALL, tmp_path / "a", "cpu")
+    assert auto.model.precision == (torch.bfloat16 if cpu_has_bf16_units() else torch.float32)
+    fp32 = Trainer(_model(), ds, dataclasses.replace(SMALL, precision="float32"), tmp_path / "b", "cpu")
+    assert fp32.model.precision == torch.float32
+    with pytest.raises(FastMVSError, match="float16 needs a CUDA"):
+        Trainer(_model(), ds, dataclasses.replace(SMALL, precision="float16"), tmp_path / "c", "cpu")
+
+
 def depth_io_read(path):
     from fastmvs_cli.depth_io import read_pfm
 

@@ -118,8 +118,9 @@ class FastMVSNet(nn.Module):
         self.flow_img_conv = FeatureNet(eps)
         self.tuning = tuning
         self.precision = torch.float32
-        """dtype of the feature nets, the regulariser and the propagation net at inference (autocast;
-        bfloat16 on CPU or CUDA, float16 on CUDA); the cost volume, softmax and GN stay float32."""
+        """dtype of the feature nets, the regulariser and the propagation net (autocast; bfloat16 on
+        CPU or CUDA, float16 on CUDA), at inference and in training (TrainConfig.precision); the cost
+        volume, softmax and GN stay float32."""
         self.settings = settings
         self.apply_settings(settings)
         self.stage_times: dict[str, float] = {}
@@ -169,7 +170,7 @@ class FastMVSNet(nn.Module):
         return (images - mean) / (std + 1e-8)
 
     def _autocast(self, device: torch.device):
-        if self.precision == torch.float32 or self.training:
+        if self.precision == torch.float32:
             return contextlib.nullcontext()
         if self.precision == torch.float16 and device.type != "cuda":
             raise ValueError("float16 inference needs CUDA; use bfloat16 on a CPU")

@@ -104,6 +104,9 @@ class Trainer:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.device = torch.device(device)
         self.model.to(self.device)
+        from fastmvs_cli.devices import resolve_precision
+
+        self.model.precision = resolve_precision(config.precision, self.device)
         self.optimizer = torch.optim.RMSprop(param_groups(model, config.weight_decay), lr=config.lr,
                                              alpha=config.rmsprop_alpha)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self.lr_factor)
