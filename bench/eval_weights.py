@@ -105,9 +105,9 @@ def validation_scene(root: Path, seed: int) -> Path:
     return path
 
 
-def eval_synthetic(model, device, root: Path, every: int = 1, validation: bool = False) -> dict:
+def eval_synthetic(model, device, root: Path, every: int = 1, validation: bool = False, seeds=None) -> dict:
     rels, per_scene = [], {}
-    scenes = ([validation_scene(root, s) for s in VALIDATION_SEEDS] if validation
+    scenes = ([validation_scene(root, s) for s in (seeds or VALIDATION_SEEDS)] if validation
               else [synthetic_scene(root, s, k) for s, k in zip(EVAL_SEEDS, EVAL_KINDS)])
     for path in scenes:
         seed, kind = path.name.split("_")[1:3]
@@ -147,7 +147,11 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--validation", action="store_true", help="score on VALIDATION_SEEDS (for choosing between "
                     "runs) instead of the test scenes; implies --no-dtu")
+    ap.add_argument("--seeds", type=lambda t: [int(x) for x in t.split(",")], default=None,
+                    help="with --validation: only these of VALIDATION_SEEDS (comma-separated)")
     args = ap.parse_args()
+    if args.seeds and (not args.validation or set(args.seeds) - set(VALIDATION_SEEDS)):
+        ap.error(f"--seeds needs --validation and seeds among {VALIDATION_SEEDS}")
     if args.validation:
         args.no_dtu = True
     torch.set_num_threads(args.threads)
@@ -176,7 +180,8 @@ def main() -> None:
         if not args.no_synthetic:
             args.scenes.mkdir(parents=True, exist_ok=True)
             key = "validation" if args.validation else "synthetic"
-            r[key] = eval_synthetic(model, torch.device(args.device), args.scenes, args.every, args.validation)
+            r[key] = eval_synthetic(model, torch.device(args.device), args.scenes, args.every, args.validation,
+                                    args.seeds)
             s = r[key]
             print(f"{w}: {key} median rel {s['median_rel']:.4f}, <=1% {s['within_1pct']:.1%}, "
                   f">10% {s['beyond_10pct']:.1%} ({s['pixels']} px)", flush=True)

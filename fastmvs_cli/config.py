@@ -218,6 +218,9 @@ class SyntheticConfig:
     """Write gt/points.ply: the union of the unprojected GT depth maps, voxel-downsampled."""
     background: tuple[float, float, float] = (0.08, 0.08, 0.09)
     """Colour (linear RGB 0..1) of pixels where no surface is hit (depth 0)."""
+    roll_deg: float = 0.0
+    """Roll of every camera about its optical axis (degrees) on top of the small random one: 90 =
+    the camera on its side, as in Middlebury's temple (epipolar lines of a ring then run vertically)."""
     table: bool = True
     """Object scenes: the objects stand on a textured table; False: they float in front of the
     background (a turntable shot on black cloth, like Middlebury's temple)."""
@@ -325,6 +328,10 @@ class TrainConfig:
     """GT-depth percentiles the depth range is built on (as COLMAP/views do for sparse points)."""
     scale_jitter: float = 0.25
     """Images are resized by up to (1 + this) times the smallest covering scale, then randomly cropped."""
+    rotate_fraction: float = 0.5
+    """Share of samples turned by 90, 180 or 270 degrees (cameras rolled to match, exact): the
+    epipolar lines of rings of views then run vertically or backwards too (Middlebury's temple is
+    photographed with the camera on its side; 0: upright only, as before session 3)."""
     exposure_jitter: float = 0.3
     """Per-view photometric augmentation: gain = exp(U(-a, a)) and gamma = exp(U(-a/2, a/2))."""
     noise_sigma: float = 2.0

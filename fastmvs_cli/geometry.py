@@ -9,6 +9,8 @@ Conventions (the only place they are written as formulas):
 - Scaling an image by (sx, sy) (``cv2.resize``, whose samples are pixel centres) scales
   ``fx, cx`` by sx and ``fy, cy`` by sy exactly; cropping ``x0`` columns / ``y0`` rows from the
   left / top subtracts them from ``cx`` / ``cy``.
+- Turning an H x W image a quarter clockwise (``np.rot90(img, -1)``) maps (u, v) to (H - v, u):
+  the same camera rolled about its optical axis (:func:`quarter_turn`).
 - ``shape = (H, W)`` (rows, columns); ``size = (W, H)``.
 - ``grid_sample`` is always called with ``align_corners=False``; continuous pixel coordinate u
   maps to the normalised ``u / W * 2 - 1`` (see :func:`uv_to_grid`).
@@ -30,6 +32,21 @@ def scale_intrinsics(K: ArrayLike, sx: float, sy: float | None = None) -> ArrayL
     out[..., 0, :] = out[..., 0, :] * sx
     out[..., 1, :] = out[..., 1, :] * sy
     return out
+
+
+def quarter_turn(K: np.ndarray, cam_from_world: np.ndarray, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """The camera of an image turned a quarter clockwise: (u, v) -> (H - v, u), depth unchanged.
+
+    K: [..., 3, 3], cam_from_world: [..., 4, 4], height: H of the image before the turn.
+    -> (K' [..., 3, 3], cam_from_world' [..., 4, 4]) with K' R = A K (A the pixel map above, R the
+    roll x' = -y, y' = x): K' = [[fy, 0, H - cy], [0, fx, cx], [0, 0, 1]] without skew.
+    """
+    A = np.array([[0.0, -1.0, height], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    K2 = A @ np.asarray(K, np.float64) @ R.T
+    R4 = np.eye(4)
+    R4[:3, :3] = R
+    return K2, R4 @ np.asarray(cam_from_world, np.float64)
 
 
 def crop_intrinsics(K: ArrayLike, x0: float, y0: float) -> ArrayLike:

@@ -202,7 +202,13 @@ def test_temple_like_options(tmp_path):
     assert np.array_equal(d0[d1 > 0] > 0, np.ones(int((d1 > 0).sum()), bool))  # same objects, table gone
     img = floating.image(floating.names[0])
     assert img[cv2.dilate((d1 > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) == 0].max() <= 2
-    temple = make_scene(tmp_path / "temple", table=False, colonnade_fraction=1.0, relief=0.02, **kw)
+    # cameras rolled upside down see the picture turned by 180 degrees (up to the principal point's
+    # small random offset from the centre)
+    rolled = make_scene(tmp_path / "roll", table=False, roll_deg=180.0, **kw)
+    same = [(rolled.depth(n) > 0) == (np.rot90(floating.depth(n), 2) > 0) for n in rolled.names]
+    unturned = [(rolled.depth(n) > 0) == (floating.depth(n) > 0) for n in rolled.names]
+    assert np.mean(same) > 0.975 and np.mean(same) > np.mean(unturned) + 0.01
+    temple = make_scene(tmp_path / "temple", table=False, colonnade_fraction=1.0, relief=0.02, roll_deg=90.0, **kw)
     dt = temple.depth(temple.names[0])
     assert 0.02 < (dt > 0).mean() < 0.8 and not np.array_equal(dt > 0, d1 > 0)
     h, w = dt.shape

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from fastmvs_cli.config import TrainConfig
+from fastmvs_cli.geometry import quarter_turn
 from fastmvs_cli.network import FastMVSNet
 from fastmvs_cli.train.dataset import (MVSTrainDataset, TrainDataError, gt_at_input, load_dtu_training,
                                        load_synthetic_scene, mvsnet_score, read_pair_txt)
@@ -78,6 +79,38 @@ def test_synthetic_sample_geometry_matches_a_fresh_render(scene_dir):
         dv = s["depth_values"].numpy()
         assert dv.shape == (48,) and np.allclose(np.diff(dv), float(s["depth_interval"]), rtol=1e-4)
         assert dv[0] < 3.0 * 0.96 and dv[-1] > 4.0 * 1.04  # GT 3..4 inside the range with margins
+
+
+def test_turned_samples_match_a_render_with_the_rolled_camera(scene_dir):
+    """rotate_fraction: images, GT and every view's camera turned by quarters stay one exact scene."""
+    vs = load_synthetic_scene(scene_dir)
+    cfg = dataclasses.replace(SMALL, width=192, height=128, scale_jitter=0.5, exposure_jitter=0.0, noise_sigma=0.0,
+                              rotate_fraction=1.0)
+    ds = MVSTrainDataset([vs], cfg)
+    rolls = set()
+    for k in range(8):
+        s = ds[k]
+        assert s["images"].shape == (3, 3, 128, 192) and s["depth_gt"].shape == (1, 128, 192)
+        for v in (0, 2):  # the reference and a source
+            K = s["K"][v].double().numpy()
+            T = s["cam_from_world"][v].double().numpy()
+            img, depth = render(K, T, 128, 192, seed=0)
+            a = s["images"][v].numpy().transpose(1, 2, 0).reshape(-1)
+            assert np.corrcoef(a, img.astype(np.float32).reshape(-1))[0, 1] > 0.9
+            if v == 0:
+                gt = s["depth_gt"][0].numpy()
+                both = (gt > 0) & (depth > 0)
+                assert both.mean() > 0.9
+                assert np.median(np.abs(gt[both] - depth[both]) / depth[both]) < 1e-4
+        # which way the image's x axis points in the world: the roll of the reference camera
+        rolls.add(tuple(np.round(s["cam_from_world"][0, 0, :3].numpy() @ vs.cam_from_world[ds.item_of(k)[1]][:3, :3].T, 3)))
+    assert len(rolls) >= 2  # turned by different quarters
+    K0 = np.array([[100.0, 0.0, 90.0], [0.0, 110.0, 60.0], [0.0, 0.0, 1.0]])
+    K, T = K0, np.eye(4)
+    for q in range(4):  # a 200 x 120 image turned four times: the same camera again
+        K, T = quarter_turn(K, T, (120, 200)[q % 2])
+        assert K[1, 0] == 0 and K[0, 1] == 0 and K[2, 2] == 1
+    assert np.allclose(K, K0) and np.allclose(T, np.eye(4))
 
 
 def test_gt_at_input_picks_the_pixel_under_each_centre():

@@ -68,6 +68,11 @@ def build(kind: str, num_views: int, size: tuple[int, int], seed: np.random.Seed
     mats = _Materials(mat_rng, cfg)
     fov = cfg.fov_deg if cfg.fov_deg is not None else DEFAULT_FOV[kind]
     mesh, poses = {"object": _object, "facade": _facade, "room": _room}[kind](geo_rng, cam_rng, mats, num_views, cfg)
+    if cfg.roll_deg:
+        a = np.radians(cfg.roll_deg)
+        roll = np.eye(4)
+        roll[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+        poses = roll @ poses  # about each camera's own z (optical) axis
     s = cfg.scale
     if s != 1.0:
         mesh = mesh.transformed(np.eye(3), np.zeros(3), s)

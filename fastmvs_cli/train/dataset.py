@@ -41,7 +41,7 @@ from torch.utils.data import Dataset, Sampler
 from fastmvs_cli import depth_io
 from fastmvs_cli.config import TrainConfig, ViewConfig
 from fastmvs_cli.errors import ProjectError
-from fastmvs_cli.geometry import camera_centre, crop_intrinsics, scale_intrinsics
+from fastmvs_cli.geometry import camera_centre, crop_intrinsics, quarter_turn, scale_intrinsics
 
 log = logging.getLogger("fastmvs")
 
@@ -444,7 +444,10 @@ class MVSTrainDataset(Dataset):
         views = [ref] + [pool[i] for i in pick]
 
         W, H = vs.image_size
-        tw, th = cfg.width, cfg.height
+        quarters = 0  # drawn only when on, so the sample streams of older runs stay the same
+        if self.augment and cfg.rotate_fraction > 0 and rng.random() < cfg.rotate_fraction:
+            quarters = int(rng.integers(1, 4))
+        tw, th = (cfg.height, cfg.width) if quarters % 2 else (cfg.width, cfg.height)  # crop, before the turn
         s = max(tw / W, th / H)
         if self.augment and cfg.scale_jitter > 0:
             s *= float(rng.uniform(1.0, 1.0 + cfg.scale_jitter))
@@ -498,10 +501,16 @@ class MVSTrainDataset(Dataset):
                 img = photometric(img, rng, cfg.exposure_jitter, cfg.noise_sigma)
             imgs.append(np.ascontiguousarray(img.astype(np.float32).transpose(2, 0, 1)))
         K = crop_intrinsics(scale_intrinsics(vs.K[views], sx, sy), x0, y0)
+        T = vs.cam_from_world[views]
+        imgs = np.stack(imgs)  # [V, 3, th, tw]
+        for q in range(quarters):  # a quarter clockwise each: the cameras roll with the images
+            K, T = quarter_turn(K, T, imgs.shape[-2])
+            imgs = np.ascontiguousarray(np.rot90(imgs, -1, axes=(-2, -1)))
+            gt = np.ascontiguousarray(np.rot90(gt, -1))
         return {
-            "images": torch.from_numpy(np.stack(imgs)),
+            "images": torch.from_numpy(imgs),
             "K": torch.from_numpy(K.astype(np.float32)),
-            "cam_from_world": torch.from_numpy(vs.cam_from_world[views].astype(np.float32)),
+            "cam_from_world": torch.from_numpy(T.astype(np.float32)),
             "depth_values": torch.from_numpy((dmin + interval * np.arange(D)).astype(np.float32)),
             "depth_interval": torch.tensor(float(interval), dtype=torch.float32),
             "depth_gt": torch.from_numpy(gt)[None],

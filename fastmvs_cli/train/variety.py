@@ -22,11 +22,13 @@ TRAIN_SEED_START = 100_000
 EVAL_SEEDS = tuple(range(900, 906))
 #: Held-out synthetic seeds for choosing between training runs (never trained on, never reported as
 #: a test): rendered with the training variety of scene_options, so they are as hard as training.
-VALIDATION_SEEDS = tuple(range(800, 808)) + tuple(range(810, 818))
+VALIDATION_SEEDS = tuple(range(800, 808)) + tuple(range(810, 818)) + tuple(range(820, 824))
 #: Seeds drawn with the second variety (see scene_options): training seeds from TRAIN_V2_START on,
-#: and the validation seeds 810-817.
+#: and the validation seeds 810-817 and 820-823 (the last four with cameras on their side or
+#: upside down; training turns samples instead, TrainConfig.rotate_fraction).
 TRAIN_V2_START = 100_200
-VALIDATION_V2 = range(810, 818)
+VALIDATION_V2 = range(810, 824)
+VALIDATION_ROLL = {820: 90.0, 821: 90.0, 822: 270.0, 823: 180.0}
 
 
 def variety_version(seed: int) -> int:
@@ -65,6 +67,8 @@ def scene_options(seed: int) -> dict:
     o["dense_points"] = False
     if variety_version(seed) == 2:
         _second_variety(np.random.default_rng([seed, 4242]), o)
+    if seed in VALIDATION_ROLL:
+        o["roll_deg"] = VALIDATION_ROLL[seed]
     return o
 
 
