@@ -230,8 +230,9 @@ class Trainer:
         if torch.cuda.is_available() and ckpt.get("cuda_rng"):
             torch.cuda.set_rng_state_all([s.cpu() for s in ckpt["cuda_rng"]])
         old = json.loads(ckpt.get("config", "{}"))
+        # settings the checkpoint predates count as changed too (their old value shows as None)
         changed = {k: (old.get(k), v) for k, v in to_dict(self.config).items()
-                   if k in old and json.dumps(old[k]) != json.dumps(v)}
+                   if old and json.dumps(old.get(k)) != json.dumps(v)}
         if changed:
             log.warning("resuming with changed settings: %s", ", ".join(f"{k}: {a} -> {b}" for k, (a, b) in changed.items()))
         self._batches = None
