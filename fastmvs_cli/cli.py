@@ -526,6 +526,8 @@ def train(
     threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads for torch (1 is fastest on a busy "
                                           "machine).", show_default="torch's default"),
     workers: int = typer.Option(TrainConfig.workers, "--workers", help="Data-loading worker processes."),
+    rotate_fraction: float = typer.Option(TrainConfig.rotate_fraction, "--rotate-fraction", help="Share of "
+                                          "samples turned by 90/180/270 degrees (cameras rolled to match)."),
     precision: str = typer.Option(TrainConfig.precision, "--precision", help="auto, float32, bfloat16 or float16 "
                                   "(CUDA) for the convolutional parts; auto: bfloat16 on a CPU with bfloat16 units."),
     seed: int = typer.Option(TrainConfig.seed, "--seed", help="Seed of the data order, augmentation and init."),
@@ -548,6 +550,7 @@ def train(
                        accumulate=accumulate, lr=lr, epochs=epochs, epoch_samples=epoch_samples,
                        stage1_epochs=stage1_epochs, max_steps=max_steps, checkpoint_minutes=checkpoint_minutes,
                        device=device, threads=threads, workers=workers, seed=seed, precision=precision,
+                       rotate_fraction=rotate_fraction,
                        bn_recalibration_samples=bn_samples, scale_jitter=scale_jitter)
     sources = TrainSources(synthetic=synthetic, generate=generate, dtu=dtu)
     bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("eta"),
