@@ -173,7 +173,7 @@ class FastMVSNet(nn.Module):
         if self.precision == torch.float32:
             return contextlib.nullcontext()
         if self.precision == torch.float16 and device.type != "cuda":
-            raise ValueError("float16 inference needs CUDA; use bfloat16 on a CPU")
+            raise ValueError("float16 needs CUDA; use bfloat16 on a CPU")
         return torch.autocast(device.type, dtype=self.precision)
 
     # -- stages ------------------------------------------------------------------------------------

@@ -184,7 +184,7 @@ def column(radius: float, height: float, material: int, tile: float, flutes: int
     phi = np.linspace(0.0, 2 * np.pi, n_seg + 1)
     z = np.linspace(height, 0.0, n_rows)
     ph, zz = np.meshgrid(phi, z, indexing="xy")  # rows from the top down, so du x dv points outward
-    r = radius * (1.0 - flute_depth * 0.5 * (1.0 - np.cos(flutes * ph))) if flutes else np.full(ph.shape, radius)
+    r = radius * (1.0 - flute_depth * 0.5 * (1.0 - np.cos(flutes * ph)))  # [R, C]; flutes 0: a plain cylinder
     pts = np.stack([r * np.cos(ph), r * np.sin(ph), zz], -1)
     pts[:, -1] = pts[:, 0]
     uv = np.stack([ph * radius, zz], -1) / tile

@@ -69,9 +69,8 @@ def build(kind: str, num_views: int, size: tuple[int, int], seed: np.random.Seed
     fov = cfg.fov_deg if cfg.fov_deg is not None else DEFAULT_FOV[kind]
     mesh, poses = {"object": _object, "facade": _facade, "room": _room}[kind](geo_rng, cam_rng, mats, num_views, cfg)
     if cfg.roll_deg:
-        a = np.radians(cfg.roll_deg)
         roll = np.eye(4)
-        roll[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+        roll[:3, :3] = M.rotation_z(np.radians(cfg.roll_deg))
         poses = roll @ poses  # about each camera's own z (optical) axis
     s = cfg.scale
     if s != 1.0:
@@ -155,12 +154,16 @@ def _colonnade(rng, mat: int, size: float, tile: float, relief: float) -> M.Mesh
     length = 2 * size * rng.uniform(0.9, 1.2)
     width = length * rng.uniform(0.4, 0.65)
     parts, z = [], 0.0
-    for k in range(int(rng.integers(1, 4))):  # steps, each a little smaller
+
+    def slab(scale: float) -> None:  # a box of the footprint times ``scale`` on top of what is built
+        nonlocal z
         h = size * rng.uniform(0.04, 0.08)
-        shrink = 1.0 - 0.06 * k
-        parts.append(M.box(np.array([length / 2 * shrink, width / 2 * shrink, h / 2]), mat, tile).transformed(
+        parts.append(M.box(np.array([length / 2 * scale, width / 2 * scale, h / 2]), mat, tile).transformed(
             np.eye(3), np.array([0.0, 0.0, z + h / 2])))
         z += h
+
+    for k in range(int(rng.integers(1, 4))):  # steps, each a little smaller
+        slab(1.0 - 0.06 * k)
     n_cols = int(rng.integers(5, 11))
     r_col = length / (n_cols * rng.uniform(3.5, 5.0))
     h_col = size * rng.uniform(0.8, 1.4)
@@ -171,11 +174,9 @@ def _colonnade(rng, mat: int, size: float, tile: float, relief: float) -> M.Mesh
         for x in xs:
             parts.append(M.column(r_col, h_col, mat, tile, flutes, depth).transformed(np.eye(3), np.array([x, y, z])))
     z += h_col
-    for k, f in enumerate((1.0, rng.uniform(0.85, 0.97))):  # architrave, then cornice
-        h = size * rng.uniform(0.04, 0.08)
-        parts.append(M.box(np.array([length / 2 * f, width / 2 * f, h / 2]), mat, tile).transformed(
-            np.eye(3), np.array([0.0, 0.0, z + h / 2])))
-        z += h
+    cornice = rng.uniform(0.85, 0.97)  # drawn before the two heights, as the scenes were rendered
+    slab(1.0)  # architrave
+    slab(cornice)
     return M.merge(parts).transformed(np.eye(3), np.array([0.0, 0.0, -z / 2]))
 
 

@@ -503,7 +503,7 @@ class MVSTrainDataset(Dataset):
         K = crop_intrinsics(scale_intrinsics(vs.K[views], sx, sy), x0, y0)
         T = vs.cam_from_world[views]
         imgs = np.stack(imgs)  # [V, 3, th, tw]
-        for q in range(quarters):  # a quarter clockwise each: the cameras roll with the images
+        for _ in range(quarters):  # a quarter clockwise each: the cameras roll with the images
             K, T = quarter_turn(K, T, imgs.shape[-2])
             imgs = np.ascontiguousarray(np.rot90(imgs, -1, axes=(-2, -1)))
             gt = np.ascontiguousarray(np.rot90(gt, -1))

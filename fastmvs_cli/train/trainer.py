@@ -32,6 +32,7 @@ from torch.utils.data import DataLoader
 
 from fastmvs_cli.config import ModelSettings, TrainConfig, to_dict
 from fastmvs_cli.depth_io import atomic_file
+from fastmvs_cli.devices import resolve_precision
 from fastmvs_cli.train.dataset import StreamSampler
 from fastmvs_cli.train.loss import fastmvs_loss
 
@@ -104,8 +105,6 @@ class Trainer:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.device = torch.device(device)
         self.model.to(self.device)
-        from fastmvs_cli.devices import resolve_precision
-
         self.model.precision = resolve_precision(config.precision, self.device)
         self.optimizer = torch.optim.RMSprop(param_groups(model, config.weight_decay), lr=config.lr,
                                              alpha=config.rmsprop_alpha)
@@ -432,13 +431,12 @@ def run_train(config: TrainConfig, sources: TrainSources, out_dir: Path, resume:
     torch.manual_seed(config.seed)
     model = FastMVSNet(model_settings(config))
     out_dir = Path(out_dir)
-    resuming = resume and (out_dir / "checkpoint.pt").is_file()
-    if init is not None and not resuming:
-        _init_from(model, Path(init), config)
     trainer = Trainer(model, dataset, config, out_dir, device)
-    if resuming:
+    if resume and trainer.checkpoint_path.is_file():
         trainer.load_checkpoint()
         log.info("resumed from %s at step %d", trainer.checkpoint_path, trainer.state.step)
+    elif init is not None:
+        _init_from(trainer.model, Path(init), config)
     if on_start is not None:
         on_start(trainer)
     trainer.run(on_step)
