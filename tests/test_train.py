@@ -113,6 +113,18 @@ def test_turned_samples_match_a_render_with_the_rolled_camera(scene_dir):
     assert np.allclose(K, K0) and np.allclose(T, np.eye(4))
 
 
+def test_upsampled_training_crops_are_warned_about(scene_dir, caplog):
+    vs = load_synthetic_scene(scene_dir)  # 256x192 images
+    native = dataclasses.replace(SMALL, width=256, height=192, rotate_fraction=0.0)
+    with caplog.at_level("WARNING", logger="fastmvs"):
+        MVSTrainDataset([vs], native)
+        MVSTrainDataset([vs], SMALL)  # 128x128, turned or not: downsampled
+    assert not caplog.records
+    with caplog.at_level("WARNING", logger="fastmvs"):
+        MVSTrainDataset([vs], dataclasses.replace(native, rotate_fraction=0.5))  # turned crop 192x256: 1.33x
+    assert len(caplog.records) == 1 and "upsampled 1.33x" in caplog.records[0].getMessage()
+
+
 def test_gt_at_input_picks_the_pixel_under_each_centre():
     d = np.arange(16, dtype=np.float32).reshape(4, 4)
     # GT at 1/4 of the native size, input = native resized x0.5, cropped by (1, 0)

@@ -337,6 +337,14 @@ class SyntheticScenes:
 # Samples
 
 
+def crop_scale(image_size: tuple[int, int], config: TrainConfig, quarters: int = 0) -> float:
+    """Smallest resize factor of a (W, H) image that covers the training crop (before
+    --scale-jitter); ``quarters`` odd: the crop is (height, width), turned afterwards."""
+    W, H = image_size
+    tw, th = (config.height, config.width) if quarters % 2 else (config.width, config.height)
+    return max(tw / W, th / H)
+
+
 def gt_at_input(depth: np.ndarray, depth_scale: float, sx: float, sy: float, x0: int, y0: int,
                 out_h: int, out_w: int) -> np.ndarray:
     """GT depth at the input pixel centres (nearest). depth: [h, w] at depth_scale x the native image.
@@ -404,6 +412,24 @@ class MVSTrainDataset(Dataset):
             raise TrainDataError(f"training size {config.width}x{config.height}: both sides must be multiples of 64")
         if config.num_depth % 8:
             raise TrainDataError(f"--num-depth {config.num_depth}: must be a multiple of 8")
+        if augment:
+            self._warn_upsampling()
+
+    def _warn_upsampling(self) -> None:
+        """Warn when the training size makes crops larger than the scenes' images: such samples are
+        upsampled, i.e. blurrier than any real input at that size (a 640x512 run on 640x512 renders
+        with quarter turns needs 512x640 crops: 1.25x; --scale-jitter zooms further)."""
+        cfg = self.config
+        sizes = {vs.image_size for vs in self.scenes}
+        turned = cfg.rotate_fraction > 0
+        worst = max((crop_scale(size, cfg, q) for size in sizes for q in ((0, 1) if turned else (0,))), default=0.0)
+        if worst > 1.0:
+            W, H = min(sizes, key=lambda wh: wh[0] * wh[1])
+            log.warning("training size %dx%d%s: samples of the %dx%d scene images are upsampled %.2fx "
+                        "(up to %.2fx with --scale-jitter %g), blurrier than real inputs; use a smaller --size "
+                        "or scenes rendered larger", cfg.width, cfg.height,
+                        " with quarter turns" if turned else "", W, H, worst, worst * (1 + cfg.scale_jitter),
+                        cfg.scale_jitter)
 
     def __len__(self) -> int:
         return len(self.items)
@@ -448,7 +474,7 @@ class MVSTrainDataset(Dataset):
         if self.augment and cfg.rotate_fraction > 0 and rng.random() < cfg.rotate_fraction:
             quarters = int(rng.integers(1, 4))
         tw, th = (cfg.height, cfg.width) if quarters % 2 else (cfg.width, cfg.height)  # crop, before the turn
-        s = max(tw / W, th / H)
+        s = crop_scale((W, H), cfg, quarters)
         if self.augment and cfg.scale_jitter > 0:
             s *= float(rng.uniform(1.0, 1.0 + cfg.scale_jitter))
         nw, nh = max(tw, int(round(W * s))), max(th, int(round(H * s)))
