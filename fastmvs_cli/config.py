@@ -69,6 +69,19 @@ class ViewConfig:
     """Sources need at least this score (about one shared point seen at theta0): a view at the same
     position (theta = 0, e.g. templeSparseRing's first and eleventh) scores ~0 and adds nothing.
     Views scoring 0 are never chosen; if no view reaches min_score, any with a score > 0 are used."""
+    upright: bool = True
+    """Turn views a quarter at a time so that up (from a ring of cameras, see
+    fastmvs_cli.orientation) is at the top of the image before the network; depth maps are turned
+    back. Scenes whose camera layout does not tell up are left as they are."""
+    ring_spread: float = 0.2
+    """Ring test: the second spread of the camera centres at least this times the first (not a line)."""
+    ring_flatness: float = 0.2
+    """Ring test: the third spread at most this times the second (a thin plane)."""
+    ring_max_look: float = 0.9
+    """Ring test: the mean |cos| between the optical axes and the ring's axis at most this (not a
+    plane of cameras all facing along its normal, like a room's wall or a facade)."""
+    ring_min_look: float = 0.05
+    """... and at least this: the cameras look down along the axis clearly enough to give up its sign."""
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ import torch
 from fastmvs_cli import depth_io
 from fastmvs_cli.errors import DepthFileError, ViewError
 from fastmvs_cli.devices import resolve_device  # noqa: F401  (re-exported for callers)
-from fastmvs_cli.geometry import scale_intrinsics
+from fastmvs_cli.geometry import quarter_turn, scale_intrinsics
 
 log = logging.getLogger("fastmvs")
 
@@ -120,6 +120,21 @@ def image_tensor(scene, view, size: tuple[int, int] | None = None) -> tuple[torc
     return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float(), np.asarray(K, np.float64)
 
 
+def turn_cameras(K: np.ndarray, cam_from_world: np.ndarray, size: tuple[int, int], quarters: int):
+    """Cameras of (W, H) images turned ``quarters`` times a quarter clockwise (geometry.quarter_turn).
+    K: [..., 3, 3], cam_from_world: [..., 4, 4] -> both turned."""
+    W, H = size
+    for _ in range(quarters % 4):
+        K, cam_from_world = quarter_turn(K, cam_from_world, H)
+        W, H = H, W
+    return K, cam_from_world
+
+
+def turn_image(a: np.ndarray, quarters: int) -> np.ndarray:
+    """[..., H, W] turned ``quarters`` times a quarter clockwise (negative: counter-clockwise)."""
+    return np.ascontiguousarray(np.rot90(a, -quarters, axes=(-2, -1)))
+
+
 class FeatureCache:
     """Per-image feature maps, computed once per run and reused by every reference view that
     uses that image (bounded to ``capacity`` images).
@@ -143,8 +158,11 @@ class FeatureCache:
         self._future = [v.image_id for p in plans for v in p.views]
         self._pos = 0
 
-    def _compute(self, view, size: tuple[int, int]):
+    def _compute(self, view, size: tuple[int, int], quarters: int = 0):
         img, K = image_tensor(self.scene, view, size)
+        if quarters:
+            K, _ = turn_cameras(K, view.cam_from_world, size, quarters)
+            img = torch.from_numpy(turn_image(img.numpy(), quarters))
         img = img[None].to(self.device)
         return img, self.model.extract_features(img[:, None]), K
 
@@ -165,9 +183,10 @@ class FeatureCache:
     def usable(self) -> bool:
         return self.model.settings.bn_mode == "eval"
 
-    def get(self, view, size: tuple[int, int]):
-        """(image [1, 3, H, W], FeatureSet of 1 view, K [3, 3]) for a view at network size ``size``."""
-        key = (view.image_id, tuple(size))
+    def get(self, view, size: tuple[int, int], quarters: int = 0):
+        """(image [1, 3, H, W], FeatureSet of 1 view, K [3, 3]) for a view at network size ``size``,
+        turned ``quarters`` times clockwise."""
+        key = (view.image_id, tuple(size), quarters % 4)
         if self._pos < len(self._future) and self._future[self._pos] == view.image_id:
             self._pos += 1
         if key in self._items:
@@ -175,7 +194,7 @@ class FeatureCache:
             item = self._items.pop(key)
         else:
             self.misses += 1
-            item = self._compute(view, size)
+            item = self._compute(view, size, quarters)
         self._items[key] = item  # most recent last
         while len(self._items) > self.capacity:
             self._items.pop(self._victim())
@@ -192,22 +211,29 @@ def infer_view(model, scene, plan, device: torch.device, cache: FeatureCache | N
         raise ViewError(f"view {plan.ref.name} has no source views; pass --sources or pick another view")
     views = plan.views
     size = plan.ref.camera.size
-    T = torch.from_numpy(np.stack([v.cam_from_world for v in views])).float()[None].to(device)  # [1, V, 4, 4]
+    q = plan.quarters % 4  # views turned upright (fastmvs_cli.orientation); outputs turned back below
+    T = np.stack([v.cam_from_world for v in views])  # [V, 4, 4]
+    if q:
+        T = turn_cameras(np.zeros((len(views), 3, 3)), T, size, q)[1]
+    T = torch.from_numpy(T).float()[None].to(device)  # [1, V, 4, 4]
     dv = torch.from_numpy(plan.depth.values()).float()[None].to(device)  # [1, D]
     t0 = time.perf_counter()
     if cache is not None and cache.usable:
-        items = [cache.get(v, size) for v in views]
+        items = [cache.get(v, size, q) for v in views]
         model.stage_times = {"features": time.perf_counter() - t0}
         K = torch.from_numpy(np.stack([k for _, _, k in items])).float()[None].to(device)  # [1, V, 3, 3]
         features = FeatureSet.cat([f for _, f, _ in items], model.scratch)
         out = model.forward_from_features(items[0][0], features, K, T, dv)
     else:
         pairs = [image_tensor(scene, v, size) for v in views]
-        images = torch.stack([p[0] for p in pairs])[None].to(device)  # [1, V, 3, H, W]
-        K = torch.from_numpy(np.stack([p[1] for p in pairs])).float()[None].to(device)
-        out = model(images, K, T, dv)
+        images = np.stack([p[0].numpy() for p in pairs])  # [V, 3, H, W]
+        K = np.stack([p[1] for p in pairs])  # [V, 3, 3]
+        if q:
+            K = turn_cameras(K, np.stack([v.cam_from_world for v in views]), size, q)[0]
+            images = turn_image(images, q)
+        out = model(torch.from_numpy(images)[None].to(device), torch.from_numpy(K).float()[None].to(device), T, dv)
     keys = ("refined_depth", "confidence", "coarse_depth", "propagated_depth")
-    return {k: out[k][0, 0].float().cpu().numpy() for k in keys if k in out}
+    return {k: turn_image(out[k][0, 0].float().cpu().numpy(), -q) for k in keys if k in out}
 
 
 def run_depth(scene, plan, model, workspace: Path, device: torch.device, save_stages: bool = False,

@@ -30,6 +30,7 @@ import numpy as np
 
 from fastmvs_cli.config import ViewConfig
 from fastmvs_cli.errors import ViewError
+from fastmvs_cli.orientation import scene_up, upright_quarters
 from fastmvs_cli.scene import Scene, View
 
 log = logging.getLogger("fastmvs")
@@ -61,6 +62,8 @@ class ViewPlan:
     ref: View
     sources: list[tuple[View, float]]
     depth: DepthRange
+    quarters: int = 0
+    """Clockwise quarter turns applied to every view before the network (fastmvs_cli.orientation)."""
 
     @property
     def views(self) -> list[View]:
@@ -279,7 +282,11 @@ def plan_view(scene: Scene, ref: str | int | View, config: ViewConfig = ViewConf
     if not src and not allow_no_sources:
         raise ViewError(f"view {view.name} shares no sparse points with any other view, so it has no source "
                         "views; pass --sources or skip this view")
-    return ViewPlan(view, src, depth_range(scene, view, config))
+    quarters = 0
+    if config.upright:
+        up = scene_up(np.stack([v.cam_from_world for v in scene.views]), config)
+        quarters = upright_quarters(view.cam_from_world, up)
+    return ViewPlan(view, src, depth_range(scene, view, config), quarters)
 
 
 def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources: bool = False) -> list[ViewPlan]:

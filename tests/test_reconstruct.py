@@ -113,7 +113,7 @@ def test_cache_friendly_order_and_eviction_need_fewer_feature_computations():
         def __init__(self):
             super().__init__(model=None, scene=None, device="cpu", capacity=cap)
 
-        def _compute(self, view, size):
+        def _compute(self, view, size, quarters=0):
             return None
 
     def misses(order, expect):

@@ -1,0 +1,88 @@
+"""Views turned upright before the network (fastmvs_cli.orientation): up from a ring of cameras,
+the quarter turns that undo a rolled camera, and depth maps that come back in the view's own
+orientation (scored against exact GT depth)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from fastmvs_cli.config import SceneConfig, ViewConfig
+from fastmvs_cli.depth import FeatureCache, infer_view
+from fastmvs_cli.orientation import scene_up
+from fastmvs_cli.scene import load_scene
+from fastmvs_cli.synthetic import make_scene
+from fastmvs_cli.views import plan_views
+from fastmvs_cli.weights import load_model
+
+VIEWS = ViewConfig(num_src=2, num_depth=48)
+KW = dict(num_views=8, size=(320, 256), texture_size=128, seed=5, view_step_deg=30.0)  # a 210-degree arc
+
+
+@pytest.fixture(scope="module")
+def rolled(tmp_path_factory):
+    """The same ring rendered upright and with the camera rolled 90 / 180 / 270 degrees."""
+    root = tmp_path_factory.mktemp("roll")
+    return {r: make_scene(root / f"r{r}", roll_deg=float(r), **KW) for r in (0, 90, 180, 270)}
+
+
+def _scene(syn, tmp_path):
+    return load_scene(syn.path, workspace=tmp_path / f"ws_{syn.path.name}", config=SceneConfig(max_size=320))
+
+
+def test_rolled_rings_are_turned_back_upright(rolled, tmp_path):
+    expect = {0: 0, 90: 3, 180: 2, 270: 1}  # clockwise quarters that undo the roll
+    for r, syn in rolled.items():
+        plans = plan_views(_scene(syn, tmp_path), VIEWS)
+        assert {p.quarters for p in plans} == {expect[r]}, r
+        off = plan_views(_scene(syn, tmp_path), replace(VIEWS, upright=False))
+        assert {p.quarters for p in off} == {0}
+
+
+def test_layouts_that_do_not_tell_up_are_left_alone():
+    def cams(centres, look):
+        T = np.tile(np.eye(4), (len(centres), 1, 1))
+        for k, (c, z) in enumerate(zip(centres, look)):
+            z = z / np.linalg.norm(z)
+            x = np.cross([0.0, 0.0, 1.0], z) if abs(z[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+            x /= np.linalg.norm(x)
+            R = np.stack([x, np.cross(z, x), z])
+            T[k, :3, :3], T[k, :3, 3] = R, -R @ c
+        return T
+    line = np.stack([np.linspace(0, 5, 8), np.zeros(8), np.zeros(8)], 1)          # a walk along a facade
+    assert scene_up(cams(line, [np.array([0.0, 1.0, 0.0])] * 8)) is None
+    wall = np.stack([np.tile(np.arange(4.0), 2), np.zeros(8), np.repeat([0.0, 1.0], 4)], 1)
+    assert scene_up(cams(wall, [np.array([0.0, 1.0, 0.0])] * 8)) is None        # a plane facing its normal
+    a = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    ring = np.stack([3 * np.cos(a), 3 * np.sin(a), np.full(12, 2.0)], 1)
+    up = scene_up(cams(ring, [np.array([0.0, 0.0, 1.0]) - c for c in ring]))    # looking down at the origin
+    assert up is not None and up @ np.array([0.0, 0.0, 1.0]) > 0.99
+
+
+def test_turned_inference_returns_depth_in_the_views_own_orientation(rolled, tmp_path):
+    """Rolled 90 degrees: with and without turning, the refined depth is scored against the GT of
+    the unturned view; both must be close to it (a depth map left turned would be far off), and the
+    feature-cache path must give the same maps as the plain one."""
+    model, _ = load_model(None, "cpu")
+    syn = rolled[90]
+    scene = _scene(syn, tmp_path)
+    errs = {}
+    for up in (False, True):
+        plans = plan_views(scene, replace(VIEWS, upright=up))[:2]
+        cache = FeatureCache(model, scene, torch.device("cpu"))
+        rel = []
+        for plan in plans:
+            pred = infer_view(model, scene, plan, torch.device("cpu"))["refined_depth"]
+            cached = infer_view(model, scene, plan, torch.device("cpu"), cache)["refined_depth"]
+            np.testing.assert_allclose(cached, pred, rtol=1e-4, atol=1e-4)
+            gt = syn.depth(plan.ref.name)
+            h, w = pred.shape
+            gt = gt[1::2, 1::2][:h, :w]
+            ok = (gt > plan.depth.depth_min) & (gt < plan.depth.depth_max)
+            assert pred.shape == (scene.views[0].camera.size[1] // 2, scene.views[0].camera.size[0] // 2)
+            rel.append(np.abs(pred[ok] - gt[ok]) / gt[ok])
+        errs[up] = float(np.median(np.concatenate(rel)))
+    assert errs[True] < 0.02 and errs[False] < 0.05, errs
