@@ -49,6 +49,8 @@ NUM_DEPTH_OPT = typer.Option(ViewConfig.num_depth, "--num-depth", help="Depth hy
 DEPTH_MIN_OPT = typer.Option(None, "--depth-min", help="Fixed near depth (scene units); default: from the view's sparse points.")
 DEPTH_MAX_OPT = typer.Option(None, "--depth-max", help="Fixed far depth (scene units); default: from the view's sparse points.")
 DEPTH_INTERVAL_OPT = typer.Option(None, "--depth-interval", help="Fixed spacing of the hypotheses: depth_max = depth_min + (D-1) * interval.")
+UPRIGHT_OPT = typer.Option(ViewConfig.upright, "--upright/--no-upright",
+                           help="Turn views a quarter at a time so that up (from a ring of cameras) is at the top before the network.")
 
 
 def scene_config(max_size: int, upscale: bool) -> SceneConfig:
@@ -57,10 +59,10 @@ def scene_config(max_size: int, upscale: bool) -> SceneConfig:
 
 
 def view_config(num_src: int, num_depth: int, depth_min: Optional[float], depth_max: Optional[float],
-                depth_interval: Optional[float]) -> ViewConfig:
+                depth_interval: Optional[float], upright: bool = ViewConfig.upright) -> ViewConfig:
     """ViewConfig from the shared view options (None leaves the automatic value)."""
     return replace_some(ViewConfig(), num_src=num_src, num_depth=num_depth, depth_min=depth_min,
-                        depth_max=depth_max, depth_interval=depth_interval)
+                        depth_max=depth_max, depth_interval=depth_interval, upright=upright)
 
 
 def view_keys(text: Optional[str]) -> Optional[list[str]]:
@@ -222,6 +224,7 @@ def info(
     depth_min: Optional[float] = DEPTH_MIN_OPT,
     depth_max: Optional[float] = DEPTH_MAX_OPT,
     depth_interval: Optional[float] = DEPTH_INTERVAL_OPT,
+    upright: bool = UPRIGHT_OPT,
 ) -> None:
     """Show what the project becomes for the network: cameras, images, points; per view its sources and depth range."""
     from fastmvs_cli.errors import ViewError
@@ -232,7 +235,7 @@ def info(
         raise ViewError("--sources needs exactly one reference view: add --view ID_OR_NAME")
     with console.status("reading the project"):
         scene, report = run_info(project, images, output, scene_config(max_size, upscale),
-                                 view_config(num_src, num_depth, depth_min, depth_max, depth_interval),
+                                 view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright),
                                  views=keys, sources=src)
     if scene.undistorted:
         what = "reused the undistorted images in" if scene.undistort_reused else "undistorted the images with pycolmap into"
@@ -284,6 +287,7 @@ def depth(
     depth_min: Optional[float] = DEPTH_MIN_OPT,
     depth_max: Optional[float] = DEPTH_MAX_OPT,
     depth_interval: Optional[float] = DEPTH_INTERVAL_OPT,
+    upright: bool = UPRIGHT_OPT,
 ) -> None:
     """Depth and confidence of one reference view into DIR/depth/ (<stem>.pfm, .conf.pfm, _cam.txt, .png)."""
     import time
@@ -298,7 +302,7 @@ def depth(
     if scene.undistorted:
         err_console.print(f"[yellow]note:[/] non-pinhole cameras: using the images undistorted by pycolmap in "
                           f"{scene.workspace / 'undistorted'}", highlight=False, soft_wrap=True)
-    plan = plan_view(scene, view, view_config(num_src, num_depth, depth_min, depth_max, depth_interval),
+    plan = plan_view(scene, view, view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright),
                      sources=view_keys(sources))
     model, settings, dev = load_network(weights, device, precision)
     res = run_depth(scene, plan, model, scene.workspace, dev, save_stages=save_stages)
@@ -348,6 +352,7 @@ def reconstruct(
     depth_min: Optional[float] = DEPTH_MIN_OPT,
     depth_max: Optional[float] = DEPTH_MAX_OPT,
     depth_interval: Optional[float] = DEPTH_INTERVAL_OPT,
+    upright: bool = UPRIGHT_OPT,
     eta: Optional[float] = typer.Option(None, "--eta", help="Fusion: max disparity discrepancy in pixels.", show_default=str(_fd().eta)),
     views: Optional[int] = typer.Option(None, "--views", help="Fusion: consistent neighbours needed per pixel.", show_default=str(_fd().views)),
     prob: Optional[float] = typer.Option(None, "--prob", help="Fusion: drop pixels with confidence below this.", show_default=str(_fd().prob)),
@@ -363,7 +368,7 @@ def reconstruct(
     with bars:
         res = run_reconstruct(
             project, images, output, scene_config(max_size, upscale),
-            view_config(num_src, num_depth, depth_min, depth_max, depth_interval),
+            view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright),
             replace_some(NetworkConfig(), device=device, precision=precision, weights=str(weights) if weights else None),
             _fuse_config(eta, views, prob, check_views),
             replace_some(ReconstructConfig(), overwrite=overwrite, save_stages=save_stages), progress=tell)

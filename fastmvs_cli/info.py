@@ -51,6 +51,7 @@ def plan_dict(plan: ViewPlan) -> dict:
         "num_depth": int(d.num_depth),
         "depth_interval": float(d.depth_interval),
         "depth_origin": d.origin,
+        "turn_deg": 90 * (plan.quarters % 4),  # clockwise, before the network (fastmvs_cli.orientation)
         "num_points": int(len(v.point3D_ids)),
         "camera_id": v.camera_id,
         "path": str(v.path),
@@ -143,13 +144,15 @@ def render(report: dict) -> list:
     views.add_column("points", justify="right")
     views.add_column("sources:score", min_width=16)
     views.add_column("depth range", justify="right", no_wrap=True)
+    views.add_column("turn", justify="right")
     for v in report["views"]:
         cam = v["camera"]
         src = ", ".join(f"{s['name']}:{s['score']:.0f}" for s in v["sources"]) or "[red]none[/]"
         origin = "" if v["depth_origin"] == "points" else f" [yellow]{v['depth_origin']}[/]"
         views.add_row(str(v["image_id"]), v["name"], f"{cam['width']}x{cam['height']}",
                       str(v["num_points"]), src,
-                      f"{v['depth_min']:.4g}..{v['depth_max']:.4g} /{v['num_depth']}{origin}")
+                      f"{v['depth_min']:.4g}..{v['depth_max']:.4g} /{v['num_depth']}{origin}",
+                      f"{v['turn_deg']}°" if v["turn_deg"] else "")
     out.append(views)
     return out
 
