@@ -212,9 +212,8 @@ def infer_view(model, scene, plan, device: torch.device, cache: FeatureCache | N
     views = plan.views
     size = plan.ref.camera.size
     q = plan.quarters % 4  # views turned upright (fastmvs_cli.orientation); outputs turned back below
-    T = np.stack([v.cam_from_world for v in views])  # [V, 4, 4]
-    if q:
-        T = turn_cameras(np.zeros((len(views), 3, 3)), T, size, q)[1]
+    T0 = np.stack([v.cam_from_world for v in views])  # [V, 4, 4]
+    _, T = turn_cameras(np.eye(3), T0, size, q)  # the roll; each path below turns its K
     T = torch.from_numpy(T).float()[None].to(device)  # [1, V, 4, 4]
     dv = torch.from_numpy(plan.depth.values()).float()[None].to(device)  # [1, D]
     t0 = time.perf_counter()
@@ -229,7 +228,7 @@ def infer_view(model, scene, plan, device: torch.device, cache: FeatureCache | N
         images = np.stack([p[0].numpy() for p in pairs])  # [V, 3, H, W]
         K = np.stack([p[1] for p in pairs])  # [V, 3, 3]
         if q:
-            K = turn_cameras(K, np.stack([v.cam_from_world for v in views]), size, q)[0]
+            K, _ = turn_cameras(K, T0, size, q)
             images = turn_image(images, q)
         out = model(torch.from_numpy(images)[None].to(device), torch.from_numpy(K).float()[None].to(device), T, dv)
     keys = ("refined_depth", "confidence", "coarse_depth", "propagated_depth")
