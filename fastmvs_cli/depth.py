@@ -22,7 +22,7 @@ import torch
 from fastmvs_cli import depth_io
 from fastmvs_cli.errors import DepthFileError, ViewError
 from fastmvs_cli.devices import resolve_device  # noqa: F401  (re-exported for callers)
-from fastmvs_cli.geometry import quarter_turn, scale_intrinsics
+from fastmvs_cli.geometry import scale_intrinsics, turn_cameras, turn_image
 
 log = logging.getLogger("fastmvs")
 
@@ -118,21 +118,6 @@ def image_tensor(scene, view, size: tuple[int, int] | None = None) -> tuple[torc
         img = cv2.resize(img, tuple(size), interpolation=cv2.INTER_LINEAR)
         K = scale_intrinsics(K, sx, sy)
     return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float(), np.asarray(K, np.float64)
-
-
-def turn_cameras(K: np.ndarray, cam_from_world: np.ndarray, size: tuple[int, int], quarters: int):
-    """Cameras of (W, H) images turned ``quarters`` times a quarter clockwise (geometry.quarter_turn).
-    K: [..., 3, 3], cam_from_world: [..., 4, 4] -> both turned."""
-    W, H = size
-    for _ in range(quarters % 4):
-        K, cam_from_world = quarter_turn(K, cam_from_world, H)
-        W, H = H, W
-    return K, cam_from_world
-
-
-def turn_image(a: np.ndarray, quarters: int) -> np.ndarray:
-    """[..., H, W] turned ``quarters`` times a quarter clockwise (negative: counter-clockwise)."""
-    return np.ascontiguousarray(np.rot90(a, -quarters, axes=(-2, -1)))
 
 
 class FeatureCache:

@@ -49,6 +49,21 @@ def quarter_turn(K: np.ndarray, cam_from_world: np.ndarray, height: int) -> tupl
     return K2, R4 @ np.asarray(cam_from_world, np.float64)
 
 
+def turn_cameras(K: np.ndarray, cam_from_world: np.ndarray, size: tuple[int, int], quarters: int):
+    """Cameras of (W, H) images turned ``quarters`` times a quarter clockwise (:func:`quarter_turn`
+    once per quarter, the height alternating). K: [..., 3, 3], cam_from_world: [..., 4, 4] -> both."""
+    W, H = size
+    for _ in range(quarters % 4):
+        K, cam_from_world = quarter_turn(K, cam_from_world, H)
+        W, H = H, W
+    return K, cam_from_world
+
+
+def turn_image(a: np.ndarray, quarters: int) -> np.ndarray:
+    """[..., H, W] turned ``quarters`` times a quarter clockwise (negative: counter-clockwise)."""
+    return np.ascontiguousarray(np.rot90(a, -quarters, axes=(-2, -1)))
+
+
 def crop_intrinsics(K: ArrayLike, x0: float, y0: float) -> ArrayLike:
     """K of an image cropped by ``x0`` columns on the left and ``y0`` rows on top."""
     out = K.clone() if isinstance(K, torch.Tensor) else np.array(K, dtype=np.float64, copy=True)

@@ -277,24 +277,31 @@ def depth_range(scene: Scene, view: View, config: ViewConfig = ViewConfig()) -> 
 def plan_view(scene: Scene, ref: str | int | View, config: ViewConfig = ViewConfig(),
               sources: list[str | int] | None = None, allow_no_sources: bool = False) -> ViewPlan:
     """Sources and depth hypotheses of one reference view (by image id or name)."""
+    return _plan(scene, ref, config, sources, allow_no_sources, _scene_up(scene, config))
+
+
+def _scene_up(scene: Scene, config: ViewConfig) -> np.ndarray | None:
+    """World up for turning views upright (None: not estimated, or ``config.upright`` off)."""
+    return scene_up(np.stack([v.cam_from_world for v in scene.views]), config) if config.upright else None
+
+
+def _plan(scene: Scene, ref: str | int | View, config: ViewConfig, sources: list[str | int] | None,
+          allow_no_sources: bool, up: np.ndarray | None) -> ViewPlan:
     view = ref if isinstance(ref, View) else scene.view(ref)
     src = select_sources(scene, view, config, sources)
     if not src and not allow_no_sources:
         raise ViewError(f"view {view.name} shares no sparse points with any other view, so it has no source "
                         "views; pass --sources or skip this view")
-    quarters = 0
-    if config.upright:
-        up = scene_up(np.stack([v.cam_from_world for v in scene.views]), config)
-        quarters = upright_quarters(view.cam_from_world, up)
-    return ViewPlan(view, src, depth_range(scene, view, config), quarters)
+    return ViewPlan(view, src, depth_range(scene, view, config), upright_quarters(view.cam_from_world, up))
 
 
 def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources: bool = False) -> list[ViewPlan]:
     """Plans of every registered view (views without any source are skipped with a warning,
     or kept with an empty source list when ``allow_no_sources``)."""
     plans = []
+    up = _scene_up(scene, config)  # one estimate for all views
     for v in scene.views:
-        p = plan_view(scene, v, config, allow_no_sources=True)
+        p = _plan(scene, v, config, None, True, up)
         if not p.sources and not allow_no_sources:
             log.warning("view %s has no source views (no shared sparse points); skipped", v.name)
             continue

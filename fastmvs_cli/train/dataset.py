@@ -41,7 +41,7 @@ from torch.utils.data import Dataset, Sampler
 from fastmvs_cli import depth_io
 from fastmvs_cli.config import TrainConfig, ViewConfig
 from fastmvs_cli.errors import ProjectError
-from fastmvs_cli.geometry import camera_centre, crop_intrinsics, quarter_turn, scale_intrinsics
+from fastmvs_cli.geometry import camera_centre, crop_intrinsics, scale_intrinsics, turn_cameras, turn_image
 
 log = logging.getLogger("fastmvs")
 
@@ -337,12 +337,14 @@ class SyntheticScenes:
 # Samples
 
 
-def crop_scale(image_size: tuple[int, int], config: TrainConfig, quarters: int = 0) -> float:
-    """Smallest resize factor of a (W, H) image that covers the training crop (before
-    --scale-jitter); ``quarters`` odd: the crop is (height, width), turned afterwards."""
-    W, H = image_size
-    tw, th = (config.height, config.width) if quarters % 2 else (config.width, config.height)
-    return max(tw / W, th / H)
+def crop_size(config: TrainConfig, quarters: int = 0) -> tuple[int, int]:
+    """(W, H) of the crop taken before a sample is turned: (height, width) for an odd ``quarters``."""
+    return (config.height, config.width) if quarters % 2 else (config.width, config.height)
+
+
+def crop_scale(image_size: tuple[int, int], crop: tuple[int, int]) -> float:
+    """Smallest resize factor of a (W, H) image that covers a (W, H) crop (before --scale-jitter)."""
+    return max(crop[0] / image_size[0], crop[1] / image_size[1])
 
 
 def gt_at_input(depth: np.ndarray, depth_scale: float, sx: float, sy: float, x0: int, y0: int,
@@ -420,11 +422,11 @@ class MVSTrainDataset(Dataset):
         upsampled, i.e. blurrier than any real input at that size (a 640x512 run on 640x512 renders
         with quarter turns needs 512x640 crops: 1.25x; --scale-jitter zooms further)."""
         cfg = self.config
-        sizes = {vs.image_size for vs in self.scenes}
         turned = cfg.rotate_fraction > 0
-        worst = max((crop_scale(size, cfg, q) for size in sizes for q in ((0, 1) if turned else (0,))), default=0.0)
+        scales = [(crop_scale(size, crop_size(cfg, q)), size) for size in {vs.image_size for vs in self.scenes}
+                  for q in ((0, 1) if turned else (0,))]
+        worst, (W, H) = max(scales, default=(0.0, (0, 0)))
         if worst > 1.0:
-            W, H = min(sizes, key=lambda wh: wh[0] * wh[1])
             log.warning("training size %dx%d%s: samples of the %dx%d scene images are upsampled %.2fx "
                         "(up to %.2fx with --scale-jitter %g), blurrier than real inputs; use a smaller --size "
                         "or scenes rendered larger", cfg.width, cfg.height,
@@ -473,8 +475,8 @@ class MVSTrainDataset(Dataset):
         quarters = 0  # drawn only when on, so the sample streams of older runs stay the same
         if self.augment and cfg.rotate_fraction > 0 and rng.random() < cfg.rotate_fraction:
             quarters = int(rng.integers(1, 4))
-        tw, th = (cfg.height, cfg.width) if quarters % 2 else (cfg.width, cfg.height)  # crop, before the turn
-        s = crop_scale((W, H), cfg, quarters)
+        tw, th = crop_size(cfg, quarters)  # the crop, before the turn
+        s = crop_scale((W, H), (tw, th))
         if self.augment and cfg.scale_jitter > 0:
             s *= float(rng.uniform(1.0, 1.0 + cfg.scale_jitter))
         nw, nh = max(tw, int(round(W * s))), max(th, int(round(H * s)))
@@ -529,10 +531,9 @@ class MVSTrainDataset(Dataset):
         K = crop_intrinsics(scale_intrinsics(vs.K[views], sx, sy), x0, y0)
         T = vs.cam_from_world[views]
         imgs = np.stack(imgs)  # [V, 3, th, tw]
-        for _ in range(quarters):  # a quarter clockwise each: the cameras roll with the images
-            K, T = quarter_turn(K, T, imgs.shape[-2])
-            imgs = np.ascontiguousarray(np.rot90(imgs, -1, axes=(-2, -1)))
-            gt = np.ascontiguousarray(np.rot90(gt, -1))
+        if quarters:  # turned clockwise: the cameras roll with the images
+            K, T = turn_cameras(K, T, (tw, th), quarters)
+            imgs, gt = turn_image(imgs, quarters), turn_image(gt, quarters)
         return {
             "images": torch.from_numpy(imgs),
             "K": torch.from_numpy(K.astype(np.float32)),
