@@ -3,13 +3,15 @@
 Files in ``DIR/depth/`` (see :mod:`fastmvs_cli.depth_io`): ``<stem>.pfm`` (refined depth),
 ``<stem>.conf.pfm`` (confidence at the same resolution), ``<stem>_cam.txt`` (that map's camera:
 world->camera extrinsic, K at the depth map's resolution, depth range), ``<stem>.png`` (preview:
-coloured depth beside confidence). ``--save-stages`` adds ``<stem>.coarse.pfm`` and
+coloured depth beside confidence), ``<stem>.made_with.json`` (weights, precision, sources, depth
+range: a rerun redoes a view whose file differs). ``--save-stages`` adds ``<stem>.coarse.pfm`` and
 ``<stem>.propagated.pfm``. The refined depth is at half the network input size, so its K is the
 network K scaled by 1/2 (pixel centres at +0.5 make this exact).
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -38,13 +40,39 @@ def depth_paths(out_dir: Path, view_name: str) -> dict[str, Path]:
         "conf": out_dir / f"{stem}.conf.pfm",
         "cam": out_dir / f"{stem}_cam.txt",
         "preview": out_dir / f"{stem}.png",
+        "made_with": out_dir / f"{stem}.made_with.json",
     }
 
 
-def outputs_valid(out_dir: Path, view_name: str) -> bool:
-    """True when this view's depth, confidence and camera files exist and agree in size."""
+def made_with(plan, model) -> dict:
+    """Everything besides the images that decides a view's depth map: weights, precision, network
+    input size, sources, turn and depth hypotheses. Written beside the maps (``<stem>.made_with.json``)
+    so that a rerun redoes a view made with other settings instead of keeping it."""
+    from fastmvs_cli.devices import precision_name
+
+    r = plan.depth
+    cam = plan.ref.camera
+    return {"weights": model.weights_id, "precision": precision_name(model.precision),
+            "size": [int(cam.width), int(cam.height)], "sources": [v.name for v, _ in plan.sources],
+            "quarters": int(plan.quarters),
+            "depth": [float(r.depth_min), float(r.depth_interval), int(r.num_depth), float(r.depth_max)]}
+
+
+def made_with_matches(out_dir: Path, view_name: str, settings: dict) -> bool:
+    """True when this view's ``<stem>.made_with.json`` records exactly ``settings`` (made_with)."""
+    try:
+        return json.loads(depth_paths(out_dir, view_name)["made_with"].read_text()) == json.loads(json.dumps(settings))
+    except (OSError, ValueError):
+        return False
+
+
+def outputs_valid(out_dir: Path, view_name: str, settings: dict | None = None) -> bool:
+    """True when this view's depth, confidence and camera files exist and agree in size, and, when
+    ``settings`` (made_with) is given, were made with exactly those settings."""
     p = depth_paths(out_dir, view_name)
     if not all(p[k].is_file() for k in ("depth", "conf", "cam")):
+        return False
+    if settings is not None and not made_with_matches(out_dir, view_name, settings):
         return False
     try:
         d = depth_io.read_pfm(p["depth"])
@@ -73,10 +101,14 @@ def preview_image(depth: np.ndarray, conf: np.ndarray, dmin: float, dmax: float)
     return np.concatenate([dcol, ccol], axis=1)
 
 
-def write_view_outputs(out_dir: Path, plan, outputs: dict[str, np.ndarray], save_stages: bool = False) -> dict[str, Path]:
-    """Write one view's files atomically (each file: temporary name, then rename). outputs: [h, w] float32 maps."""
+def write_view_outputs(out_dir: Path, plan, outputs: dict[str, np.ndarray], save_stages: bool = False,
+                       settings: dict | None = None) -> dict[str, Path]:
+    """Write one view's files atomically (each file: temporary name, then rename). outputs: [h, w]
+    float32 maps; settings: made_with, written as ``<stem>.made_with.json``."""
     out_dir.mkdir(parents=True, exist_ok=True)
     p = depth_paths(out_dir, plan.ref.name)
+    for k in ("cam", "made_with"):  # an earlier run's files must not vouch for half-replaced maps
+        p[k].unlink(missing_ok=True)
     depth = outputs["refined_depth"]
     conf = outputs["confidence"]
     cam = depth_camera(plan, depth.shape)
@@ -91,6 +123,9 @@ def write_view_outputs(out_dir: Path, plan, outputs: dict[str, np.ndarray], save
             if key in outputs:
                 p[key] = out_dir / f"{stem}{suffix}"
                 depth_io.write_pfm(p[key], outputs[key])
+    if settings is not None:
+        with depth_io.atomic_file(p["made_with"]) as tmp:
+            tmp.write_text(json.dumps(settings, indent=1))
     depth_io.write_cam_txt(p["cam"], cam)
     return p
 
@@ -223,14 +258,15 @@ def infer_view(model, scene, plan, device: torch.device, cache: FeatureCache | N
 def run_depth(scene, plan, model, workspace: Path, device: torch.device, save_stages: bool = False,
               overwrite: bool = True, cache: FeatureCache | None = None) -> DepthResult:
     """Depth and confidence of one reference view into ``workspace/depth/`` (skipped when valid
-    outputs exist and not ``overwrite``)."""
+    outputs made with the same settings exist and not ``overwrite``)."""
     out_dir = Path(workspace) / "depth"
-    if not overwrite and outputs_valid(out_dir, plan.ref.name):
+    settings = made_with(plan, model)
+    if not overwrite and outputs_valid(out_dir, plan.ref.name, settings):
         return DepthResult(plan.ref.name, depth_paths(out_dir, plan.ref.name), skipped=True)
     t0 = time.perf_counter()
     maps = infer_view(model, scene, plan, device, cache)
     t1 = time.perf_counter()
-    paths = write_view_outputs(out_dir, plan, maps, save_stages)
+    paths = write_view_outputs(out_dir, plan, maps, save_stages, settings)
     seconds = dict(model.stage_times)
     seconds.update(network=t1 - t0, write=time.perf_counter() - t1)
     log.info("depth %s: %.2f s", plan.ref.name, t1 - t0)

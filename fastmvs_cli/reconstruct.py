@@ -1,7 +1,7 @@
 """The whole job: scene -> views -> depth for every registered image -> fusion -> summary.
 
-Resumable: a view whose depth files already exist and are valid is skipped (unless
-``overwrite``); each file is written under a temporary name and renamed, so a run killed at any
+Resumable: a view whose depth files already exist, are valid and were made with the same settings
+(``depth.made_with``: weights, precision, sources, depth range) is skipped (unless ``overwrite``); each file is written under a temporary name and renamed, so a run killed at any
 moment leaves only whole files, and the next run finishes the job. Fusion reads only files, so a
 resumed run gives the same PLY. Every image is a source of several reference views: its feature
 maps are computed once per run and kept in a bounded cache (:class:`fastmvs_cli.depth.FeatureCache`).
@@ -19,7 +19,7 @@ from typing import Callable
 
 from fastmvs_cli import depth_io
 from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig, to_dict
-from fastmvs_cli.depth import FeatureCache, resolve_device, run_depth
+from fastmvs_cli.depth import FeatureCache, made_with, made_with_matches, outputs_valid, resolve_device, run_depth
 from fastmvs_cli.devices import precision_name
 from fastmvs_cli.network.fastmvsnet import Scratch
 
@@ -103,15 +103,19 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
     _write_settings(ws, scene_config, view_config, network, fuse_config, config)
 
     out_dir = ws / "depth"
-    todo = [p for p in plans if config.overwrite or not _valid(out_dir, p.ref.name)]
-    skipped = len(plans) - len(todo)
     t = time.perf_counter()
     device = resolve_device(network.device)
+    # The model is loaded even when every view may be done: which weights and precision made a
+    # depth map is part of its made_with file, and a view made otherwise is redone.
+    model, _ = load_model(network.weights, device, precision=network.precision)
+    where = f"{device}, {precision_name(model.precision)}"
+    present = [p for p in plans if not config.overwrite and outputs_valid(out_dir, p.ref.name)]
+    same = [p for p in present if made_with_matches(out_dir, p.ref.name, made_with(p, model))]
+    todo = [p for p in plans if all(p is not q for q in same)]
+    skipped = len(same)
+    redone = len(present) - len(same)    # valid files, but made with other settings
     cache = None
-    where = str(device)
     if todo:
-        model, _ = load_model(network.weights, device, precision=network.precision)
-        where = f"{device}, {precision_name(model.precision)}"
         if device.type == "cpu":         # the same buffers for every view (no page-fault churn)
             model.scratch = Scratch()
             model.tuning = dataclasses.replace(model.tuning, trim_memory=False)
@@ -119,7 +123,12 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
         todo = feature_cache_order(todo, config.feature_cache)
         cache.expect(todo)
     seconds["load_weights"] = time.perf_counter() - t
-    tell("depth", 0, len(todo), f"{skipped} views already done" if skipped else "")
+    if redone:
+        log.warning("%d views in %s were made with other settings (weights, precision, sources or depth "
+                    "range): recomputing them", redone, out_dir)
+    done_msg = [f"{skipped} views already done"] if skipped else []
+    done_msg += [f"{redone} made with other settings: redone"] if redone else []
+    tell("depth", 0, len(todo), ", ".join(done_msg))
     t = time.perf_counter()
     for k, plan in enumerate(todo):
         run_depth(scene, plan, model, ws, device, save_stages=config.save_stages, overwrite=True, cache=cache)
@@ -148,12 +157,6 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
                             (cache.hits, cache.misses) if cache else (0, 0), scene.undistorted)
     _write_summary(ws, res)
     return res
-
-
-def _valid(out_dir: Path, name: str) -> bool:
-    from fastmvs_cli.depth import outputs_valid
-
-    return outputs_valid(out_dir, name)
 
 
 def _write_settings(ws: Path, *configs) -> None:

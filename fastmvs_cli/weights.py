@@ -13,6 +13,7 @@ Two formats are read:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import pickle
@@ -125,6 +126,15 @@ def _read_ours(path: Path) -> tuple[dict[str, torch.Tensor], ModelSettings]:
     return state, settings
 
 
+def weights_id(path: Path) -> str:
+    """``<file name>:<first 16 hex of its sha256>``: which weights made a depth map (depth.made_with)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return f"{Path(path).name}:{h.hexdigest()[:16]}"
+
+
 def load_model(path: str | Path | None, device: str | torch.device = "cpu",
                tuning: NetworkTuning = NetworkTuning(),
                precision: str = "float32") -> tuple[FastMVSNet, ModelSettings]:
@@ -163,6 +173,7 @@ def load_model(path: str | Path | None, device: str | torch.device = "cpu",
     model.load_state_dict(state, strict=True)
     log.info("loaded %s weights from %s (%d tensors)", settings.source, path, len(state))
     model.precision = resolve_precision(precision, device, settings.source)
+    model.weights_id = weights_id(path)
     return model.to(device).eval(), settings
 
 

@@ -23,9 +23,9 @@ VIEWS = ViewConfig(num_depth=48, num_src=3)
 FUSE = FuseConfig(views=2)  # 8 small views: 2 consistent neighbours of 3
 
 
-def _run(project: Path, ws: Path, **kw):
+def _run(project: Path, ws: Path, view_config: ViewConfig = VIEWS, **kw):
     net = NetworkConfig(device="cpu", weights=str(any_weights()))
-    return run_reconstruct(project, workspace=ws, scene_config=SCENE, view_config=VIEWS, network=net,
+    return run_reconstruct(project, workspace=ws, scene_config=SCENE, view_config=view_config, network=net,
                            fuse_config=FUSE, **kw)
 
 
@@ -89,6 +89,28 @@ def test_killed_run_resumes_to_the_same_cloud(full_run, synthetic_scene, tmp_pat
     assert "already done" in res.stdout
     assert (ws / "fused.ply").read_bytes() == (tmp_path / "ref" / "fused.ply").read_bytes()
     assert not [p for p in (ws / "depth").iterdir() if p.name.startswith(".")], "temporary files left"
+
+
+def test_rerun_with_other_settings_redoes_the_views(full_run, synthetic_scene, tmp_path):
+    """A view made with other depth hypotheses, sources or weights is not 'already done': its
+    made_with file differs, so the rerun recomputes it and its files then say how it was made."""
+    import json
+    import shutil
+
+    ws = tmp_path / "ws"
+    shutil.copytree(full_run.workspace, ws)
+    other = _run(synthetic_scene.path, ws, view_config=ViewConfig(num_depth=32, num_src=3))
+    assert other.computed == 8 and other.skipped == 0
+    stems = sorted(p.name[: -len("_cam.txt")] for p in (ws / "depth").glob("*_cam.txt"))
+    made = json.loads((ws / "depth" / f"{stems[0]}.made_with.json").read_text())
+    assert made["depth"][2] == 32 and len(made["sources"]) == 3 and made["weights"].startswith(any_weights().name)
+    from fastmvs_cli import depth_io
+
+    assert depth_io.read_cam_txt(ws / "depth" / f"{stems[0]}_cam.txt").num_depth == 32
+    same = _run(synthetic_scene.path, ws, view_config=ViewConfig(num_depth=32, num_src=3))
+    assert same.computed == 0 and same.skipped == 8
+    fewer = _run(synthetic_scene.path, ws, view_config=ViewConfig(num_depth=32, num_src=2))
+    assert fewer.computed == 8
 
 
 def test_overwrite_recomputes(full_run, synthetic_scene):

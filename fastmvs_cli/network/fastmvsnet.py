@@ -121,6 +121,8 @@ class FastMVSNet(nn.Module):
         """dtype of the feature nets, the regulariser and the propagation net (autocast; bfloat16 on
         CPU or CUDA, float16 on CUDA), at inference and in training (TrainConfig.precision); the cost
         volume, softmax and GN stay float32."""
+        self.weights_id: str | None = None
+        """Which weights file is loaded (weights.weights_id; set by weights.load_model)."""
         self.settings = settings
         self.apply_settings(settings)
         self.stage_times: dict[str, float] = {}
