@@ -82,6 +82,9 @@ class ViewConfig:
     plane of cameras all facing along its normal, like a room's wall or a facade)."""
     ring_min_look: float = 0.05
     """... and at least this: the cameras look down along the axis clearly enough to give up its sign."""
+    ring_min_in_plane: float = 0.3
+    """A view is turned only when up's component in its image plane is at least this long (up is a
+    unit vector): a camera looking nearly along up has no reliable roll."""
 
 
 @dataclass(frozen=True)

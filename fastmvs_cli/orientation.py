@@ -41,16 +41,17 @@ def scene_up(cam_from_world: np.ndarray, config: ViewConfig = ViewConfig()) -> n
     return -axis if along > 0 else axis
 
 
-def upright_quarters(cam_from_world: np.ndarray, up: np.ndarray | None) -> int:
+def upright_quarters(cam_from_world: np.ndarray, up: np.ndarray | None, min_in_plane: float = 0.3) -> int:
     """Quarter turns clockwise (0-3) that bring ``up`` closest to the image's top.
 
-    cam_from_world: [4, 4] of the view. Image x right, y down; a clockwise quarter maps a
-    direction (dx, dy) to (-dy, dx) (geometry.quarter_turn).
+    cam_from_world: [4, 4] of the view; up: unit vector (world). Image x right, y down; a clockwise
+    quarter maps a direction (dx, dy) to (-dy, dx) (geometry.quarter_turn). min_in_plane
+    (ViewConfig.ring_min_in_plane): no turn when up's component in the image plane is shorter.
     """
     if up is None:
         return 0
     d = (np.asarray(cam_from_world, np.float64)[:3, :3] @ up)[:2]  # up in the image plane
-    if np.hypot(*d) < 0.3:  # up nearly along the optical axis: no reliable roll
+    if np.hypot(*d) < min_in_plane:  # up nearly along the optical axis: no reliable roll
         return 0
     best, score = 0, -np.inf
     for q in range(4):

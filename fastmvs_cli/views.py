@@ -292,7 +292,8 @@ def _plan(scene: Scene, ref: str | int | View, config: ViewConfig, sources: list
     if not src and not allow_no_sources:
         raise ViewError(f"view {view.name} shares no sparse points with any other view, so it has no source "
                         "views; pass --sources or skip this view")
-    return ViewPlan(view, src, depth_range(scene, view, config), upright_quarters(view.cam_from_world, up))
+    quarters = upright_quarters(view.cam_from_world, up, config.ring_min_in_plane)
+    return ViewPlan(view, src, depth_range(scene, view, config), quarters)
 
 
 def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources: bool = False) -> list[ViewPlan]:

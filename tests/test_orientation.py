@@ -12,7 +12,7 @@ import torch
 
 from fastmvs_cli.config import SceneConfig, ViewConfig
 from fastmvs_cli.depth import FeatureCache, infer_view
-from fastmvs_cli.orientation import scene_up
+from fastmvs_cli.orientation import scene_up, upright_quarters
 from fastmvs_cli.scene import load_scene
 from fastmvs_cli.synthetic import make_scene
 from fastmvs_cli.views import plan_views
@@ -60,6 +60,22 @@ def test_layouts_that_do_not_tell_up_are_left_alone():
     ring = np.stack([3 * np.cos(a), 3 * np.sin(a), np.full(12, 2.0)], 1)
     up = scene_up(cams(ring, [np.array([0.0, 0.0, 1.0]) - c for c in ring]))    # looking down at the origin
     assert up is not None and up @ np.array([0.0, 0.0, 1.0]) > 0.99
+
+
+def test_a_camera_looking_nearly_along_up_is_not_turned():
+    """Up (world +z) seen by a camera tilted 10 degrees from looking straight down: its image-plane
+    component is sin(10 deg) = 0.17 long, below ring_min_in_plane (0.3): no turn; with the guard
+    off, the weak component still decides (up points along -x in the image: a quarter turn)."""
+    t = np.deg2rad(10.0)
+    z_cam = np.array([np.sin(t), 0.0, -np.cos(t)])          # optical axis, nearly straight down
+    x_cam = np.array([-np.cos(t), 0.0, -np.sin(t)])         # up is along -x_cam by sin(t): "left" in the image
+    y_cam = np.cross(z_cam, x_cam)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x_cam, y_cam, z_cam])            # rows: world -> camera
+    up = np.array([0.0, 0.0, 1.0])
+    assert abs(np.hypot(*(T[:3, :3] @ up)[:2]) - np.sin(t)) < 1e-9
+    assert upright_quarters(T, up, ViewConfig().ring_min_in_plane) == 0
+    assert upright_quarters(T, up, 0.0) == 1
 
 
 def test_turned_inference_returns_depth_in_the_views_own_orientation(rolled, tmp_path):
