@@ -52,6 +52,7 @@ sys.path.insert(0, str(REPO))
 import torch  # noqa: E402
 
 from fastmvs_cli.config import DEFAULT_WEIGHTS, EvalConfig, FuseConfig, SceneConfig, ViewConfig, to_dict  # noqa: E402
+from fastmvs_cli.weights import file_sha256  # noqa: E402
 
 SHARED = REPO.parent / "shared"
 OFFICIAL = SHARED / "reference" / "fastmvsnet_official" / "pretrained.pth"
@@ -98,14 +99,6 @@ def _short_hash(data: object, n: int = 8) -> str:
     return hashlib.sha1(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:n]
 
 
-def file_sha(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 @dataclass
 class WeightsEntry:
     path: Path
@@ -135,7 +128,7 @@ def weights_entries(paths: list[Path]) -> list[WeightsEntry]:
         if not p.is_file():
             raise SystemExit(f"{p}: weights file not found")
         label = "official" if p.suffix not in (".safetensors", ".json") else p.stem
-        out.append(WeightsEntry(p, label, file_sha(p)))
+        out.append(WeightsEntry(p, label, file_sha256(p)))
     seen: dict[str, int] = {}
     for e in out:
         seen[e.label] = seen.get(e.label, 0) + 1

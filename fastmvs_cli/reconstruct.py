@@ -1,8 +1,9 @@
 """The whole job: scene -> views -> depth for every registered image -> fusion -> summary.
 
 Resumable: a view whose depth files already exist, are valid and were made with the same settings
-(``depth.made_with``: weights, precision, sources, depth range) is skipped (unless ``overwrite``); each file is written under a temporary name and renamed, so a run killed at any
-moment leaves only whole files, and the next run finishes the job. Fusion reads only files, so a
+(``depth.made_with``: weights, precision, sources, depth range) is skipped (unless ``overwrite``);
+each file is written under a temporary name and renamed, so a run killed at any moment leaves only
+whole files, and the next run finishes the job. Fusion reads only files, so a
 resumed run gives the same PLY. Every image is a source of several reference views: its feature
 maps are computed once per run and kept in a bounded cache (:class:`fastmvs_cli.depth.FeatureCache`).
 """
@@ -109,11 +110,14 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
     # depth map is part of its made_with file, and a view made otherwise is redone.
     model, _ = load_model(network.weights, device, precision=network.precision)
     where = f"{device}, {precision_name(model.precision)}"
-    present = [p for p in plans if not config.overwrite and outputs_valid(out_dir, p.ref.name)]
-    same = [p for p in present if made_with_matches(out_dir, p.ref.name, made_with(p, model))]
-    todo = [p for p in plans if all(p is not q for q in same)]
-    skipped = len(same)
-    redone = len(present) - len(same)    # valid files, but made with other settings
+    todo, skipped, redone = [], 0, 0     # redone: valid files, but made with other settings
+    for p in plans:
+        if not config.overwrite and outputs_valid(out_dir, p.ref.name):
+            if made_with_matches(out_dir, p.ref.name, made_with(p, model)):
+                skipped += 1
+                continue
+            redone += 1
+        todo.append(p)
     cache = None
     if todo:
         if device.type == "cpu":         # the same buffers for every view (no page-fault churn)

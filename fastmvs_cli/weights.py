@@ -126,13 +126,18 @@ def _read_ours(path: Path) -> tuple[dict[str, torch.Tensor], ModelSettings]:
     return state, settings
 
 
-def weights_id(path: Path) -> str:
-    """``<file name>:<first 16 hex of its sha256>``: which weights made a depth map (depth.made_with)."""
+def file_sha256(path: Path) -> str:
+    """Hex sha256 of a file's bytes, read in 1 MiB blocks."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
-    return f"{Path(path).name}:{h.hexdigest()[:16]}"
+    return h.hexdigest()
+
+
+def weights_id(path: Path) -> str:
+    """``<file name>:<first 16 hex of its sha256>``: which weights made a depth map (depth.made_with)."""
+    return f"{Path(path).name}:{file_sha256(path)[:16]}"
 
 
 def load_model(path: str | Path | None, device: str | torch.device = "cpu",
