@@ -56,7 +56,7 @@ from fastmvs_cli.weights import file_sha256  # noqa: E402
 
 SHARED = REPO.parent / "shared"
 OFFICIAL = SHARED / "reference" / "fastmvsnet_official" / "pretrained.pth"
-BENCH_VERSION = 1  # bump when the scores computed change meaning (invalidates cached result.json)
+BENCH_VERSION = 2  # bump when the scores computed change meaning (invalidates cached result.json)
 log = logging.getLogger("fastmvs")
 
 

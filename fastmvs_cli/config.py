@@ -237,6 +237,9 @@ class SyntheticConfig:
     roll_deg: float = 0.0
     """Roll of every camera about its optical axis (degrees) on top of the small random one: 90 =
     the camera on its side, as in Middlebury's temple (epipolar lines of a ring then run vertically)."""
+    half_turn_every: int = 0
+    """Every k-th camera (views 0, k, 2k, ...; 0: none) rolled a further 180 degrees: a photo set
+    with some pictures taken upside down, like templeSparseRing's last five."""
     table: bool = True
     """Object scenes: the objects stand on a textured table; False: they float in front of the
     background (a turntable shot on black cloth, like Middlebury's temple)."""

@@ -54,7 +54,7 @@ def made_with(plan, model) -> dict:
     cam = plan.ref.camera
     return {"weights": model.weights_id, "precision": precision_name(model.precision),
             "size": [int(cam.width), int(cam.height)], "sources": [v.name for v, _ in plan.sources],
-            "quarters": int(plan.quarters),
+            "quarters": int(plan.quarters), "source_quarters": plan.view_quarters[1:],
             "depth": [float(r.depth_min), float(r.depth_interval), int(r.num_depth), float(r.depth_max)]}
 
 
@@ -231,25 +231,22 @@ def infer_view(model, scene, plan, device: torch.device, cache: FeatureCache | N
         raise ViewError(f"view {plan.ref.name} has no source views; pass --sources or pick another view")
     views = plan.views
     size = plan.ref.camera.size
-    q = plan.quarters % 4  # views turned upright (fastmvs_cli.orientation); outputs turned back below
-    T0 = np.stack([v.cam_from_world for v in views])  # [V, 4, 4]
-    _, T = turn_cameras(np.eye(3), T0, size, q)  # the roll; each path below turns its K
-    T = torch.from_numpy(T).float()[None].to(device)  # [1, V, 4, 4]
+    turns = plan.view_quarters  # each view turned (fastmvs_cli.orientation); outputs turned back below
+    q = turns[0]
+    T = np.stack([turn_cameras(np.eye(3), v.cam_from_world, size, t)[1] for v, t in zip(views, turns)])  # [V, 4, 4]
+    T = torch.from_numpy(T).float()[None].to(device)  # [1, V, 4, 4] the rolls; each path below turns its K
     dv = torch.from_numpy(plan.depth.values()).float()[None].to(device)  # [1, D]
     t0 = time.perf_counter()
     if cache is not None and cache.usable:
-        items = [cache.get(v, size, q) for v in views]
+        items = [cache.get(v, size, t) for v, t in zip(views, turns)]
         model.stage_times = {"features": time.perf_counter() - t0}
         K = torch.from_numpy(np.stack([k for _, _, k in items])).float()[None].to(device)  # [1, V, 3, 3]
         features = FeatureSet.cat([f for _, f, _ in items], model.scratch)
         out = model.forward_from_features(items[0][0], features, K, T, dv)
     else:
         pairs = [image_tensor(scene, v, size) for v in views]
-        images = np.stack([p[0].numpy() for p in pairs])  # [V, 3, H, W]
-        K = np.stack([p[1] for p in pairs])  # [V, 3, 3]
-        if q:
-            K, _ = turn_cameras(K, T0, size, q)
-            images = turn_image(images, q)
+        images = np.stack([turn_image(p[0].numpy(), t) for p, t in zip(pairs, turns)])  # [V, 3, H, W]
+        K = np.stack([turn_cameras(p[1], v.cam_from_world, size, t)[0] for p, v, t in zip(pairs, views, turns)])  # [V, 3, 3]
         out = model(torch.from_numpy(images)[None].to(device), torch.from_numpy(K).float()[None].to(device), T, dv)
     keys = ("refined_depth", "confidence", "coarse_depth", "propagated_depth")
     return {k: turn_image(out[k][0, 0].float().cpu().numpy(), -q) for k in keys if k in out}

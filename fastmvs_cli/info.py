@@ -45,7 +45,8 @@ def plan_dict(plan: ViewPlan) -> dict:
         "name": v.name,
         "camera": {"model": v.camera.model, "width": v.camera.width, "height": v.camera.height,
                    "params": [float(p) for p in v.camera.params]},
-        "sources": [{"image_id": s.image_id, "name": s.name, "score": _r(sc, 3)} for s, sc in plan.sources],
+        "sources": [{"image_id": s.image_id, "name": s.name, "score": _r(sc, 3), "turn_deg": 90 * q}
+                    for (s, sc), q in zip(plan.sources, plan.view_quarters[1:])],
         "depth_min": float(d.depth_min),
         "depth_max": float(d.depth_max),
         "num_depth": int(d.num_depth),
@@ -147,7 +148,8 @@ def render(report: dict) -> list:
     views.add_column("turn", justify="right")
     for v in report["views"]:
         cam = v["camera"]
-        src = ", ".join(f"{s['name']}:{s['score']:.0f}" for s in v["sources"]) or "[red]none[/]"
+        src = ", ".join(f"{s['name']}:{s['score']:.0f}" + (" +180°" if s["turn_deg"] != v["turn_deg"] else "")
+                        for s in v["sources"]) or "[red]none[/]"
         origin = "" if v["depth_origin"] == "points" else f" [yellow]{v['depth_origin']}[/]"
         views.add_row(str(v["image_id"]), v["name"], f"{cam['width']}x{cam['height']}",
                       str(v["num_points"]), src,

@@ -11,6 +11,12 @@ centres lie in a plane and spread in two directions in it) gives the ring's axis
 one the cameras look down along (people photograph objects from above). Anything else (a walk
 along a facade: centres on a line; a room or a hemisphere: no thin plane; cameras looking along
 the axis) gives no estimate and the views stay as they are.
+
+Sources follow their reference: a source whose image is rolled more than 90 degrees from the
+reference's (templeSparseRing's views 12-16 were taken upside down relative to 1-11) gets a half
+turn more, so that the network matches patches seen the same way up (its features are not
+rotation-invariant: on the temple, views with such a source had 41-78 % of points within 1 %,
+the others 91-100 %). Only half turns: they keep the image size the cost volume needs.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from fastmvs_cli.config import ViewConfig
-from fastmvs_cli.geometry import camera_centre
+from fastmvs_cli.geometry import camera_centre, turn_cameras
 
 
 def scene_up(cam_from_world: np.ndarray, config: ViewConfig = ViewConfig()) -> np.ndarray | None:
@@ -59,3 +65,20 @@ def upright_quarters(cam_from_world: np.ndarray, up: np.ndarray | None, min_in_p
             best, score = q, -d[1]
         d = np.array([-d[1], d[0]])
     return best
+
+
+def source_quarters(ref_from_world: np.ndarray, ref_quarters: int, src_from_world: np.ndarray,
+                    min_in_plane: float = 0.3) -> int:
+    """Quarter turns (0-3) of a source view: the reference's, plus a half turn when the
+    reference's image top (after its turn) points into the lower half of the source's image.
+
+    ref_from_world, src_from_world: [4, 4] world->camera. min_in_plane: no extra turn when the
+    reference's up is nearly along the source's optical axis (cameras about 90 degrees apart).
+    """
+    _, T = turn_cameras(np.eye(3), np.asarray(ref_from_world, np.float64), (1, 1), ref_quarters)
+    top = -T[1, :3]  # world direction of the turned reference image's top (camera -y)
+    _, S = turn_cameras(np.eye(3), np.asarray(src_from_world, np.float64), (1, 1), ref_quarters)
+    d = (S[:3, :3] @ top)[:2]  # that direction in the source's image turned like the reference
+    if np.hypot(*d) < min_in_plane or -d[1] >= 0:
+        return ref_quarters % 4
+    return (ref_quarters + 2) % 4

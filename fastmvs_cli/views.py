@@ -30,7 +30,7 @@ import numpy as np
 
 from fastmvs_cli.config import ViewConfig
 from fastmvs_cli.errors import ViewError
-from fastmvs_cli.orientation import scene_up, upright_quarters
+from fastmvs_cli.orientation import scene_up, source_quarters, upright_quarters
 from fastmvs_cli.scene import Scene, View
 
 log = logging.getLogger("fastmvs")
@@ -63,7 +63,16 @@ class ViewPlan:
     sources: list[tuple[View, float]]
     depth: DepthRange
     quarters: int = 0
-    """Clockwise quarter turns applied to every view before the network (fastmvs_cli.orientation)."""
+    """Clockwise quarter turns of the reference before the network (fastmvs_cli.orientation); its
+    depth maps are turned back by as many."""
+    source_turns: tuple[int, ...] | None = None
+    """Quarter turns of each source (in ``sources`` order); None: all turned like the reference."""
+
+    @property
+    def view_quarters(self) -> list[int]:
+        """Quarter turns of every view in ``views`` order (0-3)."""
+        turns = self.source_turns if self.source_turns is not None else [self.quarters] * len(self.sources)
+        return [self.quarters % 4] + [int(q) % 4 for q in turns]
 
     @property
     def views(self) -> list[View]:
@@ -293,7 +302,9 @@ def _plan(scene: Scene, ref: str | int | View, config: ViewConfig, sources: list
         raise ViewError(f"view {view.name} shares no sparse points with any other view, so it has no source "
                         "views; pass --sources or skip this view")
     quarters = upright_quarters(view.cam_from_world, up, config.ring_min_in_plane)
-    return ViewPlan(view, src, depth_range(scene, view, config), quarters)
+    turns = tuple(source_quarters(view.cam_from_world, quarters, v.cam_from_world, config.ring_min_in_plane)
+                  if config.upright else quarters for v, _ in src)
+    return ViewPlan(view, src, depth_range(scene, view, config), quarters, turns)
 
 
 def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources: bool = False) -> list[ViewPlan]:

@@ -1,6 +1,6 @@
 """Views turned upright before the network (fastmvs_cli.orientation): up from a ring of cameras,
-the quarter turns that undo a rolled camera, and depth maps that come back in the view's own
-orientation (scored against exact GT depth)."""
+the quarter turns that undo a rolled camera, sources taken upside down from their reference, and
+depth maps that come back in the view's own orientation (scored against exact GT depth)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import torch
 
 from fastmvs_cli.config import SceneConfig, ViewConfig
 from fastmvs_cli.depth import FeatureCache, infer_view
-from fastmvs_cli.orientation import scene_up, upright_quarters
+from fastmvs_cli.orientation import scene_up, source_quarters, upright_quarters
 from fastmvs_cli.scene import load_scene
 from fastmvs_cli.synthetic import make_scene
 from fastmvs_cli.views import plan_views
@@ -102,3 +102,70 @@ def test_turned_inference_returns_depth_in_the_views_own_orientation(rolled, tmp
             rel.append(np.abs(pred[ok] - gt[ok]) / gt[ok])
         errs[up] = float(np.median(np.concatenate(rel)))
     assert errs[True] < 0.02 and errs[False] < 0.05, errs
+
+
+def _rolled(T: np.ndarray, deg: float) -> np.ndarray:
+    """The camera T [4, 4] rolled ``deg`` about its optical axis."""
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    R = np.eye(4)
+    R[:2, :2] = [[c, -s], [s, c]]
+    return R @ T
+
+
+def test_a_source_rolled_past_90_degrees_from_its_reference_gets_a_half_turn():
+    """Reference and source 20 degrees apart on a ring (z up); the source rolled by r about its
+    optical axis: a half turn more than the reference's exactly when |r| > 90 degrees, whatever the
+    reference's own turn; a source whose image plane barely sees the reference's up is left alone."""
+    def cam(angle_deg):
+        a = np.radians(angle_deg)
+        c = np.array([3 * np.cos(a), 3 * np.sin(a), 1.0])
+        z = -c / np.linalg.norm(c)
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        x /= np.linalg.norm(x)
+        T = np.eye(4)
+        T[:3, :3] = np.stack([x, np.cross(z, x), z])
+        T[:3, 3] = -T[:3, :3] @ c
+        return T
+
+    ref = cam(0.0)
+    for q in range(4):
+        ref_q = _rolled(ref, -90.0 * q)  # a reference that needs q quarters to be upright
+        assert upright_quarters(ref_q, np.array([0.0, 0.0, 1.0])) == q
+        for r in (0, 45, 80, 100, 135, 180, 225, 260, 280, 315):
+            extra = 2 if 90 < r < 270 else 0
+            assert source_quarters(ref_q, q, _rolled(cam(20.0), r - 90.0 * q)) == (q + extra) % 4, (q, r)
+    side = np.eye(4)  # a source looking along the reference's top (its x the reference's)
+    top, x = -ref[1, :3], ref[0, :3]
+    side[:3, :3] = np.stack([x, np.cross(top, x), top])
+    assert np.hypot(*(side[:3, :3] @ top)[:2]) < 1e-9
+    assert source_quarters(ref, 0, _rolled(side, 180.0)) == 0
+
+
+def test_sources_taken_upside_down_are_matched_the_same_way_up(tmp_path):
+    """A ring with every other camera rolled 180 degrees: every view is turned upright, each source
+    on its own, and the depth is far better than with sources left turned like their reference."""
+    syn = make_scene(tmp_path / "flip", half_turn_every=2, **KW)
+    scene = _scene(syn, tmp_path)
+    model, _ = load_model(None, "cpu")
+    plans = plan_views(scene, VIEWS)
+    up = scene_up(np.stack([v.cam_from_world for v in scene.views]))
+    assert up is not None
+    for plan in plans:
+        own = [upright_quarters(v.cam_from_world, up) for v in plan.views]
+        assert plan.view_quarters == own, plan.ref.name
+    mixed = [p for p in plans if len(set(p.view_quarters)) > 1]
+    assert len(mixed) == len(plans)  # every view's best sources are its (flipped) neighbours
+    errs = {}
+    for name, turns in (("own", None), ("like the reference", "ref")):
+        rel = []
+        for plan in mixed[1:4]:
+            if turns == "ref":
+                plan = replace(plan, source_turns=(plan.quarters,) * len(plan.sources))
+            pred = infer_view(model, scene, plan, torch.device("cpu"))["refined_depth"]
+            h, w = pred.shape
+            gt = syn.depth(plan.ref.name)[1::2, 1::2][:h, :w]
+            ok = (gt > plan.depth.depth_min) & (gt < plan.depth.depth_max)
+            rel.append(np.abs(pred[ok] - gt[ok]) / gt[ok])
+        rel = np.concatenate(rel)
+        errs[name] = (float(np.median(rel)), float(np.mean(rel < 0.01)))
+    assert errs["own"][0] < 0.02 and errs["own"][1] > errs["like the reference"][1] + 0.1, errs

@@ -59,7 +59,16 @@ def random_options(rng: np.random.Generator, kind: str = "object") -> dict:
 def _same(doc: dict, kind: str, seed: int, size: tuple[int, int], num_views: int, cfg) -> bool:
     norm = lambda x: json.loads(json.dumps(x))  # noqa: E731 - tuples become lists, as in the JSON
     return (doc.get("kind") == kind and doc.get("seed") == seed and list(doc.get("size", [])) == list(size)
-            and len(doc.get("views", [])) == num_views and norm(doc.get("options")) == norm(asdict(cfg)))
+            and len(doc.get("views", [])) == num_views and norm(_with_defaults(doc.get("options"))) == norm(asdict(cfg)))
+
+
+def _with_defaults(options) -> dict | None:
+    """A scene's recorded options with options added since it was rendered at their defaults
+    (which render the same), so that a new option does not make every cached scene stale."""
+    try:
+        return asdict(make_config(None, **options))
+    except (TypeError, FastMVSError):
+        return None
 
 
 def make_dataset(out_dir: str | Path, n_scenes: int, seed: int = 0, num_views: int = 10,

@@ -72,6 +72,9 @@ def build(kind: str, num_views: int, size: tuple[int, int], seed: np.random.Seed
         roll = np.eye(4)
         roll[:3, :3] = M.rotation_z(np.radians(cfg.roll_deg))
         poses = roll @ poses  # about each camera's own z (optical) axis
+    if cfg.half_turn_every:
+        poses = poses.copy()
+        poses[::cfg.half_turn_every] = np.diag([-1.0, -1.0, 1.0, 1.0]) @ poses[::cfg.half_turn_every]
     s = cfg.scale
     if s != 1.0:
         mesh = mesh.transformed(np.eye(3), np.zeros(3), s)
