@@ -17,6 +17,12 @@ view's depth range: median relative error and shares within 0.5 / 1 / 2 %.
 Validation (``--validation``): the same measure on the scenes of VALIDATION_SEEDS, rendered with
 the training variety (glossy and untextured materials, lighting and exposure changes, sensor
 noise); for choosing between training runs, so that no choice is made on the test scenes above.
+Rolled (``--rolled``): a ring of 8 views (640x512, seed 5, 30 degrees apart) rendered with the
+camera rolled 90 degrees and scored without turning the views (``upright=False``: a rolled photo
+set whose up cannot be estimated, where the network must cope with sideways images) and turned;
+and the ring with every other camera rolled 180 degrees (sources turned on their own). The fourth
+session's weights: 0.94 % median error unturned; a run trained without turned samples lost this
+(3.2 %) while its validation score rose, so a choice between runs looks at both.
 """
 
 from __future__ import annotations
@@ -135,6 +141,36 @@ def eval_synthetic(model, device, root: Path, every: int = 1, validation: bool =
             "within_2pct": float(np.mean(rel <= 0.02)), "beyond_10pct": float(np.mean(rel > 0.1))}
 
 
+ROLL_RING = dict(num_views=8, size=(640, 512), texture_size=256, seed=5, view_step_deg=30.0)
+
+
+def eval_rolled(model, device, root: Path) -> dict:
+    """Median relative error and share within 1 % on the rolled rings (see the module docstring)."""
+    from dataclasses import replace
+
+    from fastmvs_cli.synthetic import make_scene
+
+    cases = {"rolled 90, unturned": ({"roll_deg": 90.0}, False), "rolled 90, turned": ({"roll_deg": 90.0}, True),
+             "half of the views upside down": ({"half_turn_every": 2}, True)}
+    out = {}
+    for name, (opts, upright) in cases.items():
+        path = root / ("roll_" + "_".join(f"{k}{v:g}" for k, v in opts.items()))
+        if not (path / "gt" / "scene.json").is_file():
+            make_scene(path, **ROLL_RING, **opts)
+        with tempfile.TemporaryDirectory(prefix="fastmvs_eval_roll_") as ws:
+            scene = load_scene(path, workspace=Path(ws), config=SceneConfig(max_size=640))
+            rel = []
+            for plan in plan_views(scene, replace(ViewConfig(num_src=2, num_depth=48), upright=upright)):
+                pred = infer_view(model, scene, plan, device)["refined_depth"]
+                h, w = pred.shape
+                gt = read_pfm(path / "gt" / "depth" / f"{stem_of(plan.ref.name)}.pfm")[1::2, 1::2][:h, :w]
+                ok = (gt > plan.depth.depth_min) & (gt < plan.depth.depth_max) & np.isfinite(pred)
+                rel.append(np.abs(pred[ok] - gt[ok]) / gt[ok])
+        rel = np.concatenate(rel)
+        out[name] = {"median_rel": float(np.median(rel)), "within_1pct": float(np.mean(rel <= 0.01))}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--weights", action="append", required=True, help="weights file (repeat to compare)")
@@ -149,6 +185,7 @@ def main() -> None:
                     "runs) instead of the test scenes; implies --no-dtu")
     ap.add_argument("--seeds", type=lambda t: [int(x) for x in t.split(",")], default=None,
                     help="with --validation: only these of VALIDATION_SEEDS (comma-separated)")
+    ap.add_argument("--rolled", action="store_true", help="also score the rolled rings (see above)")
     args = ap.parse_args()
     if args.seeds and (not args.validation or set(args.seeds) - set(VALIDATION_SEEDS)):
         ap.error(f"--seeds needs --validation and seeds among {VALIDATION_SEEDS}")
@@ -185,6 +222,11 @@ def main() -> None:
             s = r[key]
             print(f"{w}: {key} median rel {s['median_rel']:.4f}, <=1% {s['within_1pct']:.1%}, "
                   f">10% {s['beyond_10pct']:.1%} ({s['pixels']} px)", flush=True)
+        if args.rolled:
+            args.scenes.mkdir(parents=True, exist_ok=True)
+            r["rolled"] = eval_rolled(model, torch.device(args.device), args.scenes)
+            print(f"{w}: " + "; ".join(f"{k}: median rel {v['median_rel']:.2%}, <=1% {v['within_1pct']:.1%}"
+                                        for k, v in r["rolled"].items()), flush=True)
         results[str(w)] = r
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
