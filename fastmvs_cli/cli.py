@@ -508,6 +508,9 @@ def train(
                                  "--synthetic on first use, then reuse them."),
     dtu: Optional[Path] = typer.Option(None, "--dtu", help="MVSNet-format DTU training folder (Cameras/, Rectified/, "
                                        "Depths/); scan65 is always left out."),
+    colmap: Optional[list[Path]] = typer.Option(None, "--colmap", help="A COLMAP project of your own (repeatable): "
+                                                "self-supervised fine-tuning by photometric consistency, no "
+                                                "ground truth needed (use with --init)."),
     size: str = typer.Option(f"{TrainConfig.width}x{TrainConfig.height}", "--size", help="Training input WIDTHxHEIGHT."),
     views: int = typer.Option(TrainConfig.num_views, "--views", help="Views per sample (reference + sources)."),
     num_depth: int = typer.Option(TrainConfig.num_depth, "--num-depth", help="Depth hypotheses (multiple of 8)."),
@@ -543,7 +546,8 @@ def train(
                                        "resized by 1 to 1 + this times the smallest scale that covers the crop "
                                        "(larger: more zoomed-in crops, larger untextured areas)."),
 ) -> None:
-    """Train Fast-MVSNet weights (paper loss and schedule) on synthetic scenes and/or DTU; resumable."""
+    """Train Fast-MVSNet weights (paper loss and schedule) on synthetic scenes and/or DTU, or fine-tune on
+    your own COLMAP projects (self-supervised); resumable."""
     import time
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -557,7 +561,7 @@ def train(
                        device=device, threads=threads, workers=workers, seed=seed, precision=precision,
                        rotate_fraction=rotate_fraction,
                        bn_recalibration_samples=bn_samples, scale_jitter=scale_jitter)
-    sources = TrainSources(synthetic=synthetic, generate=generate, dtu=dtu)
+    sources = TrainSources(synthetic=synthetic, generate=generate, dtu=dtu, colmap=tuple(colmap or ()))
     bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("eta"),
                    TimeRemainingColumn(), TextColumn("{task.description}"), console=console, transient=False)
     task = {}

@@ -363,6 +363,10 @@ class TrainConfig:
     """DTU scans never trained on (scan65 is this project's real test scene)."""
     dtu_lights: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6)
     """DTU light indices used (one light for all views of a sample, as MVSNet)."""
+    self_ssim: float = 0.85
+    """Self-supervised samples (``--colmap``): weight of (1 - SSIM) / 2 against the L1 colour error."""
+    self_smooth: float = 0.05
+    """Self-supervised samples: weight of the edge-aware smoothness of the mean-normalised depth."""
     bn_recalibration_samples: int = 64
     """Before export, BatchNorm running statistics are re-estimated as plain averages over this many
     training samples (forward only; 0 keeps the momentum averages of the last steps)."""

@@ -74,6 +74,9 @@ class ViewSet:
     ranked_sources: list[list[int]] = field(default_factory=list)
     fixed_range: list[tuple[float, float] | None] = field(default_factory=list)
     mask_paths: list[Path | None] = field(default_factory=list)
+    self_supervised: bool = False
+    """No ground truth (a user's COLMAP project, train.selfsup): samples get the photometric loss,
+    their depth range is ``fixed_range`` and their images are not photometrically augmented."""
 
     @property
     def num_views(self) -> int:
@@ -486,16 +489,19 @@ class MVSTrainDataset(Dataset):
         else:
             x0, y0 = (nw - tw) // 2, (nh - th) // 2
 
-        depth = depth_io.read_pfm(vs.depth_paths[ref])
-        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
-        mp = vs.mask_paths[ref] if vs.mask_paths else None
-        if mp is not None and Path(mp).is_file():
-            mask = cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE)
-            if mask is not None:
-                if mask.shape != depth.shape:
-                    mask = cv2.resize(mask, (depth.shape[1], depth.shape[0]), interpolation=cv2.INTER_NEAREST)
-                depth = np.where(mask > 10, depth, 0).astype(np.float32)
-        gt = gt_at_input(depth, vs.depth_scale, sx, sy, x0, y0, th, tw)
+        if vs.self_supervised:
+            gt = np.zeros((th, tw), np.float32)  # no ground truth: the loss is photometric (train.selfsup)
+        else:
+            depth = depth_io.read_pfm(vs.depth_paths[ref])
+            depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+            mp = vs.mask_paths[ref] if vs.mask_paths else None
+            if mp is not None and Path(mp).is_file():
+                mask = cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE)
+                if mask is not None:
+                    if mask.shape != depth.shape:
+                        mask = cv2.resize(mask, (depth.shape[1], depth.shape[0]), interpolation=cv2.INTER_NEAREST)
+                    depth = np.where(mask > 10, depth, 0).astype(np.float32)
+            gt = gt_at_input(depth, vs.depth_scale, sx, sy, x0, y0, th, tw)
 
         D = cfg.num_depth
         fixed = vs.fixed_range[ref] if vs.fixed_range else None
@@ -511,7 +517,7 @@ class MVSTrainDataset(Dataset):
             dmin, dmax = lo * a, hi * b
             interval = (dmax - dmin) / (D - 1)
         inside = (gt > dmin + interval) & (gt <= dmin + (D - 2) * interval)
-        if inside[2::4, 2::4].mean() < cfg.min_valid_fraction:
+        if not vs.self_supervised and inside[2::4, 2::4].mean() < cfg.min_valid_fraction:
             return None
 
         imgs = []
@@ -525,7 +531,7 @@ class MVSTrainDataset(Dataset):
             if (nw, nh) != (W, H):
                 img = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_LINEAR)
             img = img[y0:y0 + th, x0:x0 + tw]
-            if self.augment:
+            if self.augment and not vs.self_supervised:  # the photometric loss needs the colours as taken
                 img = photometric(img, rng, cfg.exposure_jitter, cfg.noise_sigma)
             imgs.append(np.ascontiguousarray(img.astype(np.float32).transpose(2, 0, 1)))
         K = crop_intrinsics(scale_intrinsics(vs.K[views], sx, sy), x0, y0)
@@ -541,6 +547,7 @@ class MVSTrainDataset(Dataset):
             "depth_values": torch.from_numpy((dmin + interval * np.arange(D)).astype(np.float32)),
             "depth_interval": torch.tensor(float(interval), dtype=torch.float32),
             "depth_gt": torch.from_numpy(gt)[None],
+            "self_supervised": torch.tensor(vs.self_supervised),
         }
 
 

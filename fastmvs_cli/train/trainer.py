@@ -64,6 +64,29 @@ def model_settings(config: TrainConfig) -> ModelSettings:
                          source="fastmvs")
 
 
+def batch_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], config: TrainConfig,
+               stage: int) -> tuple[torch.Tensor, dict[str, float]]:
+    """The paper's loss for samples with ground truth, the photometric one (train.selfsup) for
+    self-supervised samples; a batch holding both gets the sample-weighted sum."""
+    selfsup = batch.get("self_supervised")
+    if selfsup is None or not bool(selfsup.any()):
+        return fastmvs_loss(out, batch["depth_gt"], batch["depth_values"], stage, config.loss_lambda)
+    from fastmvs_cli.train.selfsup import self_supervised_loss
+
+    if bool(selfsup.all()):
+        return self_supervised_loss(out, batch["images"], batch["K"], batch["cam_from_world"], config, stage)
+    total, parts, B = 0.0, {}, len(selfsup)
+    for flag in (False, True):
+        idx = torch.nonzero(selfsup == flag).flatten()
+        sub_out = {k: v[idx] for k, v in out.items() if isinstance(v, torch.Tensor) and len(v) == B}
+        sub = {k: v[idx] for k, v in batch.items()}
+        loss, p = batch_loss(sub_out, sub, config, stage)
+        total = total + loss * (len(idx) / B)
+        parts.update({k: v for k, v in p.items() if k != "loss"})
+    parts["loss"] = float(total.detach())
+    return total, parts
+
+
 def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
@@ -166,7 +189,7 @@ class Trainer:
         for _ in range(cfg.accumulate):
             batch = _to(self._next_batch(), self.device)
             out = self.model(batch["images"], batch["K"], batch["cam_from_world"], batch["depth_values"])
-            loss, parts = fastmvs_loss(out, batch["depth_gt"], batch["depth_values"], stage, cfg.loss_lambda)
+            loss, parts = batch_loss(out, batch, cfg, stage)
             if not torch.isfinite(loss):
                 finite = False
                 continue
@@ -358,17 +381,20 @@ class TrainSources:
     """Training scenes (seeds TRAIN_SEED_START, ...) to render into ``synthetic`` on first use."""
     dtu: Path | None = None
     """MVSNet-format DTU training folder (Cameras/, Rectified/, Depths/)."""
+    colmap: tuple[Path, ...] = ()
+    """COLMAP projects of the user's own scenes: self-supervised samples (train.selfsup), no GT needed."""
     scene_views: int = 10
     """Views per generated synthetic scene."""
     scene_size: tuple[int, int] = (640, 512)
     """Size (W, H) of generated synthetic scenes."""
 
 
-def build_dataset(sources: TrainSources, config: TrainConfig):
+def build_dataset(sources: TrainSources, config: TrainConfig, work_dir: Path | None = None):
     """The training dataset (:class:`~fastmvs_cli.train.dataset.MVSTrainDataset`) of ``sources``.
 
     With ``generate`` N, the training seeds TRAIN_SEED_START .. + N - 1 are read from (or rendered
     into, on first use) ``synthetic``/scene_<seed>; any other scene folders there are used as well.
+    ``work_dir``: where COLMAP projects with distorted cameras are undistorted (work_dir/colmap/<name>).
     """
     from functools import partial
 
@@ -393,8 +419,16 @@ def build_dataset(sources: TrainSources, config: TrainConfig):
         scenes += [load_synthetic_scene(d) for d in sorted(others)]
     if sources.dtu is not None:
         scenes += load_dtu_training(sources.dtu, config)
+    if sources.colmap:
+        from fastmvs_cli.train.selfsup import load_colmap_project
+
+        work = Path(work_dir) if work_dir is not None else Path("runs") / "train"
+        for k, project in enumerate(sources.colmap):
+            scenes.append(load_colmap_project(Path(project), work / "colmap" / f"{k}_{Path(project).resolve().name}",
+                                              config))
     if not scenes and lazy is None:
-        raise TrainDataError("no training data: give --synthetic DIR (with --generate N to render scenes) and/or --dtu DIR")
+        raise TrainDataError("no training data: give --synthetic DIR (with --generate N to render scenes), --dtu DIR "
+                             "and/or --colmap PROJECT")
     return MVSTrainDataset(scenes, config, lazy=lazy, lights=config.dtu_lights)
 
 
@@ -427,7 +461,7 @@ def run_train(config: TrainConfig, sources: TrainSources, out_dir: Path, resume:
     if config.threads:
         torch.set_num_threads(config.threads)
     device = resolve_device(config.device)
-    dataset = build_dataset(sources, config)
+    dataset = build_dataset(sources, config, out_dir)
     torch.manual_seed(config.seed)
     model = FastMVSNet(model_settings(config))
     out_dir = Path(out_dir)

@@ -1,0 +1,153 @@
+"""Self-supervised fine-tuning on a user's own COLMAP project (no ground-truth depth).
+
+Data: the project's registered images (undistorted by :func:`fastmvs_cli.scene.load_scene` when
+the camera is distorted), sources and depth hypotheses from the project's view plans (the MVSNet
+score and the sparse points' depth range, :mod:`fastmvs_cli.views`), as a
+:class:`~fastmvs_cli.train.dataset.ViewSet` with ``self_supervised=True``.
+
+Loss (photometric consistency, as in unsupervised MVS, e.g. Khot et al. 2019 / M3VSNet): each
+source image is warped into the reference through the predicted depth (pixel centres at +0.5,
+:func:`fastmvs_cli.geometry.sample`); the per-pixel error is ``a (1 - SSIM) / 2 + (1 - a) |I_ref -
+I_warp|`` (images in 0..1, 3x3 SSIM, ``a = TrainConfig.self_ssim``), the minimum over the sources
+(a pixel occluded in one source is usually seen in another), averaged over pixels that land inside
+at least one source; plus ``TrainConfig.self_smooth`` times an edge-aware smoothness of the
+mean-normalised depth. Like the supervised loss: the propagated depth (1/4) + lambda x the
+refined depth (1/2), each at its own resolution; stage 1 propagated only.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from fastmvs_cli.config import SceneConfig, TrainConfig, ViewConfig
+from fastmvs_cli.geometry import project, sample, scale_intrinsics, transform, unproject
+
+
+def load_colmap_project(project: Path, workspace: Path, config: TrainConfig = TrainConfig(),
+                        max_size: int = SceneConfig().max_size):
+    """A COLMAP project as a self-supervised :class:`ViewSet` (images at their size on disk).
+
+    workspace: where distorted images are undistorted to (pycolmap). Depth range per view: the
+    sparse points' range (views.depth_range) spread over ``config.num_depth`` hypotheses.
+    """
+    from dataclasses import replace
+
+    from fastmvs_cli.scene import load_scene
+    from fastmvs_cli.train.dataset import TrainDataError, ViewSet
+    from fastmvs_cli.views import plan_views
+
+    scene = load_scene(Path(project), workspace=Path(workspace), config=replace(SceneConfig(), max_size=max_size))
+    cams = [v.image_camera for v in scene.views]
+    if any(c is None for c in cams):
+        raise TrainDataError(f"{project}: no camera of the image files on disk; re-run COLMAP's image_undistorter")
+    sizes = sorted({c.size for c in cams})
+    if len(sizes) != 1:
+        raise TrainDataError(f"{project}: images of different sizes {sizes}; self-supervised training needs one "
+                             "size per project (undistort with a fixed output size)")
+    index = {v.image_id: k for k, v in enumerate(scene.views)}
+    D = config.num_depth
+    plans = {p.ref.image_id: p for p in plan_views(scene, replace(ViewConfig(), num_depth=D,
+                                                                  num_src=max(config.source_pool, config.num_views - 1)),
+                                                   allow_no_sources=True)}
+    ranked, ranges = [], []
+    for v in scene.views:
+        p = plans.get(v.image_id)
+        src = [index[s.image_id] for s, _ in p.sources] if p is not None else []
+        if len(src) < config.num_views - 1:
+            raise TrainDataError(f"{project}: view {v.name} has {len(src)} source views, a sample needs "
+                                 f"{config.num_views - 1}; use fewer --views or a project whose views overlap more")
+        ranked.append(src)
+        r = p.depth
+        ranges.append((float(r.depth_min), float((r.depth_max - r.depth_min) / (D - 1))))
+    return ViewSet(name=Path(project).name, image_paths=[str(v.path) for v in scene.views], image_size=sizes[0],
+                   K=np.stack([c.K for c in cams]), cam_from_world=np.stack([v.cam_from_world for v in scene.views]),
+                   depth_paths=[], ranked_sources=ranked, fixed_range=ranges, mask_paths=[None] * len(scene.views),
+                   self_supervised=True)
+
+
+def _ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """3x3 SSIM per pixel (reflection padded). x, y: [B, C, H, W] in 0..1 -> [B, C, H, W]."""
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mx, my = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
+    sx = F.avg_pool2d(x * x, 3, 1) - mx * mx
+    sy = F.avg_pool2d(y * y, 3, 1) - my * my
+    sxy = F.avg_pool2d(x * y, 3, 1) - mx * my
+    return ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sx + sy + c2))
+
+
+def warp_sources(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
+                 depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Source images seen from the reference through ``depth``.
+
+    images: [B, V, 3, H, W] (view 0 the reference), K: [B, V, 3, 3] at H x W, cam_from_world:
+    [B, V, 4, 4], depth: [B, 1, h, w] (any resolution; K is scaled to it).
+    -> (reference [B, 3, h, w], warped [B, V-1, 3, h, w], inside [B, V-1, 1, h, w] bool).
+    """
+    B, V, _, H, W = images.shape
+    h, w = depth.shape[-2:]
+    small = F.interpolate(images.flatten(0, 1), size=(h, w), mode="area").view(B, V, 3, h, w)
+    Ks = scale_intrinsics(K, w / W, h / H)
+    xyz_ref = unproject(depth, Ks[:, 0])  # [B, 3, h*w]
+    world = torch.linalg.inv(cam_from_world[:, 0])
+    warped, inside = [], []
+    for s in range(1, V):
+        uv, z = project(transform(cam_from_world[:, s] @ world, xyz_ref), Ks[:, s])  # [B, 2, hw], [B, 1, hw]
+        uv = uv.view(B, 2, h, w)
+        warped.append(sample(small[:, s], uv))
+        ok = (z.view(B, 1, h, w) > 0) & (uv[:, :1] >= 0) & (uv[:, :1] <= w) & (uv[:, 1:] >= 0) & (uv[:, 1:] <= h)
+        inside.append(ok)
+    return small[:, 0], torch.stack(warped, 1), torch.stack(inside, 1)
+
+
+def photometric_error(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth: torch.Tensor,
+                      ssim_weight: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-pixel photometric error of ``depth`` (min over sources) and where it is defined.
+
+    images: [B, V, 3, H, W] raw 0..255; others as :func:`warp_sources`. -> ([B, 1, h, w], bool [B, 1, h, w]).
+    """
+    ref, warped, inside = warp_sources(images / 255.0, K, cam_from_world, depth)
+    ref = ref[:, None].expand_as(warped)
+    l1 = (ref - warped).abs().mean(2, keepdim=True)  # [B, S, 1, h, w]
+    ssim = _ssim(ref.flatten(0, 1), warped.flatten(0, 1)).view_as(warped).mean(2, keepdim=True)
+    err = ssim_weight * (1 - ssim).clamp(0, 2) / 2 + (1 - ssim_weight) * l1
+    err = torch.where(inside, err, torch.full_like(err, 1e3))
+    best = err.min(1).values  # [B, 1, h, w]
+    return best, inside.any(1)
+
+
+def smoothness(depth: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """Edge-aware first-order smoothness of the mean-normalised depth. depth [B, 1, h, w], image [B, 3, h, w] (0..1)."""
+    d = depth / depth.mean((2, 3), keepdim=True).clamp(min=1e-6)
+    dx, dy = (d[..., :, 1:] - d[..., :, :-1]).abs(), (d[..., 1:, :] - d[..., :-1, :]).abs()
+    ix = (image[..., :, 1:] - image[..., :, :-1]).abs().mean(1, keepdim=True)
+    iy = (image[..., 1:, :] - image[..., :-1, :]).abs().mean(1, keepdim=True)
+    return (dx * torch.exp(-10 * ix)).mean() + (dy * torch.exp(-10 * iy)).mean()
+
+
+def _term(images, K, T, depth, config: TrainConfig) -> tuple[torch.Tensor, float]:
+    err, ok = photometric_error(images, K, T, depth.float(), config.self_ssim)
+    n = int(ok.sum())
+    photo = err[ok].sum() / n if n else depth.sum() * 0.0
+    small = F.interpolate(images[:, 0] / 255.0, size=depth.shape[-2:], mode="area")
+    return photo + config.self_smooth * smoothness(depth.float(), small), n / float(ok.numel())
+
+
+def self_supervised_loss(outputs: dict[str, torch.Tensor], images: torch.Tensor, K: torch.Tensor,
+                         cam_from_world: torch.Tensor, config: TrainConfig,
+                         stage: int = 2) -> tuple[torch.Tensor, dict[str, float]]:
+    """The photometric loss of one batch (see the module docstring); parts as fastmvs_loss's:
+    ``loss``, ``photo_prop``, ``photo_refined`` and ``valid`` (share of 1/4 pixels seen by a source)."""
+    prop, valid = _term(images, K, cam_from_world, outputs["propagated_depth"], config)
+    loss = prop
+    parts = {"photo_prop": float(prop.detach()), "valid": valid}
+    if stage >= 2 and "refined_depth" in outputs:
+        ref, _ = _term(images, K, cam_from_world, outputs["refined_depth"], config)
+        loss = loss + config.loss_lambda * ref
+        parts["photo_refined"] = float(ref.detach())
+    parts["loss"] = float(loss.detach())
+    return loss, parts
