@@ -101,3 +101,9 @@ def test_train_colmap_command_writes_weights_that_load(scene_dir, tmp_path):
     assert isinstance(model, FastMVSNet)
     log = (out / "train_log.jsonl").read_text()
     assert "photo_refined" in log
+    # no --init and only --colmap data: fine-tuned from the default weights, not from a random start
+    default, _ = load_model(None, "cpu")
+    a, b = model.state_dict(), default.state_dict()
+    convs = [k for k in a if k.endswith(".weight") and a[k].dim() == 4]
+    rel = np.mean([float((a[k] - b[k]).norm() / b[k].norm()) for k in convs])
+    assert rel < 0.2, rel

@@ -447,7 +447,8 @@ def run_train(config: TrainConfig, sources: TrainSources, out_dir: Path, resume:
 
     init: start a new run (step 0, fresh optimizer and schedule) from these weights of ours
     (``fastmvs train`` output, safetensors); ignored when resuming. The official checkpoint is
-    refused: the project's weights are trained by the project only.
+    refused: the project's weights are trained by the project only. With COLMAP projects as the
+    only data (self-supervised), a new run without ``init`` starts from the default weights.
     -> (trainer, weights path).
     """
     from fastmvs_cli.depth import resolve_device
@@ -471,6 +472,12 @@ def run_train(config: TrainConfig, sources: TrainSources, out_dir: Path, resume:
         log.info("resumed from %s at step %d", trainer.checkpoint_path, trainer.state.step)
     elif init is not None:
         _init_from(trainer.model, Path(init), config)
+    elif sources.colmap and sources.synthetic is None and sources.dtu is None:
+        from fastmvs_cli.config import DEFAULT_WEIGHTS
+
+        log.warning("self-supervised training only (--colmap): fine-tuning the default weights %s "
+                    "(give --init to start from others)", DEFAULT_WEIGHTS)
+        _init_from(trainer.model, DEFAULT_WEIGHTS, config)
     if on_start is not None:
         on_start(trainer)
     trainer.run(on_step)
