@@ -9,6 +9,7 @@ or by ``scene.image_ids``, never by position + 1. Treat it as read-only (other t
 from __future__ import annotations
 
 import pytest
+import torch
 
 from fastmvs_cli.synthetic import SyntheticScene, make_scene
 
@@ -20,3 +21,13 @@ SYNTHETIC_FIXTURE = dict(kind="object", num_views=8, size=(320, 256), seed=0, sh
 def synthetic_scene(tmp_path_factory) -> SyntheticScene:
     """A small, clean, exact synthetic COLMAP project (read-only; shared by the whole session)."""
     return make_scene(tmp_path_factory.mktemp("synthetic") / "object", **SYNTHETIC_FIXTURE)
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for a module (use it with ``pytestmark = pytest.mark.usefixtures("one_thread")``):
+    on a busy 2-core machine two threads spin against each other (10x slower training steps)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

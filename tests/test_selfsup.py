@@ -11,23 +11,14 @@ import numpy as np
 import pytest
 import torch
 
-from fastmvs_cli.config import TrainConfig
 from fastmvs_cli.network import FastMVSNet
 from fastmvs_cli.train.dataset import MVSTrainDataset, load_synthetic_scene
 from fastmvs_cli.train.selfsup import load_colmap_project, photometric_error, self_supervised_loss
 from fastmvs_cli.train.trainer import Trainer, model_settings
 
-from train_scenes import write_synthetic
+from train_scenes import SMALL, write_synthetic
 
-SMALL = dataclasses.replace(TrainConfig(), width=128, height=128, log_every=2, seed=3, checkpoint_minutes=60.0)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 import torch
 
-from fastmvs_cli.config import TrainConfig
 from fastmvs_cli.geometry import quarter_turn
 from fastmvs_cli.network import FastMVSNet
 from fastmvs_cli.train.dataset import (MVSTrainDataset, TrainDataError, gt_at_input, load_dtu_training,
@@ -19,18 +18,9 @@ from fastmvs_cli.train.dataset import (MVSTrainDataset, TrainDataError, gt_at_in
 from fastmvs_cli.train.loss import fastmvs_loss, interval_l1, valid_mask
 from fastmvs_cli.train.trainer import Trainer, model_settings, param_groups
 
-from train_scenes import default_poses, render, write_dtu_layout, write_synthetic
+from train_scenes import SMALL, default_poses, render, write_dtu_layout, write_synthetic
 
-SMALL = dataclasses.replace(TrainConfig(), width=128, height=128, log_every=2, seed=3, checkpoint_minutes=60.0)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One torch thread: on a busy 2-core machine two threads spin against each other (10x slower)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
