@@ -498,6 +498,18 @@ def _train_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _factor_range(text: str, option: str) -> tuple[float, float]:
+    from fastmvs_cli.errors import FastMVSError
+
+    try:
+        a, b = (float(x) for x in text.split(","))
+    except ValueError:
+        raise FastMVSError(f"{option} {text!r}: give two factors A,B (e.g. 0.8,0.95)") from None
+    if not 0 < a <= b:
+        raise FastMVSError(f"{option} {text}: need 0 < A <= B")
+    return a, b
+
+
 @app.command()
 def train(
     out: Path = typer.Option(Path("runs/train"), "--out", "-o", help="Run folder: checkpoint.pt, train_log.jsonl, "
@@ -542,6 +554,11 @@ def train(
     bn_samples: int = typer.Option(TrainConfig.bn_recalibration_samples, "--bn-samples", help="Training samples "
                                    "the exported weights' BatchNorm statistics are averaged over (0: keep the "
                                    "running averages)."),
+    range_low: str = typer.Option(",".join(f"{x:g}" for x in TrainConfig.range_low), "--range-low",
+                                  help="Near depth = a low GT-depth percentile times a factor drawn in A,B."),
+    range_high: str = typer.Option(",".join(f"{x:g}" for x in TrainConfig.range_high), "--range-high",
+                                   help="Far depth = a high GT-depth percentile times a factor drawn in A,B "
+                                   "(wider: the network learns wide depth ranges with coarse intervals)."),
     scale_jitter: float = typer.Option(TrainConfig.scale_jitter, "--scale-jitter", help="Training images are "
                                        "resized by 1 to 1 + this times the smallest scale that covers the crop "
                                        "(larger: more zoomed-in crops, larger untextured areas)."),
@@ -560,7 +577,9 @@ def train(
                        stage1_epochs=stage1_epochs, max_steps=max_steps, checkpoint_minutes=checkpoint_minutes,
                        device=device, threads=threads, workers=workers, seed=seed, precision=precision,
                        rotate_fraction=rotate_fraction,
-                       bn_recalibration_samples=bn_samples, scale_jitter=scale_jitter)
+                       bn_recalibration_samples=bn_samples, scale_jitter=scale_jitter,
+                       range_low=_factor_range(range_low, "--range-low"),
+                       range_high=_factor_range(range_high, "--range-high"))
     sources = TrainSources(synthetic=synthetic, generate=generate, dtu=dtu, colmap=tuple(colmap or ()))
     bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("eta"),
                    TimeRemainingColumn(), TextColumn("{task.description}"), console=console, transient=False)
