@@ -17,6 +17,10 @@ view's depth range: median relative error and shares within 0.5 / 1 / 2 %.
 Validation (``--validation``): the same measure on the scenes of VALIDATION_SEEDS, rendered with
 the training variety (glossy and untextured materials, lighting and exposure changes, sensor
 noise); for choosing between training runs, so that no choice is made on the test scenes above.
+Wide ranges (``--widen F``): every automatic depth range widened F times about its middle, same D
+(coarser intervals, more hypotheses in empty space), as a robustness check; the sixth session found
+our weights lose more there than the official checkpoint (DTU beyond 10 mm at 2x: 4.6 vs 1.5 %).
+
 Rolled (``--rolled``): a ring of 8 views (640x512, seed 5, 30 degrees apart) rendered with the
 camera rolled 90 degrees and scored without turning the views (``upright=False``: a rolled photo
 set whose up cannot be estimated, where the network must cope with sideways images) and turned;
@@ -59,11 +63,29 @@ def _stats_abs(err: np.ndarray) -> dict:
             "beyond_10mm": float(np.mean(err > 10))}
 
 
-def eval_dtu(model, device, every: int = 1, workspace: Path | None = None) -> dict:
+def widened(plans, factor: float):
+    """Plans with each automatic depth range widened ``factor`` times about its middle (same D; the
+    near end kept above 1 % of the middle). For measuring robustness to wide ranges (coarse intervals)."""
+    if factor == 1.0:
+        return plans
+    from dataclasses import replace
+
+    from fastmvs_cli.views import DepthRange
+
+    out = []
+    for p in plans:
+        r = p.depth
+        mid, half = 0.5 * (r.depth_min + r.depth_max), 0.5 * (r.depth_max - r.depth_min) * factor
+        lo, hi = max(mid - half, 0.01 * mid), mid + half
+        out.append(replace(p, depth=DepthRange(lo, (hi - lo) / (r.num_depth - 1), r.num_depth, hi, "fixed", r.num_points)))
+    return out
+
+
+def eval_dtu(model, device, every: int = 1, workspace: Path | None = None, widen: float = 1.0) -> dict:
     project = SHARED / "data" / "dtu_scan65"
     ws = Path(workspace or tempfile.mkdtemp(prefix="fastmvs_eval_dtu_"))
     scene = load_scene(project, workspace=ws, config=SceneConfig(max_size=640))
-    plans = plan_views(scene, ViewConfig(num_src=4, num_depth=48))[::every]
+    plans = widened(plan_views(scene, ViewConfig(num_src=4, num_depth=48))[::every], widen)
     inside = set(np.loadtxt(project / "points3D_ids_inside_all_masks.txt", dtype=np.int64).ravel().tolist())
     index = {int(pid): i for i, pid in enumerate(scene.point_ids)}
     cache = FeatureCache(model, scene, device)
@@ -111,7 +133,8 @@ def validation_scene(root: Path, seed: int) -> Path:
     return path
 
 
-def eval_synthetic(model, device, root: Path, every: int = 1, validation: bool = False, seeds=None) -> dict:
+def eval_synthetic(model, device, root: Path, every: int = 1, validation: bool = False, seeds=None,
+                   widen: float = 1.0) -> dict:
     rels, per_scene = [], {}
     scenes = ([validation_scene(root, s) for s in (seeds or VALIDATION_SEEDS)] if validation
               else [synthetic_scene(root, s, k) for s, k in zip(EVAL_SEEDS, EVAL_KINDS)])
@@ -119,7 +142,7 @@ def eval_synthetic(model, device, root: Path, every: int = 1, validation: bool =
         seed, kind = path.name.split("_")[1:3]
         with tempfile.TemporaryDirectory(prefix="fastmvs_eval_syn_") as ws:
             scene = load_scene(path, workspace=Path(ws), config=SceneConfig(max_size=640))
-            plans = plan_views(scene, ViewConfig(num_src=4, num_depth=48))[::every]
+            plans = widened(plan_views(scene, ViewConfig(num_src=4, num_depth=48))[::every], widen)
             cache = FeatureCache(model, scene, device)
             scene_rel = []
             for plan in plans:
@@ -186,6 +209,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=lambda t: [int(x) for x in t.split(",")], default=None,
                     help="with --validation: only these of VALIDATION_SEEDS (comma-separated)")
     ap.add_argument("--rolled", action="store_true", help="also score the rolled rings (see above)")
+    ap.add_argument("--widen", type=float, default=1.0, help="widen every automatic depth range this many times "
+                    "about its middle (same D: coarser intervals), for DTU and the synthetic scenes")
     args = ap.parse_args()
     if args.seeds and (not args.validation or set(args.seeds) - set(VALIDATION_SEEDS)):
         ap.error(f"--seeds needs --validation and seeds among {VALIDATION_SEEDS}")
@@ -209,7 +234,7 @@ def main() -> None:
             if not (SHARED / "data" / "dtu_scan65").is_dir():
                 print(f"skipping DTU: {SHARED / 'data' / 'dtu_scan65'} missing")
             else:
-                r["dtu_scan65"] = eval_dtu(model, torch.device(args.device), args.every)
+                r["dtu_scan65"] = eval_dtu(model, torch.device(args.device), args.every, widen=args.widen)
                 a, m = r["dtu_scan65"]["all_points"], r["dtu_scan65"]["mask_points"]
                 print(f"{w}: DTU scan65 median {a['median_mm']:.3f} mm, <=1mm {a['within_1mm']:.1%}, "
                       f">10mm {a['beyond_10mm']:.1%} ({a['count']} pts); in masks median {m['median_mm']:.3f} mm, "
@@ -218,7 +243,7 @@ def main() -> None:
             args.scenes.mkdir(parents=True, exist_ok=True)
             key = "validation" if args.validation else "synthetic"
             r[key] = eval_synthetic(model, torch.device(args.device), args.scenes, args.every, args.validation,
-                                    args.seeds)
+                                    args.seeds, args.widen)
             s = r[key]
             print(f"{w}: {key} median rel {s['median_rel']:.4f}, <=1% {s['within_1pct']:.1%}, "
                   f">10% {s['beyond_10pct']:.1%} ({s['pixels']} px)", flush=True)
