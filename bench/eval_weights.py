@@ -133,6 +133,18 @@ def validation_scene(root: Path, seed: int) -> Path:
     return path
 
 
+def rel_to_gt(path: Path, plan, pred: np.ndarray) -> np.ndarray:
+    """|pred - gt| / gt of a refined depth map [h, w] against the scene's exact GT depth (the GT pixel
+    under each output centre), where the GT lies inside the plan's depth range. -> [N]."""
+    gt_full = read_pfm(path / "gt" / "depth" / f"{stem_of(plan.ref.name)}.pfm")
+    h, w = pred.shape
+    sy, sx = gt_full.shape[0] // h, gt_full.shape[1] // w
+    gt = gt_full[sy // 2::sy, sx // 2::sx][:h, :w]
+    r = plan.depth
+    ok = (gt > r.depth_min) & (gt < r.depth_max) & np.isfinite(pred)
+    return np.abs(pred[ok] - gt[ok]) / gt[ok]
+
+
 def eval_synthetic(model, device, root: Path, every: int = 1, validation: bool = False, seeds=None,
                    widen: float = 1.0) -> dict:
     rels, per_scene = [], {}
@@ -146,15 +158,7 @@ def eval_synthetic(model, device, root: Path, every: int = 1, validation: bool =
             cache = FeatureCache(model, scene, device)
             scene_rel = []
             for plan in plans:
-                out = infer_view(model, scene, plan, device, cache)
-                pred = out["refined_depth"]
-                gt_full = read_pfm(path / "gt" / "depth" / f"{stem_of(plan.ref.name)}.pfm")
-                h, w = pred.shape
-                sy, sx = gt_full.shape[0] // h, gt_full.shape[1] // w
-                gt = gt_full[sy // 2::sy, sx // 2::sx][:h, :w]  # the GT pixel under each output centre
-                r = plan.depth
-                ok = (gt > r.depth_min) & (gt < r.depth_max) & np.isfinite(pred)
-                scene_rel.append(np.abs(pred[ok] - gt[ok]) / gt[ok])
+                scene_rel.append(rel_to_gt(path, plan, infer_view(model, scene, plan, device, cache)["refined_depth"]))
         sr = np.concatenate(scene_rel)
         per_scene[f"{seed}_{kind}"] = {"median_rel": float(np.median(sr)), "within_1pct": float(np.mean(sr <= 0.01))}
         rels.append(sr)
@@ -182,13 +186,8 @@ def eval_rolled(model, device, root: Path) -> dict:
             make_scene(path, **ROLL_RING, **opts)
         with tempfile.TemporaryDirectory(prefix="fastmvs_eval_roll_") as ws:
             scene = load_scene(path, workspace=Path(ws), config=SceneConfig(max_size=640))
-            rel = []
-            for plan in plan_views(scene, replace(ViewConfig(num_src=2, num_depth=48), upright=upright)):
-                pred = infer_view(model, scene, plan, device)["refined_depth"]
-                h, w = pred.shape
-                gt = read_pfm(path / "gt" / "depth" / f"{stem_of(plan.ref.name)}.pfm")[1::2, 1::2][:h, :w]
-                ok = (gt > plan.depth.depth_min) & (gt < plan.depth.depth_max) & np.isfinite(pred)
-                rel.append(np.abs(pred[ok] - gt[ok]) / gt[ok])
+            rel = [rel_to_gt(path, plan, infer_view(model, scene, plan, device)["refined_depth"])
+                   for plan in plan_views(scene, replace(ViewConfig(num_src=2, num_depth=48), upright=upright))]
         rel = np.concatenate(rel)
         out[name] = {"median_rel": float(np.median(rel)), "within_1pct": float(np.mean(rel <= 0.01))}
     return out

@@ -522,7 +522,7 @@ def train(
                                        "Depths/); scan65 is always left out."),
     colmap: Optional[list[Path]] = typer.Option(None, "--colmap", help="A COLMAP project of your own (repeatable): "
                                                 "self-supervised fine-tuning by photometric consistency, no "
-                                                "ground truth needed (use with --init)."),
+                                                "ground truth needed (starts from the default weights unless --init)."),
     size: str = typer.Option(f"{TrainConfig.width}x{TrainConfig.height}", "--size", help="Training input WIDTHxHEIGHT."),
     views: int = typer.Option(TrainConfig.num_views, "--views", help="Views per sample (reference + sources)."),
     num_depth: int = typer.Option(TrainConfig.num_depth, "--num-depth", help="Depth hypotheses (multiple of 8)."),

@@ -98,3 +98,24 @@ def test_train_colmap_command_writes_weights_that_load(scene_dir, tmp_path):
     convs = [k for k in a if k.endswith(".weight") and a[k].dim() == 4]
     rel = np.mean([float((a[k] - b[k]).norm() / b[k].norm()) for k in convs])
     assert rel < 0.2, rel
+
+
+def test_a_batch_mixing_both_kinds_gets_both_losses(scene_dir, tmp_path):
+    """batch_loss on [a GT sample, a self-supervised sample]: the mean of each one's own loss."""
+    from fastmvs_cli.train.trainer import batch_loss
+
+    cfg = dataclasses.replace(SMALL, num_views=3)
+    sup = MVSTrainDataset([load_synthetic_scene(scene_dir)], cfg, augment=False)[0]
+    selfsup = MVSTrainDataset([load_colmap_project(scene_dir, tmp_path / "ws", cfg)], cfg, augment=False)[0]
+    batch = {k: torch.stack([sup[k], selfsup[k]]) for k in sup}
+    torch.manual_seed(2)
+    model = FastMVSNet(model_settings(cfg)).train()
+    with torch.no_grad():
+        out = model(batch["images"], batch["K"], batch["cam_from_world"], batch["depth_values"])
+        mixed, parts = batch_loss(out, batch, cfg, stage=2)
+        alone = []
+        for i in range(2):
+            sub = {k: v[i:i + 1] for k, v in batch.items()}
+            alone.append(float(batch_loss({k: v[i:i + 1] for k, v in out.items()}, sub, cfg, stage=2)[0]))
+    assert float(mixed) == pytest.approx(0.5 * (alone[0] + alone[1]), rel=1e-5)
+    assert {"prop", "refined", "photo_prop", "photo_refined"} <= set(parts) and parts["loss"] == pytest.approx(float(mixed))

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from fastmvs_cli.config import SceneConfig, TrainConfig, ViewConfig
-from fastmvs_cli.geometry import project, sample, scale_intrinsics, transform, unproject
+from fastmvs_cli.geometry import project, relative_pose, sample, scale_intrinsics, transform, unproject
 
 
 def load_colmap_project(project: Path, workspace: Path, config: TrainConfig = TrainConfig(),
@@ -93,10 +93,10 @@ def warp_sources(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Te
     small = F.interpolate(images.flatten(0, 1), size=(h, w), mode="area").view(B, V, 3, h, w)
     Ks = scale_intrinsics(K, w / W, h / H)
     xyz_ref = unproject(depth, Ks[:, 0])  # [B, 3, h*w]
-    world = torch.linalg.inv(cam_from_world[:, 0])
     warped, inside = [], []
     for s in range(1, V):
-        uv, z = project(transform(cam_from_world[:, s] @ world, xyz_ref), Ks[:, s])  # [B, 2, hw], [B, 1, hw]
+        src_from_ref = relative_pose(cam_from_world[:, s], cam_from_world[:, 0])
+        uv, z = project(transform(src_from_ref, xyz_ref), Ks[:, s])  # [B, 2, hw], [B, 1, hw]
         uv = uv.view(B, 2, h, w)
         warped.append(sample(small[:, s], uv))
         ok = (z.view(B, 1, h, w) > 0) & (uv[:, :1] >= 0) & (uv[:, :1] <= w) & (uv[:, 1:] >= 0) & (uv[:, 1:] <= h)
@@ -110,14 +110,19 @@ def photometric_error(images: torch.Tensor, K: torch.Tensor, cam_from_world: tor
 
     images: [B, V, 3, H, W] raw 0..255; others as :func:`warp_sources`. -> ([B, 1, h, w], bool [B, 1, h, w]).
     """
-    ref, warped, inside = warp_sources(images / 255.0, K, cam_from_world, depth)
-    ref = ref[:, None].expand_as(warped)
+    return _photometric(images, K, cam_from_world, depth, ssim_weight)[:2]
+
+
+def _photometric(images, K, cam_from_world, depth, ssim_weight):
+    """:func:`photometric_error` plus the reference image at the depth's size ([B, 3, h, w], 0..1)."""
+    ref_small, warped, inside = warp_sources(images / 255.0, K, cam_from_world, depth)
+    ref = ref_small[:, None].expand_as(warped)
     l1 = (ref - warped).abs().mean(2, keepdim=True)  # [B, S, 1, h, w]
     ssim = _ssim(ref.flatten(0, 1), warped.flatten(0, 1)).view_as(warped).mean(2, keepdim=True)
     err = ssim_weight * (1 - ssim).clamp(0, 2) / 2 + (1 - ssim_weight) * l1
     err = torch.where(inside, err, torch.full_like(err, 1e3))
     best = err.min(1).values  # [B, 1, h, w]
-    return best, inside.any(1)
+    return best, inside.any(1), ref_small
 
 
 def smoothness(depth: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
@@ -130,11 +135,10 @@ def smoothness(depth: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
 
 
 def _term(images, K, T, depth, config: TrainConfig) -> tuple[torch.Tensor, float]:
-    err, ok = photometric_error(images, K, T, depth.float(), config.self_ssim)
+    err, ok, ref_small = _photometric(images, K, T, depth.float(), config.self_ssim)
     n = int(ok.sum())
     photo = err[ok].sum() / n if n else depth.sum() * 0.0
-    small = F.interpolate(images[:, 0] / 255.0, size=depth.shape[-2:], mode="area")
-    return photo + config.self_smooth * smoothness(depth.float(), small), n / float(ok.numel())
+    return photo + config.self_smooth * smoothness(depth.float(), ref_small), n / float(ok.numel())
 
 
 def self_supervised_loss(outputs: dict[str, torch.Tensor], images: torch.Tensor, K: torch.Tensor,
