@@ -289,3 +289,26 @@ def test_scale_and_one_camera_per_image(tmp_path):
     os.umask(umask)
     for p in (c.images_dir / c.names[0], c.depth_path(c.names[0]), c.mesh_path, c.sparse_dir / "points3D.bin"):
         assert p.stat().st_mode & 0o777 == 0o666 & ~umask, p
+
+
+def test_photo_texture_crops_tile_and_vary(tmp_path):
+    """A photo texture mirror-tiles seamlessly; with an rng each material takes its own random crop
+    (a few photos give many textures), without one the centre square."""
+    from fastmvs_cli.synthetic.textures import photo_texture
+
+    yy, xx = np.mgrid[0:200, 0:300]
+    img = np.stack([(xx * 0.8) % 256, (yy * 1.2) % 256, ((xx + yy) * 0.5) % 256], -1).astype(np.uint8)
+    path = tmp_path / "p.png"
+    cv2.imwrite(str(path), img)
+    centre = photo_texture(path, 64)
+    assert centre.shape == (64, 64, 3) and centre.dtype == np.float32
+    np.testing.assert_array_equal(centre, photo_texture(path, 64))  # deterministic without rng
+    # mirror-tiled: the right half is the left half flipped, the bottom the top flipped, so the tile wraps
+    np.testing.assert_array_equal(centre[:, 32:], centre[:, :32][:, ::-1])
+    np.testing.assert_array_equal(centre[32:], centre[:32][::-1])
+    crops = [photo_texture(path, 64, np.random.default_rng(s)) for s in range(4)]
+    for c in crops:
+        np.testing.assert_array_equal(c[:, 32:], c[:, :32][:, ::-1])
+    assert all(np.abs(a - b).mean() > 1e-3 for i, a in enumerate(crops) for b in crops[i + 1:])
+    assert all(np.abs(c - centre).mean() > 1e-3 for c in crops)
+    np.testing.assert_array_equal(crops[0], photo_texture(path, 64, np.random.default_rng(0)))  # seeded

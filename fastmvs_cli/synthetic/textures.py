@@ -146,15 +146,24 @@ def stroke_texture(rng: np.random.Generator, size: int) -> np.ndarray:
     return out
 
 
-def photo_texture(path: Path, size: int) -> np.ndarray | None:
-    """A photo as a texture: centre square crop, sRGB -> linear, mirror-tiled to tile seamlessly."""
+def photo_texture(path: Path, size: int, rng: np.random.Generator | None = None) -> np.ndarray | None:
+    """A photo as a texture: a square crop, sRGB -> linear, mirror-tiled to tile seamlessly.
+
+    rng None: the centre square; else a random square of 1/4 to all of the short side at a random
+    place, so a few photos give many different textures (fine detail or a whole wall).
+    """
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         log.warning("%s: not a readable image; skipped as a texture", path)
         return None
     h, w = img.shape[:2]
     s = min(h, w)
-    img = img[(h - s) // 2:(h - s) // 2 + s, (w - s) // 2:(w - s) // 2 + s]
+    if rng is None:
+        y0, x0 = (h - s) // 2, (w - s) // 2
+    else:
+        s = max(8, int(round(s * rng.uniform(0.25, 1.0))))
+        y0, x0 = int(rng.integers(0, h - s + 1)), int(rng.integers(0, w - s + 1))
+    img = img[y0:y0 + s, x0:x0 + s]
     half = cv2.resize(img, (size // 2, size // 2), interpolation=cv2.INTER_AREA)
     rgb = (half[..., ::-1].astype(np.float32) / 255.0) ** 2.2
     top = np.concatenate([rgb, rgb[:, ::-1]], axis=1)
@@ -221,7 +230,7 @@ def random_material(rng: np.random.Generator, size: int, richness: float | None,
             kind = list(GENERATORS)[which % len(GENERATORS)]
     tex = None
     if kind == "photo" and photos:
-        tex = photo_texture(photos[which % len(photos)], size)
+        tex = photo_texture(photos[which % len(photos)], size, tex_rng)
     if tex is None and kind == "photo":
         kind = "noise"
     if kind == "flat":

@@ -112,9 +112,10 @@ def scene_dir(root: Path, seed: int) -> Path:
 
 
 def generate_scenes(root: Path, seeds, num_views: int = 10, size: tuple[int, int] = (640, 512),
-                    on_scene=None) -> list[Path]:
+                    on_scene=None, **overrides) -> list[Path]:
     """Render the training scenes of ``seeds`` that are missing under ``root`` (each written to a
-    ``.partial`` folder, then renamed, so an interrupted run never leaves half a scene)."""
+    ``.partial`` folder, then renamed, so an interrupted run never leaves half a scene);
+    ``overrides``: make_scene options over the seed's own (e.g. photos=FOLDER)."""
     import shutil
 
     out = []
@@ -123,7 +124,7 @@ def generate_scenes(root: Path, seeds, num_views: int = 10, size: tuple[int, int
         if not (final / "gt" / "depth").is_dir():
             tmp = final.with_name(final.name + ".partial")
             shutil.rmtree(tmp, ignore_errors=True)
-            make_training_scene(tmp, seed, num_views, size)
+            make_training_scene(tmp, seed, num_views, size, **overrides)
             tmp.rename(final)
         out.append(final)
         if on_scene is not None:
