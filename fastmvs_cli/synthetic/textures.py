@@ -161,7 +161,7 @@ def photo_texture(path: Path, size: int, rng: np.random.Generator | None = None)
     if rng is None:
         y0, x0 = (h - s) // 2, (w - s) // 2
     else:
-        s = max(8, int(round(s * rng.uniform(0.25, 1.0))))
+        s = min(s, max(8, int(round(s * rng.uniform(0.25, 1.0)))))  # tiny photos: all of it
         y0, x0 = int(rng.integers(0, h - s + 1)), int(rng.integers(0, w - s + 1))
     img = img[y0:y0 + s, x0:x0 + s]
     half = cv2.resize(img, (size // 2, size // 2), interpolation=cv2.INTER_AREA)
