@@ -323,12 +323,9 @@ class SyntheticScenes:
             if not (p / "gt" / "depth").is_dir():
                 if self.maker is None:
                     raise TrainDataError(f"{p}: scene missing and no generator given")
-                tmp = p.with_name(p.name + ".partial")
-                import shutil
+                from fastmvs_cli.train.variety import render_once
 
-                shutil.rmtree(tmp, ignore_errors=True)
-                self.maker(tmp, seed)
-                tmp.rename(p)
+                render_once(p, lambda tmp: self.maker(tmp, seed))
             vs = load_synthetic_scene(p, self.view_config)
             if vs.num_views != self.num_views:
                 raise TrainDataError(f"{p}: has {vs.num_views} views, expected {self.num_views}")

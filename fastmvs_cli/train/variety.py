@@ -111,21 +111,30 @@ def scene_dir(root: Path, seed: int) -> Path:
     return Path(root) / f"scene_{seed:06d}"
 
 
-def generate_scenes(root: Path, seeds, num_views: int = 10, size: tuple[int, int] = (640, 512),
-                    on_scene=None, **overrides) -> list[Path]:
-    """Render the training scenes of ``seeds`` that are missing under ``root`` (each written to a
-    ``.partial`` folder, then renamed, so an interrupted run never leaves half a scene);
-    ``overrides``: make_scene options over the seed's own (e.g. photos=FOLDER)."""
+def render_once(final: Path, render) -> bool:
+    """Render a scene folder unless it is there (``gt/depth/`` exists): ``render(tmp)`` writes
+    ``FINAL.partial``, which is then renamed, so an interrupted run never leaves half a scene (the
+    scene finders skip ``*.partial``). -> True when it rendered."""
     import shutil
 
+    final = Path(final)
+    if (final / "gt" / "depth").is_dir():
+        return False
+    tmp = final.with_name(final.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    render(tmp)
+    tmp.rename(final)
+    return True
+
+
+def generate_scenes(root: Path, seeds, num_views: int = 10, size: tuple[int, int] = (640, 512),
+                    on_scene=None, **overrides) -> list[Path]:
+    """Render the training scenes of ``seeds`` that are missing under ``root`` (:func:`render_once`);
+    ``overrides``: make_scene options over the seed's own (e.g. photos=FOLDER)."""
     out = []
     for seed in seeds:
         final = scene_dir(root, seed)
-        if not (final / "gt" / "depth").is_dir():
-            tmp = final.with_name(final.name + ".partial")
-            shutil.rmtree(tmp, ignore_errors=True)
-            make_training_scene(tmp, seed, num_views, size, **overrides)
-            tmp.rename(final)
+        render_once(final, lambda tmp: make_training_scene(tmp, seed, num_views, size, **overrides))
         out.append(final)
         if on_scene is not None:
             on_scene(final)
