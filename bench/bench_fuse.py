@@ -87,7 +87,8 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=49, help="synthetic: number of views")
     ap.add_argument("--size", type=int, nargs=2, default=(1280, 960), help="synthetic: image W H")
     ap.add_argument("--noise", type=float, default=0.0, help="synthetic: relative depth noise")
-    ap.add_argument("--eta", type=float, default=FuseConfig.eta)
+    ap.add_argument("--eta", type=float, default=FuseConfig.eta, help="the paper's rule with this eta (default: ours)")
+    ap.add_argument("--rel-depth", dest="rel_depth", type=float, default=FuseConfig.rel_depth)
     ap.add_argument("--min-views", dest="min_views", type=int, default=FuseConfig.views)
     ap.add_argument("--prob", type=float, default=FuseConfig.prob)
     ap.add_argument("--device", default="cpu")
@@ -103,7 +104,7 @@ def main() -> None:
         ap.error("give PROJECT or --synthetic DIR")
     ws = Path(scene.workspace)
     print(f"scene: {len(scene.views)} views, workspace {ws} (prepared in {time.perf_counter() - t0:.1f} s)")
-    cfg = FuseConfig(prob=a.prob, eta=a.eta, views=a.min_views)
+    cfg = FuseConfig(prob=a.prob, eta=a.eta, rel_depth=a.rel_depth, views=a.min_views)
 
     t = time.perf_counter()
     nbs = neighbour_stems(scene, cfg)  # view scores (a reconstruct run has them cached already)
@@ -127,7 +128,7 @@ def main() -> None:
         "ours": {"seconds": t_ours, "cpu_seconds": c_ours, "points": tot["geometric"], "photometric_kept": tot["photometric"],
                  "fuse_seconds_excl_scene": ours.seconds, "peak_rss_mb_so_far": rss_ours},
         "colmap": {"seconds": t_colmap, "cpu_seconds": c_colmap, "points": int(xyz.shape[0]), "export_seconds": t_export},
-        "speedup": t_colmap / t_ours, "config": {"eta": a.eta, "views": a.min_views, "prob": a.prob},
+        "speedup": t_colmap / t_ours, "config": {"eta": a.eta, "rel_depth": a.rel_depth, "views": a.min_views, "prob": a.prob},
         "device": a.device,
     }
     print(f"ours   : {t_ours:7.2f} s wall {c_ours:7.2f} s cpu  {tot['geometric']:>10,} points  "

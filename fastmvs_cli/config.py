@@ -155,10 +155,17 @@ class FuseConfig:
 
     prob: float = 0.2
     """Photometric filter: drop pixels whose confidence is below this."""
-    eta: float = 0.12
-    """Geometric filter: max reprojected inverse-depth discrepancy in pixels."""
-    views: int = 3
-    """Geometric filter: keep a pixel when at least this many neighbours are consistent."""
+    rel_depth: float = 0.01
+    """Geometric filter (default rule): a neighbour is consistent when its depth at the projection of
+    the pixel's point differs from the point's depth in that neighbour by less than this share
+    (|D_j(p') - z_j| / z_j): the same test at any baseline-to-depth ratio."""
+    eta: float | None = None
+    """Geometric filter, the paper's rule instead: max reprojected inverse-depth discrepancy in
+    pixels, f * baseline * |1/D - 1/D'| < eta, with ``views`` counted absolutely (None: the default rule)."""
+    views: int = 2
+    """Geometric filter: consistent neighbours needed per pixel. Default rule: counted among the
+    neighbours that can see the point (in their frame and not hidden behind a nearer surface), so a
+    pixel near the edge of the overlap needs min(views, those); at least one always. Paper's rule: absolute."""
     check_views: int | None = None
     """Neighbours checked per view; None: the view's selected sources."""
     cache_maps: int = 16

@@ -294,13 +294,14 @@ def _load_colour(src: ImageSource, h: int, w: int, stem: str) -> np.ndarray:
 # geometry of one reference view
 
 
-def depth_normals(xyz_cam: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+def depth_normals(xyz_cam: torch.Tensor, depth: torch.Tensor, step: int = 1) -> torch.Tensor:
     """Per-pixel normals of a depth map, in the camera frame, facing the camera.
 
     xyz_cam: [3, h, w] back-projected pixels, depth: [h, w] (0 = none) -> unit normals [3, h, w];
     pixels without a usable neighbour get the reversed viewing ray. Along u and along v, the
     forward or backward difference is used, whichever has a valid neighbour and the smaller depth
-    change (so an edge between two surfaces does not tilt the normal).
+    change (so an edge between two surfaces does not tilt the normal). ``step``: the differences
+    span this many pixels (depth noise tilts the normal about ``step`` times less).
     """
     inf = torch.tensor(float("inf"), dtype=depth.dtype, device=depth.device)
     F = torch.nn.functional
@@ -309,17 +310,17 @@ def depth_normals(xyz_cam: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
         n = depth.shape[dim - 1]
         hi = [slice(None)] * 3
         lo = [slice(None)] * 3
-        hi[dim], lo[dim] = slice(1, n), slice(0, n - 1)
-        diff = xyz_cam[tuple(hi)] - xyz_cam[tuple(lo)]  # [3, ...] X(k+1) - X(k)
+        st = min(step, n - 1)
+        hi[dim], lo[dim] = slice(st, n), slice(0, n - st)
+        diff = xyz_cam[tuple(hi)] - xyz_cam[tuple(lo)]  # [3, ...] X(i+st) - X(i)
         dh, dl = depth[tuple(hi[1:])], depth[tuple(lo[1:])]
         dz = torch.where((dh > 0) & (dl > 0), (dh - dl).abs(), inf)
-        pad = (0, 0, 1, 1) if dim == 1 else (1, 1)  # one step of padding on both ends of this axis
+        pad = (0, 0, st, st) if dim == 1 else (st, st)  # one step of padding on both ends of this axis
         diff_p = F.pad(diff, pad)
         dz_p = F.pad(dz[None], pad, value=float("inf"))[0]
-        k = dz_p.shape[dim - 1]
         fwd = [slice(None)] * 2
         bwd = [slice(None)] * 2
-        fwd[dim - 1], bwd[dim - 1] = slice(1, k), slice(0, k - 1)
+        fwd[dim - 1], bwd[dim - 1] = slice(st, st + n), slice(0, n)  # pixel i: diff[i], diff[i - st]
         dz_f, dz_b = dz_p[tuple(fwd)], dz_p[tuple(bwd)]
         use_f = dz_f <= dz_b
         out = torch.where(use_f[None], diff_p[(slice(None),) + tuple(fwd)], diff_p[(slice(None),) + tuple(bwd)])
@@ -355,7 +356,9 @@ def _fuse_reference(ref: _Maps, neighbours: list[_Maps], config: FuseConfig):
     inv_ref = 1.0 / d_ref
     f_ref = 0.5 * (ref.K[0, 0, 0] + ref.K[0, 1, 1])
 
+    paper = config.eta is not None
     count = torch.zeros(n_photo, dtype=torch.int32, device=dev)
+    seen = torch.zeros(n_photo, dtype=torch.int32, device=dev)  # neighbours that can see the point
     s_sum = torch.zeros(n_photo, dtype=dt, device=dev)  # sum of s over consistent neighbours
     c_sum = torch.zeros(3, n_photo, dtype=dt, device=dev)  # sum of (1 - s) c
     for nb in neighbours:
@@ -371,16 +374,27 @@ def _fuse_reference(ref: _Maps, neighbours: list[_Maps], config: FuseConfig):
         inv_j, wsum = taps[0], taps[1]
         c = torch.linalg.inv(j_from_ref64)[:3, 3].to(dt)  # neighbour centre in the reference frame
         s = 1.0 / (inv_j * z_j).clamp(min=1e-30)  # D_j(p') / z_j
-        z_ref = c[2] + s * (d_ref - c[2])
-        baseline = c.norm()
-        disc = (f_ref * baseline) * (inv_ref - 1.0 / z_ref).abs()
-        cons = (z_j > 0) & (wsum > 1.0 - 1e-4) & (inv_j > 0) & (z_ref > 0) & (disc < config.eta)
+        sampled = (z_j > 0) & (wsum > 1.0 - 1e-4) & (inv_j > 0)
+        if paper:
+            z_ref = c[2] + s * (d_ref - c[2])
+            disc = (f_ref * c.norm()) * (inv_ref - 1.0 / z_ref).abs()
+            cons = sampled & (z_ref > 0) & (disc < config.eta)
+        else:
+            # |D_j(p') - z_j| / z_j = |s - 1|: X_j = c + s (x - c) lies |s - 1| * |x - c| from x,
+            # so this is also the 3D disagreement relative to the neighbour's distance.
+            cons = sampled & ((s - 1.0).abs() < config.rel_depth)
+            in_frame = (z_j > 0) & (grid.abs() <= 1.0).all(dim=1)
+            hidden = sampled & (s < 1.0 - config.rel_depth)  # the neighbour sees a nearer surface there
+            seen += (in_frame & ~hidden).to(torch.int32)
         consf = cons.to(dt)
         count += cons.to(torch.int32)
         s_sum += consf * s
         c_sum += c[:, None] * (consf * (1.0 - s))[None]
 
-    keep = count >= config.views
+    if paper:
+        keep = count >= config.views
+    else:
+        keep = count >= torch.clamp(seen, max=config.views).clamp(min=1)
     k = torch.nonzero(keep).squeeze(1)
     # mean of x and the consistent X_j = c + s (x - c): (x (1 + sum s) + sum (1 - s) c) / (1 + count)
     pts_ref = (x_ref[:, k] * (1.0 + s_sum[k]) + c_sum[:, k]) / (1.0 + count[k].to(dt))  # [3, M]
@@ -398,8 +412,10 @@ def _fuse_reference(ref: _Maps, neighbours: list[_Maps], config: FuseConfig):
 
 def check_config(config: FuseConfig) -> None:
     """Refuse settings that cannot work (one-line messages for the CLI)."""
-    if not config.eta > 0:
+    if config.eta is not None and not config.eta > 0:
         raise FusionError(f"--eta must be > 0 (got {config.eta})")
+    if not 0 < config.rel_depth < 1:
+        raise FusionError(f"--rel-depth must be in (0, 1) (got {config.rel_depth})")
     if config.views < 0:
         raise FusionError(f"--views must be >= 0 (got {config.views})")
     if not 0 <= config.prob <= 1:

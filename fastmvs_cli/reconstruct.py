@@ -78,6 +78,51 @@ def feature_cache_order(plans: list, capacity: int) -> list:
     return order
 
 
+
+@dataclass
+class DepthRun:
+    """What :func:`compute_depth_maps` did: the plans computed (in the order run), views skipped."""
+
+    computed: list
+    skipped: int
+    redone: int
+    cache: object = None  # the FeatureCache used (None when nothing was computed)
+
+
+def compute_depth_maps(scene, plans: list, model, workspace: Path, device, config: ReconstructConfig = ReconstructConfig(),
+                       progress: Progress | None = None) -> DepthRun:
+    """Depth and confidence maps of every plan into ``WORKSPACE/depth/``; views whose files are valid
+    and were made with the same settings are skipped (unless ``config.overwrite``)."""
+    tell = progress or (lambda *a: None)
+    out_dir = Path(workspace) / "depth"
+    todo, skipped, redone = [], 0, 0     # redone: valid files, but made with other settings
+    for p in plans:
+        if not config.overwrite and outputs_valid(out_dir, p.ref.name):
+            if made_with_matches(out_dir, p.ref.name, made_with(p, model)):
+                skipped += 1
+                continue
+            redone += 1
+        todo.append(p)
+    cache = None
+    if todo:
+        if device.type == "cpu":         # the same buffers for every view (no page-fault churn)
+            model.scratch = Scratch()
+            model.tuning = dataclasses.replace(model.tuning, trim_memory=False)
+        cache = FeatureCache(model, scene, device, config.feature_cache)
+        todo = feature_cache_order(todo, config.feature_cache)
+        cache.expect(todo)
+    if redone:
+        log.warning("%d views in %s were made with other settings (weights, precision, sources or depth "
+                    "range): recomputing them", redone, out_dir)
+    done_msg = [f"{skipped} views already done"] if skipped else []
+    done_msg += [f"{redone} made with other settings: redone"] if redone else []
+    tell("depth", 0, len(todo), ", ".join(done_msg))
+    for k, plan in enumerate(todo):
+        run_depth(scene, plan, model, workspace, device, save_stages=config.save_stages, overwrite=True, cache=cache)
+        tell("depth", k + 1, len(todo), plan.ref.name)
+    return DepthRun(todo, skipped, redone, cache)
+
+
 def run_reconstruct(project: Path, images: Path | None = None, workspace: Path | None = None,
                     scene_config: SceneConfig = SceneConfig(), view_config: ViewConfig = ViewConfig(),
                     network: NetworkConfig = NetworkConfig(), fuse_config: FuseConfig = FuseConfig(),
@@ -103,42 +148,19 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
     ws = Path(scene.workspace)
     _write_settings(ws, scene_config, view_config, network, fuse_config, config)
 
-    out_dir = ws / "depth"
     t = time.perf_counter()
     device = resolve_device(network.device)
     # The model is loaded even when every view may be done: which weights and precision made a
     # depth map is part of its made_with file, and a view made otherwise is redone.
     model, _ = load_model(network.weights, device, precision=network.precision)
-    where = f"{device}, {precision_name(model.precision)}"
-    todo, skipped, redone = [], 0, 0     # redone: valid files, but made with other settings
-    for p in plans:
-        if not config.overwrite and outputs_valid(out_dir, p.ref.name):
-            if made_with_matches(out_dir, p.ref.name, made_with(p, model)):
-                skipped += 1
-                continue
-            redone += 1
-        todo.append(p)
-    cache = None
-    if todo:
-        if device.type == "cpu":         # the same buffers for every view (no page-fault churn)
-            model.scratch = Scratch()
-            model.tuning = dataclasses.replace(model.tuning, trim_memory=False)
-        cache = FeatureCache(model, scene, device, config.feature_cache)
-        todo = feature_cache_order(todo, config.feature_cache)
-        cache.expect(todo)
     seconds["load_weights"] = time.perf_counter() - t
-    if redone:
-        log.warning("%d views in %s were made with other settings (weights, precision, sources or depth "
-                    "range): recomputing them", redone, out_dir)
-    done_msg = [f"{skipped} views already done"] if skipped else []
-    done_msg += [f"{redone} made with other settings: redone"] if redone else []
-    tell("depth", 0, len(todo), ", ".join(done_msg))
     t = time.perf_counter()
-    for k, plan in enumerate(todo):
-        run_depth(scene, plan, model, ws, device, save_stages=config.save_stages, overwrite=True, cache=cache)
-        tell("depth", k + 1, len(todo), plan.ref.name)
+    depth_run = compute_depth_maps(scene, plans, model, ws, device, config, tell)
     seconds["depth"] = time.perf_counter() - t
+    todo, cache = depth_run.computed, depth_run.cache
+    skipped = depth_run.skipped
     per_view = seconds["depth"] / len(todo) if todo else 0.0
+    where = f"{device}, {precision_name(model.precision)}"
 
     t = time.perf_counter()
     n_views = len(plans)

@@ -39,9 +39,11 @@ def look_at(centre: np.ndarray, target: np.ndarray, up=np.array([0.0, 0.0, 1.0])
     return T
 
 
-def ring_cameras(n: int = 6, radius: float = 5.0, height: float = 2.0, spread_deg: float = 60.0):
-    """n cameras on an arc around the sphere, all looking at it. -> (K [3,3], [n, 4, 4])."""
-    K = np.array([[70.0, 0, W / 2], [0, 70.0, H / 2], [0, 0, 1]])
+def ring_cameras(n: int = 6, radius: float = 5.0, height: float = 2.0, spread_deg: float = 60.0, scale: int = 1):
+    """n cameras on an arc around the sphere, all looking at it, for depth maps ``scale`` times
+    [H, W] (focal 70 * scale). -> (K [3,3], [n, 4, 4])."""
+    f = 70.0 * scale
+    K = np.array([[f, 0, scale * W / 2], [0, f, scale * H / 2], [0, 0, 1]])
     angles = np.deg2rad(np.linspace(-spread_deg / 2, spread_deg / 2, n))
     poses = [look_at(np.array([radius * np.cos(a), radius * np.sin(a), height]), np.array([0, 0, -0.3]))
              for a in angles]
@@ -101,22 +103,25 @@ def texture(K: np.ndarray, cam_from_world: np.ndarray, depth: np.ndarray, upsamp
     return np.repeat(np.repeat(img, upsample, 0), upsample, 1)
 
 
-def analytic_inputs(n: int = 6, noise: dict[int, float] | None = None, seed: int = 0):
-    """FuseInputs of the analytic scene; every view's neighbours are all the others.
+def analytic_inputs(n: int = 6, noise: dict[int, float] | None = None, seed: int = 0, spread_deg: float = 60.0,
+                    neighbours: int | None = None, scale: int = 1):
+    """FuseInputs of the analytic scene; every view's neighbours are all the others (or the
+    ``neighbours`` nearest on either side, around a closed ring).
 
     noise: {view index: relative std} multiplicative Gaussian noise on that view's depth.
     """
-    K, poses = ring_cameras(n)
+    K, poses = ring_cameras(n, spread_deg=spread_deg, scale=scale)
     rng = np.random.default_rng(seed)
     items = []
     stems = [f"v{i:02d}" for i in range(n)]
     for i in range(n):
-        d = raycast(K, poses[i])
+        d = raycast(K, poses[i], scale * H, scale * W)
         img = texture(K, poses[i], d)
         if noise and i in noise:
             d = np.where(d > 0, d * (1 + noise[i] * rng.standard_normal(d.shape)), 0).astype(np.float32)
-        items.append(FuseInput(stems[i], d, np.ones_like(d), DepthCamera(poses[i], K, 1.0, 0.1, 96, 10.5),
-                               img, [s for s in stems if s != stems[i]]))
+        nbs = ([s for s in stems if s != stems[i]] if neighbours is None else
+               [stems[(i + k) % n] for k in range(-neighbours, neighbours + 1) if k])
+        items.append(FuseInput(stems[i], d, np.ones_like(d), DepthCamera(poses[i], K, 1.0, 0.1, 96, 10.5), img, nbs))
     return items
 
 
@@ -504,17 +509,81 @@ def test_fused_gt_depth_on_synthetic_mesh(synthetic_scene, tmp_path):
     from fastmvs_cli.fusion import run_fuse
 
     scene, rc, footprint = mesh_depth_workspace(synthetic_scene, tmp_path / "ws")
-    res = run_fuse(scene, FuseConfig(), device=DEVICE)  # paper defaults: eta 0.12, V 3
-    ours = o3d.t.io.read_point_cloud(str(res.path))
-    dist = rc.compute_distance(ours.point.positions).numpy() / footprint  # to the GT mesh, in pixels
-    assert np.percentile(dist, 99) < 0.05 and dist.max() < 0.25, np.percentile(dist, [50, 99, 100])
-    # completeness: most of the GT cloud has a fused point within one pixel footprint
     gt = o3d.io.read_point_cloud(str(synthetic_scene.points_path))
-    comp = np.asarray(gt.compute_point_cloud_distance(ours.to_legacy())) / footprint
-    assert (comp < 1).mean() > 0.5, (comp < 1).mean()
+    complete = {}
+    # the paper's rule (eta 0.12 px, V 3 absolute) and the default rule (1 % depth agreement, V 2
+    # among the neighbours that see the point): both on the mesh; the default blends a little more
+    # at depth edges (the mean with neighbours agreeing within 1 %), and is more complete
+    for name, cfg, p99, top in (("paper", FuseConfig(eta=0.12, views=3), 0.05, 0.25), ("default", FuseConfig(), 0.25, 1.5)):
+        res = run_fuse(scene, cfg, device=DEVICE)
+        ours = o3d.t.io.read_point_cloud(str(res.path))
+        dist = rc.compute_distance(ours.point.positions).numpy() / footprint  # to the GT mesh, in pixels
+        assert np.median(dist) < 0.01 and np.percentile(dist, 99) < p99 and dist.max() < top, (name, np.percentile(dist, [50, 99, 100]))
+        # completeness: most of the GT cloud has a fused point within one pixel footprint
+        comp = np.asarray(gt.compute_point_cloud_distance(ours.to_legacy())) / footprint
+        complete[name] = (comp < 1).mean()
+    assert complete["paper"] > 0.5 and complete["default"] > complete["paper"], complete
 
 
-@pytest.mark.shared
+def two_cameras(baseline: float = 1.0, f: float = 70.0):
+    """Reference at the origin looking along +z, neighbour translated by ``baseline`` along x, same orientation."""
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    T_nb = np.eye(4)
+    T_nb[0, 3] = -baseline  # cam_from_world: centre at (baseline, 0, 0)
+    return K, np.eye(4), T_nb
+
+
+def test_paper_rule_and_default_rule_by_hand():
+    """A fronto-parallel plane at depth 10 in the reference and 10.5 in the neighbour (f = 70 px,
+    baseline 1): the paper's discrepancy is f b |1/10 - 1/10.5| = 0.3333 px, ours |10.5 - 10| / 10 = 5 %."""
+    K, T_ref, T_nb = two_cameras()
+    ref = FuseInput("ref", np.full((H, W), 10.0, np.float32), None, DepthCamera(T_ref, K, 1, 1, 8, 8), None, ["nb"])
+    nb = FuseInput("nb", np.full((H, W), 10.5, np.float32), None, DepthCamera(T_nb, K, 1, 1, 8, 8), None, ["ref"])
+    disc = 70.0 * (1 / 10 - 1 / 10.5)
+    assert abs(disc - 1 / 3) < 1e-9
+    # a reference pixel is checked where its projection has four valid taps in the neighbour:
+    # u' = u - f b / 10 = u - 7, so the columns u >= 7.5 land where all four taps are valid
+    inside = H * (W - 7)
+
+    def kept(cfg):
+        return fuse_views([ref, nb], cfg, DEVICE, refs=["ref"]).stats[0].geometric
+
+    assert kept(FuseConfig(eta=disc * 1.01, views=1)) == inside
+    assert kept(FuseConfig(eta=disc * 0.99, views=1)) == 0
+    assert kept(FuseConfig(eta=disc * 1.01, views=2)) == 0  # the paper counts V absolutely: one neighbour only
+    assert kept(FuseConfig(rel_depth=0.051)) == inside  # V = 2 among the neighbours that see it: here 1
+    assert kept(FuseConfig(rel_depth=0.049)) == 0
+    # the point is the mean of the reference point and the neighbour's, on the neighbour's ray
+    cloud = fuse_views([ref, nb], FuseConfig(rel_depth=0.051), DEVICE, refs=["ref"])
+    i = int(np.flatnonzero(cloud.pixel_index == (H // 2) * W + W // 2)[0])
+    x = np.array([0.5, 0.5, 70.0]) / 70.0 * 10  # pixel centre (W/2 + 0.5, H/2 + 0.5), depth 10
+    c = np.array([1.0, 0, 0])
+    x_nb = c + 1.05 * (x - c)  # neighbour depth 10.5 along its ray through x
+    assert np.allclose(cloud.xyz[i], (x + x_nb) / 2, atol=1e-5), (cloud.xyz[i], (x + x_nb) / 2)
+
+
+def test_wide_baseline_pair_and_sparse_ring_fuse_densely():
+    """Exact depth with 0.3 % noise at 256x320 (focal 280): once the baseline is wide the paper's
+    rule demands a finer agreement than that (0.12 px is 0.3 % of depth for the pair, less on the
+    ring), the default rule (1 % at any baseline) keeps most pixels."""
+    def fused(items, cfg):
+        cloud = fuse_views(items, cfg, DEVICE)
+        return cloud, cloud.num_points / sum(int((it.depth > 0).sum()) for it in items)
+
+    # a pair 40 degrees apart, each the other's only neighbour
+    pair = analytic_inputs(n=2, noise={0: 0.003, 1: 0.003}, seed=3, spread_deg=40.0, scale=4)
+    dflt, share = fused(pair, FuseConfig())
+    _, paper_share = fused(pair, FuseConfig(eta=0.12, views=1))
+    assert share > 0.6 and paper_share < 0.6 * share, (share, paper_share)
+    assert np.percentile(surface_distance(dflt.xyz.astype(np.float64)), 95) < 0.02
+    # a full ring of 8 cameras, 45 degrees apart, each checked against two neighbours on either side
+    ring = analytic_inputs(n=8, noise={i: 0.003 for i in range(8)}, seed=4, spread_deg=315.0, neighbours=2, scale=4)
+    dflt, share = fused(ring, FuseConfig())
+    _, paper_share = fused(ring, FuseConfig(eta=0.12, views=3))
+    assert share > 0.6 and paper_share < 0.2 * share, (share, paper_share)
+    assert np.percentile(surface_distance(dflt.xyz.astype(np.float64)), 95) < 0.02
+
+
 def test_view_colour_reduced_jpeg_matches_network_image(tmp_path):
     """DTU's JPEGs are decoded at 1/4 size for 640x480 depth maps; colours equal the network image
     resized to the depth-map size (what a plain implementation would do) within JPEG/filter noise."""
