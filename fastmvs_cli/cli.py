@@ -98,29 +98,34 @@ PROB_OPT = typer.Option(None, "--prob", help="Photometric filter: drop pixels wi
                         show_default=str(_FUSE.prob))
 CHECK_VIEWS_OPT = typer.Option(None, "--check-views", help="Check the K best-scored views instead of each view's sources.",
                                show_default="the view's --num-src sources")
+REL_DEPTH_OPT = typer.Option(None, "--rel-depth", help="Geometric filter: a neighbour agrees when its depth at the "
+                             "point differs by less than this share (any baseline).", show_default=str(_FUSE.rel_depth))
+ETA_OPT = typer.Option(None, "--eta", help="Geometric filter, the paper's rule instead: max disparity discrepancy "
+                       "f*baseline*|1/D-1/D'| in pixels, --views counted absolutely (e.g. --eta 0.12 --views 3).",
+                       show_default="the --rel-depth rule")
+VIEWS_OPT = typer.Option(None, "--views", help="Geometric filter: agreeing neighbours needed per pixel (default rule: "
+                         "among the neighbours that see the point).", show_default=str(_FUSE.views))
 
 
 def fuse_config(eta: Optional[float], views: Optional[int], prob: Optional[float],
-                check_views: Optional[int]) -> FuseConfig:
+                check_views: Optional[int], rel_depth: Optional[float] = None) -> FuseConfig:
     """FuseConfig from the fusion options (None leaves the default)."""
-    return replace_some(FuseConfig(), eta=eta, views=views, prob=prob, check_views=check_views)
+    return replace_some(FuseConfig(), eta=eta, views=views, prob=prob, check_views=check_views, rel_depth=rel_depth)
 
 
-_fuse_config = fuse_config  # earlier names, used by the reconstruct command
-
-
-def _fd() -> FuseConfig:
-    """FuseConfig defaults (for help texts)."""
-    return _FUSE
+def rule_text(cfg: FuseConfig) -> str:
+    """The geometric filter in words, for summaries."""
+    if cfg.eta is not None:
+        return f"eta {cfg.eta} px, >= {cfg.views} views"
+    return f"depth within {100 * cfg.rel_depth:g} %, >= {cfg.views} views that see it"
 
 
 @app.command("fuse")
 def fuse_cmd(
     project: Path = PROJECT_ARG,
-    eta: Optional[float] = typer.Option(None, "--eta", help="Geometric filter: max disparity discrepancy in pixels.",
-                                        show_default=str(_FUSE.eta)),
-    views: Optional[int] = typer.Option(None, "--views", help="Geometric filter: consistent neighbours needed per pixel.",
-                                        show_default=str(_FUSE.views)),
+    rel_depth: Optional[float] = REL_DEPTH_OPT,
+    eta: Optional[float] = ETA_OPT,
+    views: Optional[int] = VIEWS_OPT,
     prob: Optional[float] = PROB_OPT,
     check_views: Optional[int] = CHECK_VIEWS_OPT,
     images: Optional[Path] = IMAGES_OPT,
@@ -138,7 +143,7 @@ def fuse_cmd(
     from fastmvs_cli.fusion import run_fuse
     from fastmvs_cli.scene import load_scene
 
-    cfg = fuse_config(eta, views, prob, check_views)
+    cfg = fuse_config(eta, views, prob, check_views, rel_depth)
     vcfg = replace_some(ViewConfig(), num_src=num_src)
     scene = load_scene(project, images=images, workspace=output, config=scene_config(max_size, upscale))
     res = run_fuse(scene, cfg, scene.workspace, device=device, view_config=vcfg)
@@ -151,8 +156,8 @@ def fuse_cmd(
             table.add_row(st.stem, f"{st.with_depth:,}", f"{st.photometric:,}", f"{st.geometric:,}", str(st.neighbours))
         console.print(table)
     console.print(f"{len(res.cloud_stats)} views: {t['with_depth']:,} pixels with depth; photometric filter "
-                  f"(conf >= {cfg.prob}) kept {t['photometric']:,}; geometric filter (eta {cfg.eta} px, "
-                  f">= {cfg.views} views) kept {t['geometric']:,}", highlight=False)
+                  f"(conf >= {cfg.prob}) kept {t['photometric']:,}; geometric filter ({rule_text(cfg)}) "
+                  f"kept {t['geometric']:,}", highlight=False)
     console.print(f"{t['geometric']:,} points in {res.seconds:.1f} s -> {res.path}", highlight=False)
     if colmap_workspace is not None:
         from fastmvs_cli.export import run_export
@@ -353,10 +358,11 @@ def reconstruct(
     depth_max: Optional[float] = DEPTH_MAX_OPT,
     depth_interval: Optional[float] = DEPTH_INTERVAL_OPT,
     upright: bool = UPRIGHT_OPT,
-    eta: Optional[float] = typer.Option(None, "--eta", help="Fusion: max disparity discrepancy in pixels.", show_default=str(_fd().eta)),
-    views: Optional[int] = typer.Option(None, "--views", help="Fusion: consistent neighbours needed per pixel.", show_default=str(_fd().views)),
-    prob: Optional[float] = typer.Option(None, "--prob", help="Fusion: drop pixels with confidence below this.", show_default=str(_fd().prob)),
-    check_views: Optional[int] = typer.Option(None, "--check-views", help="Fusion: check the K best-scored views."),
+    rel_depth: Optional[float] = REL_DEPTH_OPT,
+    eta: Optional[float] = ETA_OPT,
+    views: Optional[int] = VIEWS_OPT,
+    prob: Optional[float] = PROB_OPT,
+    check_views: Optional[int] = CHECK_VIEWS_OPT,
 ) -> None:
     """Everything: depth for every registered image (resumable), fusion into DIR/fused.ply, and a summary."""
     from rich.table import Table
@@ -370,7 +376,7 @@ def reconstruct(
             project, images, output, scene_config(max_size, upscale),
             view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright),
             replace_some(NetworkConfig(), device=device, precision=precision, weights=str(weights) if weights else None),
-            _fuse_config(eta, views, prob, check_views),
+            fuse_config(eta, views, prob, check_views, rel_depth),
             replace_some(ReconstructConfig(), overwrite=overwrite, save_stages=save_stages), progress=tell)
     table = Table(title=f"fastmvs reconstruct: {res.workspace}", title_justify="left")
     table.add_column("stage")

@@ -69,6 +69,11 @@ class ViewConfig:
     """Sources need at least this score (about one shared point seen at theta0): a view at the same
     position (theta = 0, e.g. templeSparseRing's first and eleventh) scores ~0 and adds nothing.
     Views scoring 0 are never chosen; if no view reaches min_score, any with a score > 0 are used."""
+    fill_min_overlap: float = 0.3
+    """Views short of ``num_src`` sources by shared points are filled by view geometry with views that
+    see at least this share of what they see (``views.geometric_scores``) ..."""
+    fill_angles: tuple[float, float] = (1.0, 60.0)
+    """... at triangulation angles (degrees) in this range."""
     upright: bool = True
     """Turn views a quarter at a time so that up (from a ring of cameras, see
     fastmvs_cli.orientation) is at the top of the image before the network; depth maps are turned
@@ -81,7 +86,16 @@ class ViewConfig:
     """Ring test: the mean |cos| between the optical axes and the ring's axis at most this (not a
     plane of cameras all facing along its normal, like a room's wall or a facade)."""
     ring_min_look: float = 0.05
-    """... and at least this: the cameras look down along the axis clearly enough to give up its sign."""
+    """... and at least this: the cameras look down along the axis clearly enough to give up its sign
+    (used only when the images' tops do not give it, see ring_min_top)."""
+    ring_min_top: float = 0.5
+    """Up's sign from the images themselves: when the mean cosine between the images' tops (camera -y)
+    and the ring's axis is at least this in size, they point to one side (upright photos) ..."""
+    ring_clear_look: float = 0.5
+    """... and where that side disagrees with the side the cameras look down from, the look wins only
+    when the cameras clearly look down (mean cosine with the axis at least this: 30 degrees), as an
+    object ring shot upside down; upright photos looking up less than that (castle-P30: 11 degrees)
+    are never turned."""
     ring_min_in_plane: float = 0.3
     """A view is turned only when up's component in its image plane is at least this long (up is a
     unit vector): a camera looking nearly along up has no reliable roll."""

@@ -424,6 +424,40 @@ def check_config(config: FuseConfig) -> None:
         raise FusionError(f"--check-views must be >= 1 (got {config.check_views})")
 
 
+def check_neighbour_counts(config: FuseConfig, neighbours: dict[str, Sequence[str]], what: str = "neighbours") -> None:
+    """Refuse settings that cannot give a single point, before any work: the paper's rule counts
+    ``views`` absolutely, so a view with fewer neighbours than that keeps nothing."""
+    if config.eta is None or config.views < 1 or not neighbours:
+        return
+    most = max(len(v) for v in neighbours.values())
+    short = [s for s, v in neighbours.items() if len(v) < config.views]
+    if most < config.views:
+        raise FusionError(f"--eta with --views {config.views} needs {config.views} {what} per view, but no view has more "
+                          f"than {most}; lower --views to {most}, raise --num-src (or --check-views), or leave out --eta "
+                          "(the default rule counts the neighbours that see each point)")
+    if short:
+        log.warning("%d of %d views have fewer than %d %s (e.g. %s), so the paper's rule (--eta) keeps nothing of them",
+                    len(short), len(neighbours), config.views, what, short[0])
+
+
+def warn_if_sparse(cloud: "FusedCloud", config: FuseConfig, share: float = 0.01) -> None:
+    """Warn when the geometric filter kept under ``share`` of the photometric survivors, naming the
+    filter and the views that kept least."""
+    t = cloud.totals()
+    if t["photometric"] == 0:
+        log.warning("the photometric filter (--prob %g) kept no pixel; lower --prob", config.prob)
+        return
+    if t["geometric"] >= share * t["photometric"]:
+        return
+    rule = (f"--eta {config.eta}, --views {config.views}" if config.eta is not None
+            else f"--rel-depth {config.rel_depth}, --views {config.views}")
+    worst = sorted((st for st in cloud.stats if st.photometric), key=lambda st: st.geometric / st.photometric)[:5]
+    names = ", ".join(f"{st.stem} ({100 * st.geometric / st.photometric:.2g} %, {st.neighbours} neighbours)" for st in worst)
+    log.warning("the geometric filter (%s) kept %.2g %% of the %d pixels that passed the photometric filter; "
+                "fewest in %s. Loosen it (a larger --rel-depth or --eta, fewer --views) or check those views' "
+                "depth maps", rule, 100 * t["geometric"] / t["photometric"], t["photometric"], names)
+
+
 @contextmanager
 def cpu_threads(n: int, device: torch.device):
     """Temporarily run torch's CPU ops on ``n`` threads (n <= 0 or a GPU device: unchanged)."""
@@ -480,6 +514,7 @@ def fuse_views(items: Sequence[FuseInput], config: FuseConfig = FuseConfig(),
     missing = [r for r in refs if r not in by_stem]
     if missing:
         raise FusionError(f"reference view {missing[0]!r} has no depth map input")
+    check_neighbour_counts(config, {s: [n for n in by_stem[s].neighbours if n != s] for s in refs})
     refs = cache_friendly_order(refs, {s: by_stem[s].neighbours for s in refs})
     max_nb = max((len(by_stem[s].neighbours) for s in refs), default=0)
     cache = _MapCache(by_stem, config.prob, dev, max(config.cache_maps, max_nb + 1))
@@ -640,9 +675,11 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
         if it.stem in used:
             check_depth_camera(read_cam_txt(it.camera), v, it.camera)
     cloud = fuse_views(items, config, device, refs=refs, progress=progress)
+    warn_if_sparse(cloud, config)
     if cloud.num_points == 0:
-        raise FusionError(f"no point passed the filters (prob={config.prob}, eta={config.eta}, "
-                          f"views={config.views}); try a larger --eta, fewer --views or a lower --prob")
+        rule = f"eta={config.eta}" if config.eta is not None else f"rel_depth={config.rel_depth}"
+        raise FusionError(f"no point passed the filters (prob={config.prob}, {rule}, views={config.views}); "
+                          f"try a larger --rel-depth or --eta, fewer --views or a lower --prob")
     out = write_ply(ws / "fused.ply", cloud)
     totals = cloud.totals()
     json_path = ws / "fused.json"
@@ -659,5 +696,5 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
 __all__ = [
     "FuseInput", "FusedCloud", "FuseResult", "ViewStats", "FusionError", "fuse_views", "run_fuse",
     "write_ply", "ply_header", "depth_normals", "neighbour_stems", "scene_inputs", "resolve_device",
-    "check_config", "PLY_PROPERTIES",
+    "check_config", "check_neighbour_counts", "warn_if_sparse", "PLY_PROPERTIES",
 ]

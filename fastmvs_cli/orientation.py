@@ -7,8 +7,13 @@ the depth maps turned back (exact: :func:`fastmvs_cli.geometry.quarter_turn` rol
 with the image), so nothing after the network sees the turn.
 
 Up is only estimated where the cameras say it clearly: a ring of cameras around an object (the
-centres lie in a plane and spread in two directions in it) gives the ring's axis; its sign is the
-one the cameras look down along (people photograph objects from above). Anything else (a walk
+centres lie in a plane and spread in two directions in it) gives the ring's axis. Its sign comes
+from two cues: the side most images' tops point to (``ViewConfig.ring_min_top``: photos taken
+upright) and the side the cameras look down from (people photograph objects from above). Where
+only one speaks (photos taken with the camera on its side: the look), it decides; where they
+disagree, upright photos of cameras looking level or slightly up (a courtyard or facade walk) are
+left upright, and only cameras that clearly look down (``ring_clear_look``) say the whole capture
+was taken upside down. Anything else (a walk
 along a facade: centres on a line; a room or a hemisphere: no thin plane; cameras looking along
 the axis) gives no estimate and the views stay as they are.
 
@@ -40,11 +45,18 @@ def scene_up(cam_from_world: np.ndarray, config: ViewConfig = ViewConfig()) -> n
     if s[0] <= 0 or s[1] < config.ring_spread * s[0] or s[2] > config.ring_flatness * s[1]:
         return None
     axis = vt[2]
-    look = np.swapaxes(T[:, :3, :3], -1, -2)[:, :, 2]  # [N, 3] optical axes in world
-    along = float(np.mean(look @ axis))
-    if abs(along) > config.ring_max_look or abs(along) < config.ring_min_look:
-        return None  # looking along the axis (a plane of cameras facing one way), or no sign
-    return -axis if along > 0 else axis
+    R = T[:, :3, :3]
+    tilt = float(np.mean(-R[:, 1, :] @ axis))  # mean cosine of the images' tops (camera -y) with the axis
+    along = float(np.mean(R[:, 2, :] @ axis))  # ... and of the optical axes
+    by_tops = (axis if tilt > 0 else -axis) if abs(tilt) >= config.ring_min_top else None
+    by_look = None
+    if config.ring_min_look <= abs(along) <= config.ring_max_look:
+        by_look = -axis if along > 0 else axis  # the side the cameras look down from
+    if by_tops is None or by_look is None or by_tops @ by_look > 0:
+        return by_tops if by_tops is not None else by_look
+    # the two disagree: upright photos looking up (a courtyard), or a capture upside down looking
+    # down; only cameras that clearly look down say the latter
+    return by_look if abs(along) >= config.ring_clear_look else by_tops
 
 
 def upright_quarters(cam_from_world: np.ndarray, up: np.ndarray | None, min_in_plane: float = 0.3) -> int:

@@ -129,12 +129,13 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
                     config: ReconstructConfig = ReconstructConfig(),
                     progress: Progress | None = None) -> ReconstructResult:
     """Run every stage on a COLMAP project; returns counts and seconds per stage."""
-    from fastmvs_cli.fusion import run_fuse
+    from fastmvs_cli.fusion import check_config, check_neighbour_counts, run_fuse
     from fastmvs_cli.scene import load_scene
     from fastmvs_cli.views import plan_views
     from fastmvs_cli.weights import load_model
 
     tell = progress or (lambda *a: None)
+    check_config(fuse_config)  # settings are refused before any work
     seconds: dict[str, float] = {}
     t = time.perf_counter()
     tell("scene", 0, 1, "reading the project")
@@ -145,6 +146,8 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
     t = time.perf_counter()
     plans = plan_views(scene, view_config)
     seconds["views"] = time.perf_counter() - t
+    if fuse_config.check_views is None:  # the sources are the neighbours fusion checks
+        check_neighbour_counts(fuse_config, {p.ref.name: p.sources for p in plans}, "sources (--num-src)")
     ws = Path(scene.workspace)
     _write_settings(ws, scene_config, view_config, network, fuse_config, config)
 

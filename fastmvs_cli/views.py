@@ -6,6 +6,8 @@ Source views (MVSNet's score): for views i, j and every sparse point p both obse
 Computed for all pairs at once over the (view, point) observations (numpy, chunked over points).
 A view's sources are its best-scored views with a score of at least ``min_score`` (about one
 point at the ideal angle; a view at the same position scores ~0); score 0 is never chosen.
+Where fewer than ``num_src`` views reach it (a thin sparse model), the rest are filled by
+:func:`geometric_scores` (the same score on points the view sees, not only shared ones).
 
 Depth range (the rule, with defaults from :class:`~fastmvs_cli.config.ViewConfig`):
 1. z of the sparse points the view observes (z > 0), sorted.
@@ -134,6 +136,59 @@ def view_scores(scene: Scene, config: ViewConfig = ViewConfig()) -> np.ndarray:
     return S
 
 
+def geometric_scores(scene: Scene, config: ViewConfig = ViewConfig(), grid: int = 8,
+                     max_points: int = 256) -> np.ndarray:
+    """View-geometry scores [V, V] in [0, 2) (row i: how well view j serves as a source of view i),
+    for views that share too few sparse points for the MVSNet score to rank them.
+
+    Measured on points that view i sees rather than on shared ones: a ``grid`` x ``grid`` of its
+    pixels back-projected at the median depth of its sparse points, plus up to ``max_points`` of its
+    observed points. A point counts for view j when it projects into j's image in front of it, at a
+    distance within 2x of view i's (resolution), with a triangulation angle in ``config.fill_angles``;
+    the score is the share of points that count (frustum overlap) plus their mean MVSNet angle weight
+    (so among equal overlaps the angle nearer theta0 wins). Not symmetric.
+    """
+    ck = ("geo_scores", grid, max_points, config.theta0, config.sigma_low, config.sigma_high, config.fill_angles)
+    if ck in scene._cache:
+        return scene._cache[ck]
+    V = len(scene.views)
+    T = np.stack([v.cam_from_world for v in scene.views])  # [V, 4, 4]
+    Ks = np.stack([v.camera.K for v in scene.views])  # [V, 3, 3]
+    size = np.array([[v.camera.width, v.camera.height] for v in scene.views], np.float64)  # [V, 2]
+    centres = np.stack([v.centre for v in scene.views])  # [V, 3]
+    G = np.zeros((V, V))
+    for i, v in enumerate(scene.views):
+        z = view_depths(scene, v)
+        if z.size == 0:
+            continue
+        idx = np.searchsorted(scene.point_ids, v.point3D_ids)
+        idx = idx[idx < len(scene.point_ids)]
+        own = scene.points_xyz[idx[:: max(1, len(idx) // max_points)]]
+        w, h = size[i]
+        u, vv = np.meshgrid((np.arange(grid) + 0.5) * w / grid, (np.arange(grid) + 0.5) * h / grid)
+        rays = np.linalg.inv(Ks[i]) @ np.stack([u.ravel(), vv.ravel(), np.ones(grid * grid)])  # [3, g*g], z = 1
+        pts = (T[i, :3, :3].T @ (rays * float(np.median(z)) - T[i, :3, 3:4])).T  # [g*g, 3] world
+        X = np.concatenate([pts, own])  # [P, 3]
+        xc = np.einsum("vab,pb->vpa", T[:, :3, :3], X) + T[:, None, :3, 3]  # [V, P, 3] in each camera
+        zc = xc[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.einsum("vab,vpb->vpa", Ks[:, :2, :], xc) / zc[..., None]  # [V, P, 2]
+        inside = (zc > 0) & (uv >= 0).all(-1) & (uv < size[:, None, :]).all(-1)
+        ra = centres[i][None] - X  # [P, 3]
+        rb = centres[:, None, :] - X[None]  # [V, P, 3]
+        cos = np.einsum("pk,vpk->vp", ra, rb)
+        theta = np.degrees(np.arctan2(np.linalg.norm(np.cross(ra[None], rb), axis=-1), cos))
+        ratio = np.linalg.norm(rb, axis=-1) / np.maximum(np.linalg.norm(ra, axis=-1), 1e-12)[None]  # [V, P]
+        ok = inside & (ratio >= 0.5) & (ratio <= 2.0) & (theta >= config.fill_angles[0]) & (theta <= config.fill_angles[1])
+        sigma = np.where(theta <= config.theta0, config.sigma_low, config.sigma_high)
+        wgt = np.exp(-((theta - config.theta0) ** 2) / (2.0 * sigma**2))
+        n_ok = ok.sum(1)
+        G[i] = n_ok / len(X) + (wgt * ok).sum(1) / np.maximum(n_ok, 1)
+        G[i, i] = 0.0
+    scene._cache[ck] = G
+    return G
+
+
 def select_sources(scene: Scene, ref: View, config: ViewConfig = ViewConfig(),
                    sources: list[str | int] | None = None) -> list[tuple[View, float]]:
     """The sources of ``ref``: explicit ones (in the given order) or the ``num_src`` best-scored (score > 0)."""
@@ -156,12 +211,28 @@ def select_sources(scene: Scene, ref: View, config: ViewConfig = ViewConfig(),
     if config.num_src < 1:
         raise ViewError(f"--num-src {config.num_src}: need at least one source view")
     order = [int(j) for j in np.argsort(-S[i], kind="stable") if j != i and S[i, j] > 0]
-    good = [j for j in order if S[i, j] >= config.min_score]
-    if not good and order:
-        log.warning("view %s: no source reaches the score %g; using views with smaller scores",
-                    ref.name, config.min_score)
-        good = order
-    return [(scene.views[j], float(S[i, j])) for j in good[: config.num_src]]
+    good = [j for j in order if S[i, j] >= config.min_score][: config.num_src]
+    if len(good) < config.num_src:
+        # few shared points (a thin sparse model): fill up by view geometry (else smaller scores);
+        # a view that shares no point with any other is not connected to them, and gets nothing
+        fill = []
+        if order:
+            G = geometric_scores(scene, config)
+            fill = [int(j) for j in np.argsort(-G[i], kind="stable")
+                    if j != i and G[i, j] >= config.fill_min_overlap and j not in good]
+        if not good and not fill and order:
+            log.warning("view %s: no source reaches the score %g; using views with smaller scores",
+                        ref.name, config.min_score)
+            fill = order
+        extra = fill[: config.num_src - len(good)]
+        if extra:
+            log.info("view %s: %d sources from shared points, %d more by view geometry (%s)", ref.name,
+                     len(good), len(extra), ", ".join(scene.views[j].name for j in extra))
+        good += extra
+    if len(good) < config.num_src:
+        log.warning("view %s: %d source views of the %d asked (no other view overlaps it)", ref.name,
+                    len(good), config.num_src)
+    return [(scene.views[j], float(S[i, j])) for j in good]
 
 
 # --- depth ranges --------------------------------------------------------------------------------
@@ -321,5 +392,5 @@ def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources
     return plans
 
 
-__all__ = ["DepthRange", "ViewPlan", "view_scores", "select_sources", "view_depths", "trim_tails",
+__all__ = ["DepthRange", "ViewPlan", "view_scores", "geometric_scores", "select_sources", "view_depths", "trim_tails",
            "robust_range", "depth_range", "plan_view", "plan_views"]

@@ -550,7 +550,8 @@ def test_paper_rule_and_default_rule_by_hand():
 
     assert kept(FuseConfig(eta=disc * 1.01, views=1)) == inside
     assert kept(FuseConfig(eta=disc * 0.99, views=1)) == 0
-    assert kept(FuseConfig(eta=disc * 1.01, views=2)) == 0  # the paper counts V absolutely: one neighbour only
+    with pytest.raises(FusionError, match="--views 2 needs 2 neighbours"):  # absolute V: one neighbour only
+        kept(FuseConfig(eta=disc * 1.01, views=2))
     assert kept(FuseConfig(rel_depth=0.051)) == inside  # V = 2 among the neighbours that see it: here 1
     assert kept(FuseConfig(rel_depth=0.049)) == 0
     # the point is the mean of the reference point and the neighbour's, on the neighbour's ray

@@ -47,7 +47,7 @@ def test_layouts_that_do_not_tell_up_are_left_alone():
         T = np.tile(np.eye(4), (len(centres), 1, 1))
         for k, (c, z) in enumerate(zip(centres, look)):
             z = z / np.linalg.norm(z)
-            x = np.cross([0.0, 0.0, 1.0], z) if abs(z[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+            x = np.cross(z, [0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([1.0, 0.0, 0.0])  # upright
             x /= np.linalg.norm(x)
             R = np.stack([x, np.cross(z, x), z])
             T[k, :3, :3], T[k, :3, 3] = R, -R @ c
@@ -60,6 +60,39 @@ def test_layouts_that_do_not_tell_up_are_left_alone():
     ring = np.stack([3 * np.cos(a), 3 * np.sin(a), np.full(12, 2.0)], 1)
     up = scene_up(cams(ring, [np.array([0.0, 0.0, 1.0]) - c for c in ring]))    # looking down at the origin
     assert up is not None and up @ np.array([0.0, 0.0, 1.0]) > 0.99
+
+
+def _ring_cams(elevation_deg: float, upright: bool, n: int = 12) -> np.ndarray:
+    """A ring of n cameras looking out (a courtyard walk) or in, tilted up by elevation_deg
+    (negative: down); image tops towards world +z when ``upright``, else upside down."""
+    T = np.tile(np.eye(4), (n, 1, 1))
+    for k, a in enumerate(np.linspace(0, 2 * np.pi, n, endpoint=False)):
+        c = np.array([5 * np.cos(a), 5 * np.sin(a), 0.0])
+        e = np.deg2rad(elevation_deg)
+        z = np.array([np.cos(a) * np.cos(e), np.sin(a) * np.cos(e), np.sin(e)])  # looking outwards
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)  # camera y (image down) towards world -z: tops up
+        R = np.stack([x, y, z]) if upright else np.stack([-x, -y, z])
+        T[k, :3, :3], T[k, :3, 3] = R, -R @ c
+    return T
+
+
+def test_an_upright_capture_is_never_turned_upside_down():
+    """Courtyard / facade walks shot upright with the cameras looking slightly up (castle-P30 about
+    11 degrees, entry-P10 3): up is where the image tops point, no view is turned. Only cameras that
+    clearly look down say a whole capture was taken upside down."""
+    z = np.array([0.0, 0.0, 1.0])
+    for elev in (3.0, 11.0, 25.0, -5.0, -40.0):
+        T = _ring_cams(elev, upright=True)
+        up = scene_up(T)
+        assert up is not None and up @ z > 0.99, elev
+        assert {upright_quarters(t, up) for t in T} == {0}, elev
+    # upside-down photos of cameras looking 40 degrees down: the look decides, every view gets a half turn
+    T = _ring_cams(-40.0, upright=False)
+    up = scene_up(T)
+    assert up is not None and up @ z > 0.99
+    assert {upright_quarters(t, up) for t in T} == {2}
 
 
 def test_a_camera_looking_nearly_along_up_is_not_turned():
