@@ -609,8 +609,26 @@ def train(
                   + (f" and {export}" if export else ""), highlight=False)
 
 
+def _click_exception_types() -> tuple[type, ...]:
+    """ClickException of the click that typer runs on (typer >= 0.20 carries its own copy,
+    typer._click) and of the separate click package when installed: usage errors are either."""
+    found = [c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException"]
+    try:
+        import click
+
+        found.append(click.exceptions.ClickException)
+    except ImportError:  # pragma: no cover (typer's own copy is enough)
+        pass
+    return tuple(dict.fromkeys(found))
+
+
 def main() -> None:
-    """Console-script entry point: run the app, turning user errors into one line and exit 2."""
+    """Console-script entry point: run the app, turning user errors into one line and exit 2.
+
+    Usage errors (unknown option or command, a bad or missing value, no arguments) are shown as
+    click shows them in standalone mode: the usage line, a hint and ``Error: ...``, exit code 2;
+    no arguments at all prints the help and exits 2 (click's no_args_is_help)."""
+    click_errors = _click_exception_types()
     try:
         rc = app(standalone_mode=False)  # a typer.Exit(code) comes back as its code here
         if isinstance(rc, int) and not isinstance(rc, bool) and rc:
@@ -626,13 +644,10 @@ def main() -> None:
     except KeyboardInterrupt:
         err_console.print("interrupted")
         sys.exit(130)
-    except Exception as exc:  # click usage errors and the like
-        import click
-
-        if isinstance(exc, click.exceptions.ClickException):
+    except click_errors as exc:  # usage errors: click's own message and exit code (2)
+        if exc.format_message().strip():  # typer's rich help (no arguments) was printed already
             exc.show()
-            sys.exit(exc.exit_code)
-        raise
+        sys.exit(exc.exit_code)
 
 
 if __name__ == "__main__":
