@@ -41,6 +41,7 @@ import numpy as np
 from fastmvs_cli.config import DEFAULT_WORKSPACE_NAME, SceneConfig
 from fastmvs_cli.errors import ProjectError, ViewError
 from fastmvs_cli.geometry import crop_intrinsics, scale_intrinsics
+from fastmvs_cli.images import check_image_files, image_size, imread
 
 log = logging.getLogger("fastmvs")
 
@@ -176,7 +177,7 @@ class Scene:
 
     def load_image(self, view: View) -> np.ndarray:
         """The view's image at network size: [H, W, 3] uint8 BGR, H, W = view.camera.height, width."""
-        img = cv2.imread(str(view.path), cv2.IMREAD_COLOR)
+        img = imread(view.path, cv2.IMREAD_COLOR)  # EXIF Orientation ignored, as COLMAP does
         if img is None:
             raise ProjectError(f"{view.path}: cannot read this image (missing, corrupt or not an image); replace it or remove it from the model")
         cam0 = view.image_camera
@@ -337,17 +338,16 @@ def _registered(rec) -> list:
     return [rec.images[i] for i in rec.reg_image_ids()]
 
 
-def _check_files(images_dir: Path, names: list[str], decode: bool = False) -> None:
+def _check_files(images_dir: Path, names: list[str], sizes: dict[str, tuple[int, int]] | None = None) -> None:
+    """Every registered image present; with ``sizes`` (name -> the model's (W, H)) also complete
+    and of that size (:func:`fastmvs_cli.images.check_image_files`)."""
     missing = [n for n in names if not (images_dir / n).is_file()]
     if missing:
         shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
         raise ProjectError(f"{images_dir}: {len(missing)} registered image(s) missing on disk: {shown}; "
                            "pass the right folder with --images")
-    if decode:
-        bad = [n for n in names if not readable(images_dir / n)]
-        if bad:
-            shown = ", ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
-            raise ProjectError(f"{images_dir}: cannot read image(s) {shown} (corrupt or not an image); replace them")
+    if sizes is not None:
+        check_image_files((images_dir / n, sizes.get(n)) for n in names)
 
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", ".jp2", ".pgm", ".ppm")
@@ -363,29 +363,21 @@ def image_files(folder: Path) -> list[str]:
 
 
 def readable(path: Path) -> bool:
-    """True when OpenCV can decode the image (JPEGs are decoded at 1/8 size: fast)."""
-    return cv2.imread(str(path), cv2.IMREAD_REDUCED_GRAYSCALE_8) is not None
+    """True when the image file is complete and readable (:func:`fastmvs_cli.images.image_size`)."""
+    from fastmvs_cli.images import ImageFileError
+
+    try:
+        image_size(path)
+    except ImageFileError:
+        return False
+    return True
 
 
 def verify_images(scene: Scene) -> None:
-    """Decode every view's image file (reduced) and check its size; ProjectError naming the bad ones."""
-    bad, wrong = [], []
-    for v in scene.views:
-        img = cv2.imread(str(v.path), cv2.IMREAD_REDUCED_GRAYSCALE_8)
-        if img is None:
-            bad.append(str(v.path))
-            continue
-        cam = v.image_camera
-        if cam is not None:
-            ew, eh = -(-cam.width // 8), -(-cam.height // 8)
-            if abs(img.shape[1] - ew) > 1 or abs(img.shape[0] - eh) > 1:
-                wrong.append(f"{v.path} ({img.shape[1] * 8}x{img.shape[0] * 8}?, model {cam.width}x{cam.height})")
-    if bad:
-        raise ProjectError(f"cannot read image(s) {', '.join(bad[:5])}{' and more' if len(bad) > 5 else ''} "
-                           "(corrupt or not an image); replace them")
-    if wrong:
-        raise ProjectError(f"image size differs from the model's camera: {', '.join(wrong[:3])}; "
-                           "use the images the model was made from")
+    """Check every view's image file before any work: complete (a truncated JPEG or PNG is
+    refused), readable, and of its camera's size (as stored: EXIF Orientation ignored, as in
+    COLMAP). Reads headers only, no pixels; ImageFileError (a ProjectError) naming the first bad file."""
+    check_image_files((v.path, v.image_camera.size if v.image_camera is not None else None) for v in scene.views)
 
 
 # --- undistortion --------------------------------------------------------------------------------
@@ -545,7 +537,9 @@ def load_scene(project: Path, images: Path | None = None, workspace: Path | None
             raise ProjectError(f"{model}: camera {cid} is {c.model.name}, which pycolmap cannot undistort to a pinhole "
                                "image; convert those images to a perspective camera first")
     need_undistort = any(k == "undistort" for k in kinds.values())
-    _check_files(images_dir, names, decode=need_undistort)
+    # pycolmap's undistorter reads the originals: check them first (a truncated one becomes a grey copy)
+    sizes = {im.name: (int(rec.cameras[im.camera_id].width), int(rec.cameras[im.camera_id].height)) for im in regs}
+    _check_files(images_dir, names, sizes if need_undistort else None)
 
     view_rec, view_images, undistorted, reused = rec, images_dir, False, False
     if need_undistort:

@@ -16,6 +16,7 @@ import numpy as np
 
 from fastmvs_cli.depth_io import stem_of
 from fastmvs_cli.errors import FastMVSError
+from fastmvs_cli.images import imread
 
 MASK_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -59,7 +60,7 @@ class MaskIndex:
 
 def read_mask(path: Path, shape: tuple[int, int] | None = None) -> np.ndarray:
     """A mask image -> bool [H, W] (non-zero = object); checks its size (H, W) when given."""
-    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    m = imread(path, cv2.IMREAD_UNCHANGED)  # as stored, like the images (COLMAP ignores EXIF orientation)
     if m is None:
         raise MaskError(f"{path}: mask image could not be read; replace or remove it")
     if m.ndim == 3:

@@ -36,6 +36,7 @@ import open3d as o3d
 from fastmvs_cli.config import SyntheticConfig
 from fastmvs_cli.depth_io import atomic_file, read_pfm, stem_of, write_pfm
 from fastmvs_cli.errors import FastMVSError
+from fastmvs_cli.images import imread
 from fastmvs_cli.synthetic.colmap_writer import SparsePoints, sample_points, write_model
 from fastmvs_cli.synthetic.render import Light, Renderer
 from fastmvs_cli.synthetic.scenes import KINDS, SceneLayout, build
@@ -101,7 +102,7 @@ class SyntheticScene:
 
     def image(self, key: str | int) -> np.ndarray:
         """The rendered photo [H, W, 3] uint8 BGR."""
-        return cv2.imread(str(self.images_dir / self.names[self.index(key)]), cv2.IMREAD_COLOR)
+        return imread(self.images_dir / self.names[self.index(key)], cv2.IMREAD_COLOR)
 
 
 def make_config(config: SyntheticConfig | None = None, **options) -> SyntheticConfig:

@@ -41,6 +41,7 @@ from torch.utils.data import Dataset, Sampler
 from fastmvs_cli import depth_io
 from fastmvs_cli.config import TrainConfig, ViewConfig
 from fastmvs_cli.errors import ProjectError
+from fastmvs_cli.images import imread
 from fastmvs_cli.geometry import camera_centre, crop_intrinsics, scale_intrinsics, turn_cameras, turn_image
 
 log = logging.getLogger("fastmvs")
@@ -261,7 +262,7 @@ def load_dtu_training(root: Path, config: TrainConfig = TrainConfig()) -> list[V
     first = next(iter(sorted(scans[0][0].glob("rect_*.png"))), None)
     if first is None:
         raise TrainDataError(f"{scans[0][0]}: no rect_*.png images")
-    img = cv2.imread(str(first), cv2.IMREAD_UNCHANGED)
+    img = imread(first, cv2.IMREAD_UNCHANGED)
     H, W = img.shape[:2]
     level = _intrinsics_level(cams[0].K, W)
     K = np.stack([scale_intrinsics(c.K, 1.0 / level) for c in cams])
@@ -493,7 +494,7 @@ class MVSTrainDataset(Dataset):
             depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
             mp = vs.mask_paths[ref] if vs.mask_paths else None
             if mp is not None and Path(mp).is_file():
-                mask = cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE)
+                mask = imread(mp, cv2.IMREAD_GRAYSCALE)
                 if mask is not None:
                     if mask.shape != depth.shape:
                         mask = cv2.resize(mask, (depth.shape[1], depth.shape[0]), interpolation=cv2.INTER_NEAREST)
@@ -520,7 +521,7 @@ class MVSTrainDataset(Dataset):
         imgs = []
         for v in views:
             p = vs.image_paths[v].format(light=light)
-            img = cv2.imread(p, cv2.IMREAD_COLOR)
+            img = imread(p, cv2.IMREAD_COLOR)  # EXIF Orientation ignored, as COLMAP does
             if img is None:
                 raise TrainDataError(f"{p}: image missing or unreadable")
             if img.shape[1] != W or img.shape[0] != H:
