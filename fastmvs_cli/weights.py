@@ -67,6 +67,25 @@ def map_official_state(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor
     return out
 
 
+#: How torch's weights-only unpickler names what it refused; the wording changes between
+#: versions ("Unsupported global: GLOBAL exec was not an allowed global", "Trying to load
+#: unsupported GLOBAL posix.system whose module posix is blocked", "Unsupported operand").
+_REFUSED = (re.compile(r"unsupported\s+global:?\s+(?:GLOBAL\s+)?([\w.]+)", re.I),
+            re.compile(r"GLOBAL\s+([\w.]+)\s+(?:was not an allowed|whose module)", re.I))
+
+
+def _refused_global(message: str) -> str | None:
+    """The global torch's weights-only loading refused ('' when it names none), or None when the
+    message is not such a refusal (the file is then corrupt rather than unsafe)."""
+    for pattern in _REFUSED:
+        found = pattern.search(message)
+        if found:
+            return found.group(1)
+    if "weights only load failed" in message.lower() or "weightsunpickler" in message.lower():
+        return ""
+    return None
+
+
 def _read_official(path: Path) -> dict[str, torch.Tensor]:
     try:
         with warnings.catch_warnings():
@@ -74,9 +93,10 @@ def _read_official(path: Path) -> dict[str, torch.Tensor]:
             obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         # weights_only refuses anything but tensors and plain containers (e.g. code via __reduce__)
-        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
-        if found:
-            raise WeightsError(f"{path}: refused: the file holds pickled code or objects ({found.group(1)}), "
+        found = _refused_global(str(exc))
+        if found is not None:
+            what = f" ({found})" if found else ""
+            raise WeightsError(f"{path}: refused: the file holds pickled code or objects{what}, "
                                "not just tensors; it was not run. Use a plain weights file") from None
         raise WeightsError(f"{path}: not a plain PyTorch checkpoint (corrupt, or a pickle that "
                            "weights-only loading cannot read); download it again") from None
