@@ -234,17 +234,41 @@ def _neighbour_depths(scene: Scene, view: View, config: ViewConfig) -> np.ndarra
     return z
 
 
-def depth_range(scene: Scene, view: View, config: ViewConfig = ViewConfig()) -> DepthRange:
-    """The depth hypotheses of a reference view (automatic range, then the user's overrides)."""
+def check_config(config: ViewConfig) -> None:
+    """Refuse view options that cannot work, before any work (one-line ViewError naming the option)."""
+    if config.num_src < 1:
+        raise ViewError(f"--num-src {config.num_src}: need at least one source view")
+    _check_depth_options(config)
+
+
+def _check_depth_options(config: ViewConfig) -> None:
     D = config.num_depth
     if D < 8 or D % 8:
         raise ViewError(f"--num-depth {D}: must be a positive multiple of 8 (e.g. 48 or 96)")
     dmin, dmax, step = config.depth_min, config.depth_max, config.depth_interval
-    if step is not None and step <= 0:
-        raise ViewError(f"--depth-interval {step}: must be positive")
+    for name, value in (("--depth-min", dmin), ("--depth-max", dmax), ("--depth-interval", step)):
+        if value is not None and not (np.isfinite(value) and value > 0):
+            raise ViewError(f"{name} {value:g}: must be a positive depth in scene units")
     if step is not None and dmin is not None and dmax is not None:
         raise ViewError("--depth-min, --depth-max and --depth-interval together over-determine the range with "
                         "--num-depth; give at most two of them")
+    if dmin is not None and dmax is not None and dmax <= dmin:
+        raise ViewError(f"--depth-max {dmax:g} is not above --depth-min {dmin:g}; swap or fix them")
+
+
+def need_two_views(scene: Scene) -> None:
+    """ViewError when the model has fewer than two registered images: MVS compares views."""
+    if len(scene.views) < 2:
+        only = f" ({scene.views[0].name})" if scene.views else ""
+        raise ViewError(f"{scene.model_path}: only one registered image{only}; multi-view stereo needs at least "
+                        "two overlapping images of the scene: add images and rerun COLMAP's mapper")
+
+
+def depth_range(scene: Scene, view: View, config: ViewConfig = ViewConfig()) -> DepthRange:
+    """The depth hypotheses of a reference view (automatic range, then the user's overrides)."""
+    _check_depth_options(config)
+    D = config.num_depth
+    dmin, dmax, step = config.depth_min, config.depth_max, config.depth_interval
     origin, npts = "fixed", 0
     need_auto = not ((dmin is not None and (dmax is not None or step is not None))
                      or (dmax is not None and step is not None))
@@ -297,6 +321,8 @@ def _scene_up(scene: Scene, config: ViewConfig) -> np.ndarray | None:
 def _plan(scene: Scene, ref: str | int | View, config: ViewConfig, sources: list[str | int] | None,
           allow_no_sources: bool, up: np.ndarray | None) -> ViewPlan:
     view = ref if isinstance(ref, View) else scene.view(ref)
+    if not allow_no_sources:
+        need_two_views(scene)
     src = select_sources(scene, view, config, sources)
     if not src and not allow_no_sources:
         raise ViewError(f"view {view.name} shares no sparse points with any other view, so it has no source "
@@ -321,5 +347,5 @@ def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources
     return plans
 
 
-__all__ = ["DepthRange", "ViewPlan", "view_scores", "select_sources", "view_depths", "trim_tails",
+__all__ = ["DepthRange", "ViewPlan", "check_config", "need_two_views", "view_scores", "select_sources", "view_depths", "trim_tails",
            "robust_range", "depth_range", "plan_view", "plan_views"]
