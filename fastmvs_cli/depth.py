@@ -116,7 +116,8 @@ def write_view_outputs(out_dir: Path, plan, outputs: dict[str, np.ndarray], save
     depth_io.write_pfm(p["depth"], depth)
     depth_io.write_pfm(p["conf"], conf)
     with depth_io.atomic_file(p["preview"]) as tmp:
-        cv2.imwrite(str(tmp), preview_image(depth, conf, cam.depth_min, cam.depth_max))
+        depth_io.check_written(cv2.imwrite(str(tmp), preview_image(depth, conf, cam.depth_min, cam.depth_max)),
+                               p["preview"], "preview PNG")
     if save_stages:
         stem = depth_io.stem_of(plan.ref.name)
         for key, suffix in STAGE_FILES.items():

@@ -8,7 +8,9 @@ subfolder separators replaced by ``__`` (so ``a/b.jpg`` -> ``a__b``).
 
 from __future__ import annotations
 
+import errno
 import os
+import shutil
 import tempfile
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -17,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fastmvs_cli.errors import DepthFileError
+from fastmvs_cli.errors import DepthFileError, FastMVSError
 
 
 def stem_of(image_name: str) -> str:
@@ -53,19 +55,48 @@ def atomic_file(final: Path):
     """Write ``final`` atomically: yields a temporary sibling path; on success it is renamed into
     place (:func:`commit`), on any error it is removed and ``final`` is left as it was."""
     final = Path(final)
-    tmp = atomic_path(final)
+    try:
+        tmp = atomic_path(final)
+    except OSError as exc:
+        raise _write_error(exc, final) from None
     try:
         yield tmp
         commit(tmp, final)
+    except OSError as exc:  # disk full, read-only, permissions: one line naming the file
+        raise _write_error(exc, final) from None
+    except FastMVSError as exc:  # a writer that reports failure without errno (OpenCV, open3d)
+        if _disk_full(final):
+            raise _write_error(OSError(errno.ENOSPC, "No space left on device"), final) from exc
+        raise
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _write_error(exc: OSError, path: Path):
+    from fastmvs_cli.workspace import os_error
+
+    return os_error(exc, path)
+
+
+def _disk_full(path: Path, below: int = 1 << 20) -> bool:
+    """True when the file system of ``path``'s folder has less than ``below`` bytes free."""
+    try:
+        return shutil.disk_usage(Path(path).parent).free < below
+    except OSError:
+        return False
+
+
+def check_written(ok: bool, path: Path, what: str) -> None:
+    """OpenCV's imwrite returns False instead of raising: name the file (inside atomic_file a full
+    disk then becomes "disk full")."""
+    if not ok:
+        raise DepthFileError(f"{path}: could not write the {what}; check the folder is writable")
 
 
 def write_pfm(path: Path, array: np.ndarray) -> None:
     """Write a float32 [H, W] map as PFM (OpenCV's writer: little-endian, bottom-up as the format says), atomically."""
     with atomic_file(path) as tmp:
-        if not cv2.imwrite(str(tmp), np.ascontiguousarray(array, dtype=np.float32)):
-            raise DepthFileError(f"{path}: could not write the PFM file; check the folder is writable")
+        check_written(cv2.imwrite(str(tmp), np.ascontiguousarray(array, dtype=np.float32)), Path(path), "PFM file")
 
 
 def read_pfm(path: Path) -> np.ndarray:
