@@ -135,13 +135,18 @@ def fuse_cmd(
     """Fuse the depth maps of DIR/depth/ into DIR/fused.ply (photometric + geometric filter).
 
     Use the --max-size/--upscale/--num-src the depth maps were made with."""
-    from fastmvs_cli.fusion import run_fuse
-    from fastmvs_cli.scene import load_scene
+    from fastmvs_cli.fusion import check_config, run_fuse
+    from fastmvs_cli.scene import load_scene, verify_images, workspace_of
+    from fastmvs_cli.workspace import session as workspace_session
 
     cfg = fuse_config(eta, views, prob, check_views)
+    check_config(cfg)
     vcfg = replace_some(ViewConfig(), num_src=num_src)
-    scene = load_scene(project, images=images, workspace=output, config=scene_config(max_size, upscale))
-    res = run_fuse(scene, cfg, scene.workspace, device=device, view_config=vcfg)
+    ws = workspace_of(project, images, output)
+    with workspace_session(ws):
+        scene = load_scene(project, images=images, workspace=ws, config=scene_config(max_size, upscale))
+        verify_images(scene)
+        res = run_fuse(scene, cfg, scene.workspace, device=device, view_config=vcfg)
     t = res.totals
     if per_view:
         from rich.table import Table
@@ -196,9 +201,15 @@ class _UserErrorGroup(typer.core.TyperGroup):
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
-        except FastMVSError as exc:
+        except (FastMVSError, OSError) as exc:
             from rich.markup import escape
 
+            if not isinstance(exc, FastMVSError):
+                from fastmvs_cli.workspace import WRITE_ERRNOS, os_error
+
+                if exc.errno not in WRITE_ERRNOS:
+                    raise
+                exc = os_error(exc)  # disk full, read-only: one line even where no library code caught it
             err_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
             raise typer.Exit(exc.exit_code) from None
 
@@ -294,18 +305,27 @@ def depth(
 
     from fastmvs_cli.depth import run_depth
     from fastmvs_cli.devices import precision_name
-    from fastmvs_cli.scene import load_scene
+    from fastmvs_cli.scene import check_config as check_scene
+    from fastmvs_cli.scene import load_scene, verify_images, workspace_of
+    from fastmvs_cli.views import check_config as check_views
     from fastmvs_cli.views import plan_view
+    from fastmvs_cli.workspace import session as workspace_session
 
     t0 = time.perf_counter()
-    scene = load_scene(project, images=images, workspace=output, config=scene_config(max_size, upscale))
-    if scene.undistorted:
-        err_console.print(f"[yellow]note:[/] non-pinhole cameras: using the images undistorted by pycolmap in "
-                          f"{scene.workspace / 'undistorted'}", highlight=False, soft_wrap=True)
-    plan = plan_view(scene, view, view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright),
-                     sources=view_keys(sources))
+    scfg = scene_config(max_size, upscale)
+    vcfg = view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright)
+    check_scene(scfg)
+    check_views(vcfg)                                   # every option and the weights before any work
+    ws = workspace_of(project, images, output)
     model, settings, dev = load_network(weights, device, precision)
-    res = run_depth(scene, plan, model, scene.workspace, dev, save_stages=save_stages)
+    with workspace_session(ws):
+        scene = load_scene(project, images=images, workspace=ws, config=scfg)
+        if scene.undistorted:
+            err_console.print(f"[yellow]note:[/] non-pinhole cameras: using the images undistorted by pycolmap in "
+                              f"{scene.workspace / 'undistorted'}", highlight=False, soft_wrap=True)
+        verify_images(scene)                            # every image, not only this view's
+        plan = plan_view(scene, view, vcfg, sources=view_keys(sources))
+        res = run_depth(scene, plan, model, scene.workspace, dev, save_stages=save_stages)
     r = plan.depth
     console.print(f"view {plan.ref.name} (id {plan.ref.image_id}), sources "
                   f"{', '.join(v.name for v, _ in plan.sources)}; depth {r.depth_min:.4g}..{r.depth_max:.4g} "

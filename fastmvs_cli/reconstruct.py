@@ -78,37 +78,76 @@ def feature_cache_order(plans: list, capacity: int) -> list:
     return order
 
 
+def check_options(scene_config: SceneConfig, view_config: ViewConfig, network: NetworkConfig,
+                  fuse_config: FuseConfig):
+    """Refuse any option that cannot work before the first thing is computed (a bad --eta must not
+    wait for every depth map). -> the torch device of ``network.device``."""
+    from fastmvs_cli import fusion, scene, views
+    from fastmvs_cli.devices import resolve_precision
+
+    scene.check_config(scene_config)
+    views.check_config(view_config)
+    fusion.check_config(fuse_config)
+    device = resolve_device(network.device)
+    resolve_precision(network.precision, device)
+    return device
+
+
 def run_reconstruct(project: Path, images: Path | None = None, workspace: Path | None = None,
                     scene_config: SceneConfig = SceneConfig(), view_config: ViewConfig = ViewConfig(),
                     network: NetworkConfig = NetworkConfig(), fuse_config: FuseConfig = FuseConfig(),
                     config: ReconstructConfig = ReconstructConfig(),
                     progress: Progress | None = None) -> ReconstructResult:
-    """Run every stage on a COLMAP project; returns counts and seconds per stage."""
-    from fastmvs_cli.fusion import run_fuse
-    from fastmvs_cli.scene import load_scene
-    from fastmvs_cli.views import plan_views
+    """Run every stage on a COLMAP project; returns counts and seconds per stage.
+
+    Before any work: every option, the project, the workspace (a writable folder, locked for this
+    run: a second run on it is refused) and every image file (complete, of its camera's size) are
+    checked, and the temporary files of a killed earlier run are removed. settings.json is
+    written with the results, so it always describes the fused.ply beside it."""
+    from fastmvs_cli import workspace as wspace
+    from fastmvs_cli.scene import workspace_of
     from fastmvs_cli.weights import load_model
+
+    device = check_options(scene_config, view_config, network, fuse_config)
+    ws = workspace_of(project, images, workspace)
+    t = time.perf_counter()
+    # The model is loaded even when every view may be done: which weights and precision made a
+    # depth map is part of its made_with file, and a view made otherwise is redone.
+    model, _ = load_model(network.weights, device, precision=network.precision)
+    t_model = time.perf_counter() - t
+    with wspace.session(ws):
+        return _reconstruct(project, images, ws, scene_config, view_config, network, fuse_config, config,
+                            progress, model, device, t_model)
+
+
+def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_config: SceneConfig,
+                 view_config: ViewConfig, network: NetworkConfig, fuse_config: FuseConfig, config: ReconstructConfig,
+                 progress: Progress | None, model, device, model_seconds: float) -> ReconstructResult:
+    from fastmvs_cli.errors import ViewError
+    from fastmvs_cli.fusion import run_fuse
+    from fastmvs_cli.scene import load_scene, verify_images
+    from fastmvs_cli.views import need_two_views, plan_views
 
     tell = progress or (lambda *a: None)
     seconds: dict[str, float] = {}
     t = time.perf_counter()
     tell("scene", 0, 1, "reading the project")
     scene = load_scene(project, images=images, workspace=workspace, config=scene_config)
+    need_two_views(scene)
+    verify_images(scene)  # every image complete and of its camera's size, before the first view
     seconds["scene"] = time.perf_counter() - t
     tell("scene", 1, 1, f"{len(scene.views)} views")
 
     t = time.perf_counter()
     plans = plan_views(scene, view_config)
+    if not plans:
+        raise ViewError(f"{scene.model_path}: no registered image shares sparse points with another, so no view "
+                        "has source views; check the COLMAP model (its points and their tracks)")
     seconds["views"] = time.perf_counter() - t
     ws = Path(scene.workspace)
-    _write_settings(ws, scene_config, view_config, network, fuse_config, config)
 
     out_dir = ws / "depth"
-    t = time.perf_counter()
-    device = resolve_device(network.device)
-    # The model is loaded even when every view may be done: which weights and precision made a
-    # depth map is part of its made_with file, and a view made otherwise is redone.
-    model, _ = load_model(network.weights, device, precision=network.precision)
+    t = time.perf_counter() - model_seconds
     where = f"{device}, {precision_name(model.precision)}"
     todo, skipped, redone = [], 0, 0     # redone: valid files, but made with other settings
     for p in plans:
@@ -159,6 +198,7 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
     res = ReconstructResult(ws, fused.path, len(plans), len(todo), skipped, int(fused.totals["geometric"]),
                             seconds, per_view, where, fused.totals,
                             (cache.hits, cache.misses) if cache else (0, 0), scene.undistorted)
+    _write_settings(ws, scene_config, view_config, network, fuse_config, config)  # with the results
     _write_summary(ws, res)
     return res
 

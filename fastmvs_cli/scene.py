@@ -508,10 +508,27 @@ def _inside(path: Path, folder: Path) -> bool:
         return False
 
 
+def check_config(config: SceneConfig) -> None:
+    """Refuse scene options that cannot work, before any work."""
+    if config.max_size < config.multiple:
+        raise ProjectError(f"--max-size {config.max_size} is below {config.multiple}; the network needs at least {config.multiple} px")
+
+
+def workspace_of(project: Path, images: Path | None = None, workspace: Path | None = None) -> Path:
+    """The workspace a run on ``project`` writes (``--output`` or PROJECT/fastmvs), checked without
+    writing anything: the project has a model and images, and the workspace is not inside images/."""
+    _, images_dir = locate_model(Path(project), images)
+    ws = Path(workspace) if workspace is not None else default_workspace(Path(project))
+    if _inside(ws, images_dir):
+        raise ProjectError(f"workspace {ws} is inside the image folder {images_dir}; pass another --output DIR")
+    return ws
+
+
 def load_scene(project: Path, images: Path | None = None, workspace: Path | None = None,
                config: SceneConfig = SceneConfig()) -> Scene:
     """Read a COLMAP project into network-ready views (undistorting into the workspace if needed)."""
     project = Path(project)
+    check_config(config)
     model, images_dir = locate_model(project, images)
     workspace = Path(workspace) if workspace is not None else default_workspace(project)
     if _inside(workspace, images_dir):
@@ -591,4 +608,5 @@ def load_scene(project: Path, images: Path | None = None, workspace: Path | None
 __all__ = [
     "PinholeCamera", "CameraInfo", "View", "Scene", "Fit", "load_scene", "locate_model", "network_fit",
     "network_camera", "fit_image", "verify_images", "undistort", "camera_kind", "default_workspace", "check_writable",
+    "check_config", "workspace_of",
 ]
