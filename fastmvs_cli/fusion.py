@@ -47,6 +47,7 @@ from fastmvs_cli import geometry
 from fastmvs_cli.config import FuseConfig, ViewConfig, to_dict
 from fastmvs_cli.depth_io import DepthCamera, atomic_file, read_cam_txt, read_pfm, stem_of
 from fastmvs_cli.errors import DepthFileError, FastMVSError
+from fastmvs_cli.images import imread
 
 log = logging.getLogger("fastmvs")
 
@@ -255,7 +256,7 @@ class ViewColour:
         r = 1
         if Path(v.path).suffix.lower() in (".jpg", ".jpeg"):
             r = next((k for k in (8, 4, 2) if sx * fx * k <= 1.0 and sy * fy * k <= 1.0), 1)
-        img = cv2.imread(str(v.path), self._REDUCED.get(r, cv2.IMREAD_COLOR))
+        img = imread(v.path, self._REDUCED.get(r, cv2.IMREAD_COLOR))
         if img is None:
             raise FusionError(f"{v.path}: cannot read the image of view {v.name}; replace it or remove it from the model")
         W0 = v.image_camera.width if v.image_camera is not None else img.shape[1] * r
@@ -275,7 +276,7 @@ def _load_colour(src: ImageSource, h: int, w: int, stem: str) -> np.ndarray:
     if callable(src):
         img = src(h, w) if getattr(src, "sized", False) else src()
     elif isinstance(src, (str, Path)):
-        img = cv2.imread(str(src), cv2.IMREAD_COLOR)
+        img = imread(src, cv2.IMREAD_COLOR)
         if img is None:
             raise FusionError(f"{src}: cannot read the image of view {stem}; check the file")
     else:
