@@ -220,10 +220,10 @@ def select_sources(scene: Scene, ref: View, config: ViewConfig = ViewConfig(),
             G = geometric_scores(scene, config)
             fill = [int(j) for j in np.argsort(-G[i], kind="stable")
                     if j != i and G[i, j] >= config.fill_min_overlap and j not in good]
-        if not good and not fill and order:
+        if not good and order:
             log.warning("view %s: no source reaches the score %g; using views with smaller scores",
                         ref.name, config.min_score)
-            fill = order
+            fill += [j for j in order if j not in fill]
         extra = fill[: config.num_src - len(good)]
         if extra:
             log.info("view %s: %d sources from shared points, %d more by view geometry (%s)", ref.name,
