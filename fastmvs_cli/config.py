@@ -167,7 +167,7 @@ class NetworkTuning:
 class FuseConfig:
     """Depth-map fusion (photometric and geometric filters of the paper)."""
 
-    prob: float = 0.2
+    prob: float = 0.1
     """Photometric filter: drop pixels whose confidence is below this."""
     rel_depth: float = 0.01
     """Geometric filter (default rule): a neighbour is consistent when its depth at the projection of
