@@ -253,10 +253,13 @@ def info(
         scene, report = run_info(project, images, output, scene_config(max_size, upscale),
                                  view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright),
                                  views=keys, sources=src)
-    if scene.undistorted:
-        what = "reused the undistorted images in" if scene.undistort_reused else "undistorted the images with pycolmap into"
-        err_console.print(f"[yellow]note:[/] the model's cameras are not pinhole: {what} {scene.workspace / 'undistorted'}",
+    if scene.undistort_pending:
+        err_console.print("[yellow]note:[/] the model's cameras are not pinhole: shown as pycolmap will undistort them "
+                          f"(depth/reconstruct write the images into {scene.workspace / 'undistorted'})",
                           highlight=False, soft_wrap=True)
+    elif scene.undistorted:
+        err_console.print(f"[yellow]note:[/] the model's cameras are not pinhole: reused the undistorted images in "
+                          f"{scene.workspace / 'undistorted'}", highlight=False, soft_wrap=True)
     for r in render(report):
         console.print(r)
     if json_file is not None:

@@ -2,7 +2,7 @@
 
 The JSON report (``views`` is the part scripts rely on)::
 
-    {"project": ..., "model": ..., "images": ..., "workspace": ..., "undistorted": false,
+    {"project": ..., "model": ..., "images": ..., "workspace": ..., "undistorted": false, "undistort_pending": false,
      "cameras": [{"camera_id": 1, "model": "SIMPLE_RADIAL", "width": ..., "height": ..., "params": [...]}],
      "num_images": 49, "num_registered": 49, "unregistered": [],
      "points": {"count": 9335, "mean_track_length": 6.4, "mean_reprojection_error": 0.54},
@@ -13,7 +13,9 @@ The JSON report (``views`` is the part scripts rely on)::
                 "depth_origin": "points", "num_points": 1031, "camera_id": 1, "path": "..."}, ...],
      "scene_config": {...}, "view_config": {...}}
 
-``camera`` is the network-ready camera (after undistortion, resizing and cropping).
+``camera`` is the network-ready camera (after undistortion, resizing and cropping). Info writes
+nothing into the project: for distorted cameras it computes the cameras pycolmap's undistortion
+will give (``undistort_pending``: the images are not written yet; ``path`` is where they will be).
 """
 
 from __future__ import annotations
@@ -68,6 +70,7 @@ def scene_report(scene: Scene, plans: list[ViewPlan], view_config: ViewConfig = 
         "images": str(scene.images_dir),
         "workspace": str(scene.workspace),
         "undistorted": bool(scene.undistorted),
+        "undistort_pending": bool(scene.undistort_pending),
         "cameras": [{"camera_id": c.camera_id, "model": c.model, "width": c.width, "height": c.height,
                      "params": [float(p) for p in c.params]} for c in sorted(scene.cameras.values(), key=lambda c: c.camera_id)],
         "num_images": len(scene.views) + len(scene.unregistered),
@@ -88,8 +91,10 @@ def run_info(project: Path, images: Path | None = None, workspace: Path | None =
              scene_config: SceneConfig = SceneConfig(), view_config: ViewConfig = ViewConfig(),
              views: list[str] | None = None, sources: list[str] | None = None,
              check_images: bool = True) -> tuple[Scene, dict]:
-    """Read the project, plan its views (or only ``views``) and build the report."""
-    scene = load_scene(project, images, workspace, scene_config)
+    """Read the project, plan its views (or only ``views``) and build the report. Writes nothing:
+    distorted cameras get the pinhole cameras pycolmap's undistortion will give them (the images are
+    undistorted by ``depth`` / ``reconstruct``, or reused from an earlier run)."""
+    scene = load_scene(project, images, workspace, scene_config, write=False)
     if check_images:
         verify_images(scene)
     if views:
@@ -120,7 +125,10 @@ def render(report: dict) -> list:
     summary.add_row("points", f"{pts['count']}  (mean track {pts['mean_track_length']:.2f}, "
                               f"reprojection error {pts['mean_reprojection_error']:.3f} px)")
     summary.add_row("workspace", report["workspace"])
-    if report["undistorted"]:
+    if report.get("undistort_pending"):
+        summary.add_row("undistorted", "cameras as pycolmap's undistortion makes them; the images are undistorted "
+                                       "into the workspace by depth/reconstruct (info writes nothing)")
+    elif report["undistorted"]:
         summary.add_row("undistorted", "yes: images undistorted by pycolmap into the workspace")
     if report["unregistered"]:
         names = report["unregistered"]

@@ -138,6 +138,7 @@ class Scene:
     points_error: np.ndarray | None = None  # [N] float64 reprojection error (px)
     track_length: np.ndarray | None = None  # [N] int64
     undistort_reused: bool = False  # the undistorted images of an earlier run were reused
+    undistort_pending: bool = False  # load_scene(write=False): undistorted cameras computed, images not written yet
     config: SceneConfig = field(default_factory=SceneConfig)
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
@@ -376,7 +377,12 @@ def readable(path: Path) -> bool:
 def verify_images(scene: Scene) -> None:
     """Check every view's image file before any work: complete (a truncated JPEG or PNG is
     refused), readable, and of its camera's size (as stored: EXIF Orientation ignored, as in
-    COLMAP). Reads headers only, no pixels; ImageFileError (a ProjectError) naming the first bad file."""
+    COLMAP). Reads headers only, no pixels; ImageFileError (a ProjectError) naming the first bad file.
+    While the undistortion is pending (``load_scene(write=False)``), the originals are checked instead."""
+    if scene.undistort_pending:
+        check_image_files((scene.images_dir / v.name, (scene.cameras[v.camera_id].width, scene.cameras[v.camera_id].height))
+                          for v in scene.views)
+        return
     check_image_files((v.path, v.image_camera.size if v.image_camera is not None else None) for v in scene.views)
 
 
@@ -524,9 +530,36 @@ def workspace_of(project: Path, images: Path | None = None, workspace: Path | No
     return ws
 
 
+def undistorted_cameras(rec, camera_ids) -> dict[int, object]:
+    """The PINHOLE cameras pycolmap's undistorter makes of the given cameras of ``rec``, without
+    touching an image (``pycolmap.undistort_camera`` with the options ``undistort_images`` uses)."""
+    import pycolmap
+
+    opts = pycolmap.UndistortCameraOptions()
+    return {cid: pycolmap.undistort_camera(opts, rec.cameras[cid]) for cid in camera_ids}
+
+
+def undistort_points(camera, pinhole, uv: np.ndarray) -> np.ndarray:
+    """2D points of ``camera`` moved into its undistorted ``pinhole`` camera, as pycolmap's
+    undistorter moves a model's 2D points. uv: [P, 2] -> [P, 2] (pixels, +0.5 convention)."""
+    if len(uv) == 0:
+        return uv.reshape(0, 2)
+    xy = np.asarray(camera.cam_from_img(np.ascontiguousarray(uv, dtype=np.float64)), dtype=np.float64)  # [P, 2]
+    fx, fy, cx, cy = (float(p) for p in pinhole.params[:4])
+    return np.stack([fx * xy[:, 0] + cx, fy * xy[:, 1] + cy], axis=1)
+
+
 def load_scene(project: Path, images: Path | None = None, workspace: Path | None = None,
-               config: SceneConfig = SceneConfig()) -> Scene:
-    """Read a COLMAP project into network-ready views (undistorting into the workspace if needed)."""
+               config: SceneConfig = SceneConfig(), write: bool = True) -> Scene:
+    """Read a COLMAP project into network-ready views (undistorting into the workspace if needed).
+
+    write=False (``fastmvs info``): nothing is written. Distorted cameras then get the pinhole
+    cameras and 2D points pycolmap's undistorter would give them (:func:`undistorted_cameras`), the
+    images of an earlier undistortion are reused when they are still valid, and otherwise the views'
+    ``path`` names where the undistorted images will be (``Scene.undistort_pending``).
+    """
+    from fastmvs_cli import model_arrays
+
     project = Path(project)
     check_config(config)
     model, images_dir = locate_model(project, images)
@@ -558,29 +591,26 @@ def load_scene(project: Path, images: Path | None = None, workspace: Path | None
     sizes = {im.name: (int(rec.cameras[im.camera_id].width), int(rec.cameras[im.camera_id].height)) for im in regs}
     _check_files(images_dir, names, sizes if need_undistort else None)
 
-    view_rec, view_images, undistorted, reused = rec, images_dir, False, False
+    view_rec, view_model, view_images, undistorted, reused, pending = rec, model, images_dir, False, False, False
     if need_undistort:
-        und_model, view_images, reused = undistort(model, images_dir, workspace, names)
-        view_rec = _read_reconstruction(und_model)
         undistorted = True
-        if reused:
-            log.info("reusing the undistorted images in %s", view_images)
+        out = workspace / UNDISTORTED_DIR
+        if write or _previous_undistortion(out, _fingerprint(model, images_dir, names), names):
+            view_model, view_images, reused = undistort(model, images_dir, workspace, names)
+            view_rec = _read_reconstruction(view_model)
+            if reused:
+                log.info("reusing the undistorted images in %s", view_images)
+        else:  # the cameras and 2D points the undistorter will give, nothing written
+            view_images, pending = out / "images", True
 
-    # points
-    pids = np.fromiter(view_rec.point3D_ids(), dtype=np.int64) if hasattr(view_rec, "point3D_ids") else None
-    if pids is None:
-        pids = np.fromiter(view_rec.points3D.keys(), dtype=np.int64)
-    pids = np.sort(pids)
-    pts = view_rec.points3D
-    xyz = np.array([pts[int(i)].xyz for i in pids], dtype=np.float64).reshape(-1, 3)
-    rgb = np.array([pts[int(i)].color for i in pids], dtype=np.uint8).reshape(-1, 3)
-    err = np.array([pts[int(i)].error for i in pids], dtype=np.float64)
-    tlen = np.array([pts[int(i)].track.length() for i in pids], dtype=np.int64)
+    pids, xyz, rgb, err, tlen = model_arrays.points(view_rec)
+    observations = model_arrays.observations(view_rec, view_model)
+    pinholes = undistorted_cameras(rec, used_cams) if pending else {}
 
     views: list[View] = []
     fits: dict[tuple[int, int], Fit] = {}
     for im in sorted(_registered(view_rec), key=lambda im: im.name):
-        cam = view_rec.cameras[im.camera_id]
+        cam = pinholes.get(im.camera_id) or view_rec.cameras[im.camera_id]
         cam0 = pinhole_of(cam)
         key = (cam0.width, cam0.height)
         if key not in fits:
@@ -588,11 +618,11 @@ def load_scene(project: Path, images: Path | None = None, workspace: Path | None
         fit = fits[key]
         T = np.eye(4)
         T[:3, :4] = im.cam_from_world().matrix()
-        obs = im.get_observation_points2D()
-        ids = np.fromiter((p.point3D_id for p in obs), dtype=np.int64, count=len(obs))
-        uv = np.array([p.xy for p in obs], dtype=np.float64).reshape(-1, 2)
+        ids, uv = observations[int(im.image_id)]
         ok = np.isin(ids, pids)
         ids, uv = ids[ok], uv[ok]
+        if pending:
+            uv = undistort_points(rec.cameras[im.camera_id], cam, uv)
         uv = uv * np.array(fit.scale) - np.array(fit.crop, dtype=np.float64)
         views.append(View(
             image_id=int(im.image_id), name=im.name, path=view_images / im.name,
@@ -602,11 +632,11 @@ def load_scene(project: Path, images: Path | None = None, workspace: Path | None
     return Scene(project=project, workspace=workspace, views=views, point_ids=pids, points_xyz=xyz,
                  undistorted=undistorted, model_path=model, images_dir=images_dir, cameras=cameras,
                  unregistered=unregistered, points_rgb=rgb, points_error=err, track_length=tlen,
-                 undistort_reused=reused, config=config)
+                 undistort_reused=reused, undistort_pending=pending, config=config)
 
 
 __all__ = [
     "PinholeCamera", "CameraInfo", "View", "Scene", "Fit", "load_scene", "locate_model", "network_fit",
     "network_camera", "fit_image", "verify_images", "undistort", "camera_kind", "default_workspace", "check_writable",
-    "check_config", "workspace_of",
+    "check_config", "workspace_of", "undistorted_cameras", "undistort_points",
 ]

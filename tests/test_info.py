@@ -78,14 +78,52 @@ def test_info_in_current_folder_with_view_and_overrides(tmp_path, monkeypatch):
     assert "multiple of 8" in one_error_line(res)
 
 
-def test_info_tells_about_undistortion(tmp_path):
-    cam = CameraSpec("SIMPLE_RADIAL", 320, 240, [300.0, 160.0, 120.0, -0.08])
-    ring_project(tmp_path / "p", n_views=4, camera=cam)
-    res = runner.invoke(app, ["info", str(tmp_path / "p"), "--output", str(tmp_path / "ws")])
+def _tree(folder: Path) -> dict[str, tuple[int, int, bytes]]:
+    """Every file under a folder: relative path -> (size, mtime_ns, contents)."""
+    return {p.relative_to(folder).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns, p.read_bytes())
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("camera", [CameraSpec("SIMPLE_RADIAL", 320, 240, [300.0, 160.0, 120.0, -0.08]),
+                                    CameraSpec("OPENCV", 330, 250, [280.0, 285.0, 161.0, 119.0, -0.12, 0.03, 0.001, -0.002])])
+def test_info_writes_nothing_and_shows_what_reconstruct_uses(tmp_path, camera):
+    """Issue 16.5: info on a distorted project leaves it byte for byte unchanged (no new files), and
+    its cameras (sizes, K) and keypoints are those of the undistorted images depth/reconstruct use."""
+    ring_project(tmp_path / "p", n_views=4, camera=camera)
+    before = _tree(tmp_path / "p")
+    res = runner.invoke(app, ["info", str(tmp_path / "p"), "--json", str(tmp_path / "r.json")])
     assert res.exit_code == 0, res.output
-    assert "undistorted the images" in res.output
-    res = runner.invoke(app, ["info", str(tmp_path / "p"), "--output", str(tmp_path / "ws")])
-    assert res.exit_code == 0 and "reused the undistorted images" in res.output
+    assert "pycolmap will undistort" in res.output
+    assert _tree(tmp_path / "p") == before
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["undistorted"] and rep["undistort_pending"]
+    # what reconstruct uses: the undistorted model and images pycolmap writes into the workspace
+    written = load_scene(tmp_path / "p")
+    assert written.undistorted and not written.undistort_pending and (tmp_path / "p" / "fastmvs" / "undistorted").is_dir()
+    shown = load_scene(tmp_path / "p", write=False)  # reuses what was just written, still writing nothing
+    assert shown.undistort_reused
+    pending = load_scene(tmp_path / "p", workspace=tmp_path / "elsewhere", write=False)
+    assert pending.undistort_pending and not (tmp_path / "elsewhere").exists()
+    by_name = {v["name"]: v for v in rep["views"]}
+    for w, p in zip(written.views, pending.views):
+        assert w.name == p.name and w.image_camera.size == p.image_camera.size
+        assert w.image_camera.size == cv2_size(w.path)  # the written image has the camera's size
+        assert np.allclose(w.image_camera.K, p.image_camera.K, atol=1e-9)
+        assert (w.camera.width, w.camera.height) == (p.camera.width, p.camera.height)
+        assert np.allclose(w.camera.K, p.camera.K, atol=1e-9)
+        assert np.array_equal(w.point3D_ids, p.point3D_ids)
+        assert np.abs(w.keypoints_uv - p.keypoints_uv).max() < 1e-6
+        cam = by_name[w.name]["camera"]
+        assert (cam["width"], cam["height"]) == w.camera.size and np.allclose(cam["params"], w.camera.params)
+        assert by_name[w.name]["path"] == str(w.path)  # where depth/reconstruct put the undistorted image
+        assert p.path == tmp_path / "elsewhere" / "undistorted" / "images" / w.name
+
+
+def cv2_size(path: Path) -> tuple[int, int]:
+    import cv2
+
+    img = cv2.imread(str(path))
+    return (img.shape[1], img.shape[0])
 
 
 def _bad_projects(tmp_path: Path) -> dict[str, tuple[Path, str]]:
