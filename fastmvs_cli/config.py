@@ -69,6 +69,15 @@ class ViewConfig:
     """Sources need at least this score (about one shared point seen at theta0): a view at the same
     position (theta = 0, e.g. templeSparseRing's first and eleventh) scores ~0 and adds nothing.
     Views scoring 0 are never chosen; if no view reaches min_score, any with a score > 0 are used."""
+    score_pair_budget: int = 4_000_000
+    """MVSNet score: observation pairs evaluated at most (about 1 s). The score sums over the pairs of
+    each point's observations, t(t-1)/2 for a track of t views, so long tracks make it quadratic
+    (a 100-view object ring: 19 M pairs, 400 views: 1.2 G). Models with more pairs than this score a
+    sample of their long-track points, each with probability min(1, c / pairs) and weighted by its
+    inverse (an unbiased estimate of every score; c from the budget), so the cost stays linear in
+    the observations; models within the budget (every real project we have) are scored exactly."""
+    score_exact_track: int = 16
+    """... points observed by at most this many views are always scored exactly."""
     fill_min_overlap: float = 0.3
     """Views short of ``num_src`` sources by shared points are filled by view geometry with views that
     see at least this share of what they see (``views.geometric_scores``) ..."""

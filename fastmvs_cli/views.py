@@ -3,7 +3,10 @@
 Source views (MVSNet's score): for views i, j and every sparse point p both observe,
 ``theta = angle(C_i - p, C_j - p)`` in degrees and ``score(i, j) = sum_p exp(-(theta - theta0)^2
 / (2 sigma^2))`` with ``sigma = sigma_low`` for ``theta <= theta0`` and ``sigma_high`` above.
-Computed for all pairs at once over the (view, point) observations (numpy, chunked over points).
+Computed for all pairs at once over the (view, point) observations (numpy, chunked over points);
+a model with more observation pairs than ``score_pair_budget`` (long tracks: their pairs grow as the
+square of the track) is scored on a weighted random sample of its long-track points, so the cost
+stays linear in the observations (:func:`_score_sample`).
 A view's sources are its best-scored views with a score of at least ``min_score`` (about one
 point at the ideal angle; a view at the same position scores ~0); score 0 is never chosen.
 Where fewer than ``num_src`` views reach it (a thin sparse model), the rest are filled by
@@ -88,26 +91,57 @@ class ViewPlan:
 def _observations(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """(view index [M], point index [M]) of every distinct observation, sorted by point."""
     vi = np.concatenate([np.full(len(v.point3D_ids), k, dtype=np.int64) for k, v in enumerate(scene.views)])
-    ids = np.concatenate([v.point3D_ids for v in scene.views]).astype(np.int64)
+    ids = np.concatenate([v.point3D_ids for v in scene.views]).astype(np.int64, copy=False)
     pi = np.searchsorted(scene.point_ids, ids)
     pi = np.clip(pi, 0, max(len(scene.point_ids) - 1, 0))
     ok = scene.point_ids[pi] == ids if len(scene.point_ids) else np.zeros(len(ids), bool)
     vi, pi = vi[ok], pi[ok]
-    key = np.unique(pi * len(scene.views) + vi)  # sorted by point, then view; duplicates gone
+    key = np.sort(pi * len(scene.views) + vi)  # sorted by point, then view (np.unique is 10x slower here)
+    key = key[np.concatenate([[True], key[1:] != key[:-1]])] if len(key) else key  # duplicates gone
     return key % len(scene.views), key // len(scene.views)
 
 
+def _score_sample(counts: np.ndarray, config: ViewConfig) -> np.ndarray:
+    """Weight per point [N] for the MVSNet score: 1 (exact), 0 (left out) or 1/q for a point kept with
+    probability q = min(1, c / pairs) (see ``ViewConfig.score_pair_budget``); deterministic."""
+    pairs = counts * (counts - 1) / 2.0  # [N]
+    total = float(pairs.sum())
+    if total <= config.score_pair_budget:
+        return np.ones(len(counts))
+    # the cap c (pairs per point) with sum(min(pairs, c)) = budget, never below an exact short track
+    srt = np.sort(pairs)
+    below = np.cumsum(srt)  # sum of the k+1 smallest
+    n = len(srt)
+    # with c in [srt[k-1], srt[k]]: sum = below[k-1] + c * (n - k)
+    k = int(np.searchsorted(below + srt * (n - 1 - np.arange(n)), config.score_pair_budget))
+    prev = below[k - 1] if k > 0 else 0.0
+    c = (config.score_pair_budget - prev) / max(n - k, 1)
+    c = max(c, config.score_exact_track * (config.score_exact_track - 1) / 2.0)
+    q = np.minimum(1.0, c / np.maximum(pairs, 1.0))
+    u = np.random.default_rng(0).random(len(counts))
+    return np.where(u < q, 1.0 / q, 0.0)
+
+
 def view_scores(scene: Scene, config: ViewConfig = ViewConfig()) -> np.ndarray:
-    """MVSNet view-selection scores [V, V] (symmetric, zero diagonal), index = position in scene.views."""
-    ck = ("scores", config.theta0, config.sigma_low, config.sigma_high)
+    """MVSNet view-selection scores [V, V] (symmetric, zero diagonal), index = position in scene.views.
+
+    One pass over the observations; a model with more observation pairs than
+    ``config.score_pair_budget`` is scored on a weighted sample of its long-track points."""
+    ck = ("scores", config.theta0, config.sigma_low, config.sigma_high, config.score_pair_budget,
+          config.score_exact_track)
     if ck in scene._cache:
         return scene._cache[ck]
     V = len(scene.views)
     centres = np.stack([v.centre for v in scene.views])  # [V, 3]
     vi, pi = _observations(scene)  # [M]
+    counts = np.bincount(pi, minlength=len(scene.point_ids))  # [N] track lengths
+    weight = _score_sample(counts, config)  # [N]
+    if not np.all(weight == 1.0):
+        keep = weight[pi] > 0
+        vi, pi = vi[keep], pi[keep]
+        counts = np.bincount(pi, minlength=len(scene.point_ids))
     rays = centres[vi] - scene.points_xyz[pi]  # [M, 3] point -> camera centre
     rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
-    counts = np.bincount(pi, minlength=len(scene.point_ids))  # [N] track lengths
     starts = np.cumsum(counts) - counts  # [N] first observation of each point
     # every observation a is paired with the later observations b of its point (a < b)
     n_after = starts[pi] + counts[pi] - np.arange(len(pi)) - 1  # [M]
@@ -122,11 +156,11 @@ def view_scores(scene: Scene, config: ViewConfig = ViewConfig()) -> np.ndarray:
         first = np.cumsum(na) - na
         b = a + 1 + (np.arange(len(a)) - np.repeat(first, na))  # [Q]
         ra, rb = rays[a], rays[b]
-        cos = np.einsum("qk,qk->q", ra, rb)
-        sin = np.linalg.norm(np.cross(ra, rb), axis=1)
-        theta = np.degrees(np.arctan2(sin, cos))  # accurate for small angles too (arccos is not)
+        d, m = ra - rb, ra + rb  # |d| = 2 sin(theta/2), |m| = 2 cos(theta/2) for unit rays
+        # accurate for small angles too (arccos is not), cheaper than a cross product
+        theta = np.degrees(2.0 * np.arctan2(np.sqrt(np.einsum("qk,qk->q", d, d)), np.sqrt(np.einsum("qk,qk->q", m, m))))
         sigma = np.where(theta <= config.theta0, config.sigma_low, config.sigma_high)
-        w = np.exp(-((theta - config.theta0) ** 2) / (2.0 * sigma**2))
+        w = np.exp(-((theta - config.theta0) ** 2) / (2.0 * sigma**2)) * weight[pi[a]]
         scores += np.bincount(vi[a] * V + vi[b], weights=w, minlength=V * V)
         lo = hi
     S = scores.reshape(V, V)

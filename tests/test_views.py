@@ -86,6 +86,28 @@ def test_scores_vectorised_and_chunked(tmp_path, monkeypatch):
     assert np.allclose(view_scores(scene), S, rtol=1e-12, atol=1e-12)
 
 
+def test_scores_over_the_pair_budget_are_a_sample_of_long_tracks(tmp_path):
+    """Issue 16.7: beyond score_pair_budget the score is an unbiased weighted sample of the
+    long-track points (linear cost); it keeps the same best sources and scores within a few %."""
+    import dataclasses
+
+    ring_project(tmp_path, n_views=24, n_points=3000)  # every point seen by all 24 views: 276 pairs each
+    scene = load_scene(tmp_path)
+    exact = view_scores(scene)
+    cfg = dataclasses.replace(ViewConfig(), score_pair_budget=100_000, score_exact_track=8)
+    S = view_scores(scene, cfg)
+    assert not np.array_equal(S, exact)  # sampled: ~360 of 3000 points
+    big = exact > 0.2 * exact.max()
+    assert np.median(np.abs(S[big] - exact[big]) / exact[big]) < 0.1
+    assert abs(S.sum() / exact.sum() - 1) < 0.05  # unbiased
+    for i in range(len(scene.views)):
+        best = set(np.argsort(-exact[i])[:2])
+        assert best & set(np.argsort(-S[i])[:3])
+    # within the budget: exact
+    scene._cache.clear()
+    assert np.array_equal(view_scores(scene, dataclasses.replace(cfg, score_pair_budget=10**9)), exact)
+
+
 def test_zero_score_views_never_chosen_and_explicit_sources(tmp_path):
     # a ring of 6 plus one camera far away looking elsewhere: it shares no points
     poses = ring_poses(6)
