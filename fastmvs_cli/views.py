@@ -22,7 +22,10 @@ Depth range (the rule, with defaults from :class:`~fastmvs_cli.config.ViewConfig
    margin_high`` of what is left (COLMAP: 1st/99th percentile x 0.75 / x 1.25; we use 1/99 and
    0.9 / 1.1, which brackets DTU's objects like DTU's usual 425-935 mm).
 4. Views observing fewer than ``min_points`` points take the rule over the points of their best
-   neighbours (or, failing that, all points) that project into their image, with a warning.
+   neighbours (or, failing that, all points) that project into their image, with a warning; where
+   fewer than 3 reach their image (a view of the sky), the span of their sources' ranges; with no
+   source either, the view has no range (NoDepthRange) and plan_views skips it with a warning, as
+   COLMAP skips a view it cannot use.
 User overrides (``depth_min``, ``depth_max``, ``depth_interval``, ``num_depth``) replace any part.
 """
 
@@ -52,7 +55,7 @@ class DepthRange:
     depth_interval: float
     num_depth: int
     depth_max: float  # depth_min + (num_depth - 1) * depth_interval
-    origin: str = "points"  # 'points' (own sparse points), 'neighbours', 'fixed' (all given by the user)
+    origin: str = "points"  # 'points' (own sparse points), 'neighbours', 'sources', 'fixed' (all given by the user)
     num_points: int = 0  # sparse points the automatic part was computed from
 
     def values(self) -> np.ndarray:
@@ -369,8 +372,35 @@ def need_two_views(scene: Scene) -> None:
                         "two overlapping images of the scene: add images and rerun COLMAP's mapper")
 
 
-def depth_range(scene: Scene, view: View, config: ViewConfig = ViewConfig()) -> DepthRange:
-    """The depth hypotheses of a reference view (automatic range, then the user's overrides)."""
+class NoDepthRange(ViewError):
+    """A view whose depth range cannot be found (too few sparse points in it, in its neighbours'
+    points that reach its image, and no source with a range): plan_views skips it."""
+
+
+#: Fewest depths a range is computed from.
+_MIN_RANGE_POINTS = 3
+
+
+def _source_range(scene: Scene, view: View, config: ViewConfig,
+                  sources: list[tuple[View, float]] | None) -> tuple[float, float] | None:
+    """(near, far) spanning the ranges its sources find from their own sparse points (rule steps
+    1-3), the last fallback of a view that sees almost nothing; None when no source has one."""
+    if sources is None:
+        sources = select_sources(scene, view, config)
+    ranges = [robust_range(z, config) for z in (view_depths(scene, v) for v, _ in sources)
+              if len(z) >= max(config.min_points, _MIN_RANGE_POINTS)]
+    if not ranges:
+        return None
+    return min(r[0] for r in ranges), max(r[1] for r in ranges)
+
+
+def depth_range(scene: Scene, view: View, config: ViewConfig = ViewConfig(),
+                sources: list[tuple[View, float]] | None = None) -> DepthRange:
+    """The depth hypotheses of a reference view (automatic range, then the user's overrides).
+
+    Automatic: its own sparse points; with fewer than ``min_points``, its neighbours' points that
+    reach its image; with fewer than 3 of those, the span of its sources' ranges (``sources``, or
+    the chosen ones); else NoDepthRange (a ViewError)."""
     _check_depth_options(config)
     D = config.num_depth
     dmin, dmax, step = config.depth_min, config.depth_max, config.depth_interval
@@ -380,16 +410,24 @@ def depth_range(scene: Scene, view: View, config: ViewConfig = ViewConfig()) -> 
     if need_auto:
         z = view_depths(scene, view)
         origin = "points"
+        auto = None
         if len(z) < config.min_points:
-            log.warning("view %s observes only %d sparse points; taking its depth range from its neighbours",
-                        view.name, len(z))
-            z = _neighbour_depths(scene, view, config)
-            origin = "neighbours"
-            if len(z) < max(2, min(config.min_points, 3)):
-                raise ViewError(f"view {view.name}: too few sparse points in view to find a depth range; "
-                                "pass --depth-min and --depth-max")
+            z_nb = _neighbour_depths(scene, view, config)
+            if len(z_nb) >= _MIN_RANGE_POINTS:
+                log.warning("view %s observes only %d sparse points; taking its depth range from its neighbours",
+                            view.name, len(z))
+                z, origin = z_nb, "neighbours"
+            else:
+                auto = _source_range(scene, view, config, sources)
+                if auto is None:
+                    raise NoDepthRange(f"view {view.name}: too few sparse points in view to find a depth range "
+                                       f"({len(z)} of its own, {len(z_nb)} of its neighbours' in its image, no source "
+                                       "with a range); pass --depth-min and --depth-max")
+                log.warning("view %s observes only %d sparse points and its neighbours' points miss its image; "
+                            "taking its depth range from its sources' ranges", view.name, len(z))
+                origin = "sources"
         npts = len(z)
-        auto_min, auto_max = robust_range(z, config)
+        auto_min, auto_max = auto if auto is not None else robust_range(z, config)
     if step is not None:
         if dmin is None and dmax is not None:
             dmin = dmax - (D - 1) * step
@@ -424,34 +462,47 @@ def _scene_up(scene: Scene, config: ViewConfig) -> np.ndarray | None:
 
 
 def _plan(scene: Scene, ref: str | int | View, config: ViewConfig, sources: list[str | int] | None,
-          allow_no_sources: bool, up: np.ndarray | None) -> ViewPlan:
+          allow_no_sources: bool, up: np.ndarray | None, src: list[tuple[View, float]] | None = None) -> ViewPlan:
     view = ref if isinstance(ref, View) else scene.view(ref)
     if not allow_no_sources:
         need_two_views(scene)
-    src = select_sources(scene, view, config, sources)
+    if src is None:
+        src = select_sources(scene, view, config, sources)
     if not src and not allow_no_sources:
         raise ViewError(f"view {view.name} shares no sparse points with any other view, so it has no source "
                         "views; pass --sources or skip this view")
+    depth = depth_range(scene, view, config, src)
     quarters = upright_quarters(view.cam_from_world, up, config.ring_min_in_plane)
     turns = tuple(source_quarters(view.cam_from_world, quarters, v.cam_from_world, config.ring_min_in_plane)
                   if config.upright else quarters for v, _ in src)
-    return ViewPlan(view, src, depth_range(scene, view, config), quarters, turns)
+    return ViewPlan(view, src, depth, quarters, turns)
 
 
-def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources: bool = False) -> list[ViewPlan]:
-    """Plans of every registered view (views without any source are skipped with a warning,
-    or kept with an empty source list when ``allow_no_sources``)."""
+def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources: bool = False,
+               skipped: dict[str, str] | None = None) -> list[ViewPlan]:
+    """Plans of every registered view. Views without any source (unless ``allow_no_sources``: kept
+    with an empty source list) and views without a depth range (NoDepthRange) are skipped with a
+    warning; ``skipped`` (if given) receives name -> why for each."""
     plans = []
     up = _scene_up(scene, config)  # one estimate for all views
     for v in scene.views:
-        p = _plan(scene, v, config, None, True, up)
-        if not p.sources and not allow_no_sources:
+        src = select_sources(scene, v, config)
+        if not src and not allow_no_sources:
             log.warning("view %s has no source views (no shared sparse points); skipped", v.name)
+            if skipped is not None:
+                skipped[v.name] = "no source views"
+            continue
+        try:
+            p = _plan(scene, v, config, None, True, up, src)
+        except NoDepthRange as exc:
+            log.warning("%s; skipped", exc)
+            if skipped is not None:
+                skipped[v.name] = "no depth range"
             continue
         plans.append(p)
     return plans
 
 
-__all__ = ["DepthRange", "ViewPlan", "check_config", "need_two_views", "view_scores", "geometric_scores",
+__all__ = ["DepthRange", "ViewPlan", "NoDepthRange", "check_config", "need_two_views", "view_scores", "geometric_scores",
            "select_sources", "view_depths", "trim_tails",
            "robust_range", "depth_range", "plan_view", "plan_views"]

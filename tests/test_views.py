@@ -279,3 +279,55 @@ def test_thin_sparse_model_sources_filled_by_view_geometry(tmp_path, caplog):
                 assert cos > 0, (v.name, s.name)
                 assert S[i, scene.index(s)] >= cfg.min_score or G[i, scene.index(s)] >= cfg.fill_min_overlap
     assert "more by view geometry" in caplog.text
+
+
+def poor_view_project(root: Path) -> dict[str, int]:
+    """A ring of 8 around a ball of points plus three poor views (issue 16.6): ``sky.png`` looks away
+    from everything (0 points), ``three.png`` looks at the ball but keeps only 3 of its observations,
+    ``edge.png`` (narrow lens) sees 2 points at the ball's edge and nothing else. -> name: points seen."""
+    import pycolmap
+
+    pts = sphere_points(400)
+    poses = ring_poses(8)
+    narrow = CameraSpec("PINHOLE", 320, 240, [4000.0, 4000.0, 160.0, 120.0])
+    centre = np.array([4.0 * np.sin(0.3), 0.0, -4.0 * np.cos(0.3)])
+    edge = None
+    for off in np.linspace(0.5, 1.5, 201):  # aim beside the ball until exactly 2 points are in the image
+        T = look_at(centre, np.array([off * np.cos(0.3), 0.0, off * np.sin(0.3)]))
+        xc = pts @ T[:3, :3].T + T[:3, 3]
+        uv = xc[:, :2] / xc[:, 2:] * 4000.0 + np.array([160.0, 120.0])
+        if np.sum((uv[:, 0] >= 0) & (uv[:, 0] < 320) & (uv[:, 1] >= 0) & (uv[:, 1] < 240)) == 2:
+            edge = T
+            break
+    assert edge is not None
+    sky = look_at(np.array([0.0, 0.0, -4.0]), np.array([0.0, 0.0, -10.0]))
+    imgs = [ImageSpec(f"r{k}.png", 0, poses[k]) for k in range(8)] + [
+        ImageSpec("sky.png", 0, sky), ImageSpec("three.png", 0, ring_poses(16)[3]), ImageSpec("edge.png", 1, edge)]
+    write_project(root, [CameraSpec(), narrow], imgs, pts)
+    rec = pycolmap.Reconstruction(str(root / "sparse" / "0"))
+    im = next(i for i in rec.images.values() if i.name == "three.png")
+    for idx in im.get_observation_point2D_idxs()[3:]:
+        rec.delete_observation(im.image_id, int(idx))
+    rec.write_binary(str(root / "sparse" / "0"))
+    return {i.name: int(i.num_points3D) for i in rec.images.values()}
+
+
+def test_a_poor_view_does_not_stop_the_project(tmp_path, caplog):
+    """Issue 16.6: a view with 0-3 sparse points takes its range from its neighbours' points in its
+    image, else from its sources' ranges, else it is skipped with a warning (never an error)."""
+    seen = poor_view_project(tmp_path)
+    assert (seen["sky.png"], seen["three.png"], seen["edge.png"]) == (0, 3, 2)
+    scene = load_scene(tmp_path)
+    skipped: dict[str, str] = {}
+    with caplog.at_level(logging.WARNING, logger="fastmvs"):
+        plans = {p.ref.name: p for p in plan_views(scene, ViewConfig(num_depth=48, num_src=3), skipped=skipped)}
+    assert skipped == {"sky.png": "no source views"} and "sky.png" in caplog.text
+    assert plans["three.png"].depth.origin == "neighbours"
+    assert plans["edge.png"].depth.origin == "sources" and plans["edge.png"].sources
+    z_true = view_depths(scene, scene.view("three.png"), np.arange(len(scene.point_ids)), in_image=True)
+    for name in ("three.png", "edge.png", "r0.png"):
+        d = plans[name].depth
+        assert 2.0 < d.depth_min < 3.5 and 4.5 < d.depth_max < 6.0, (name, d)  # the ball: 3..5 from the ring
+    assert plans["three.png"].depth.depth_min <= z_true.min() and plans["three.png"].depth.depth_max >= z_true.max()
+    # one view alone in info (its plan is asked for): the same fallbacks, never a crash
+    assert plan_view(scene, "edge.png", ViewConfig(num_depth=48)).depth.origin == "sources"
