@@ -363,6 +363,30 @@ def _progress_bars():
     return bars, tell
 
 
+def summary_views(res) -> str:
+    """The views line of the reconstruct summary: planned, skipped and poor views in words."""
+    text = f"{res.views} views planned of {res.registered or res.views} registered"
+    if res.undistorted:
+        text += " (undistorted by pycolmap)"
+    if res.skipped_views:
+        names = list(res.skipped_views)
+        text += (f"; {len(names)} skipped ({', '.join(f'{n}: {res.skipped_views[n]}' for n in names[:3])}"
+                 + (f", +{len(names) - 3}" if len(names) > 3 else "") + ")")
+    if res.poor_views:
+        origins = list(res.poor_views.values())
+        text += "; depth range of " + ", ".join(f"{origins.count(o)} from their {o}" for o in ("neighbours", "sources")
+                                                 if o in origins) + " (too few sparse points)"
+    return text
+
+
+def summary_turns(turns: dict) -> str:
+    """How many reference views were turned by 0/90/180/270 degrees before the network."""
+    turned = {q: n for q, n in turns.items() if q and n}
+    if not turned:
+        return "no view turned"
+    return ", ".join(f"{n} turned by {90 * q}°" for q, n in sorted(turned.items())) + f", {turns.get(0, 0)} not turned"
+
+
 @app.command()
 def reconstruct(
     project: Path = PROJECT_ARG,
@@ -406,11 +430,12 @@ def reconstruct(
     table.add_column("seconds", justify="right")
     table.add_column("details")
     s = res.seconds
-    table.add_row("scene + views", f"{s['scene'] + s['views']:.1f}",
-                  f"{res.views} views" + (" (undistorted by pycolmap)" if res.undistorted else ""))
+    table.add_row("scene + views", f"{s['scene'] + s['views']:.1f}", summary_views(res))
     table.add_row("weights", f"{s['load_weights']:.1f}", f"device {res.device}")
-    table.add_row("depth", f"{s['depth']:.1f}", f"{res.computed} computed ({res.seconds_per_view:.2f} s/view), "
-                  f"{res.skipped} already done; features of {res.feature_cache[1]} images computed")
+    table.add_row("depth", f"{s['depth']:.1f}", f"{res.computed} views computed ({res.seconds_per_view:.2f} s/view), "
+                  f"{res.skipped} already done; feature maps computed {res.feature_cache[1]} times "
+                  f"(cache misses; {res.feature_cache[0]} reused)")
+    table.add_row("turns", "", summary_turns(res.turns))
     t = res.fuse_totals
     table.add_row("fuse", f"{s['fuse']:.1f}", f"{t.get('with_depth', 0):,} px -> photometric {t.get('photometric', 0):,}"
                   f" -> geometric {t.get('geometric', 0):,}")

@@ -46,6 +46,10 @@ class ReconstructResult:
     fuse_totals: dict = field(default_factory=dict)
     feature_cache: tuple[int, int] = (0, 0)  # (hits, misses)
     undistorted: bool = False
+    registered: int = 0  # registered images in the model
+    skipped_views: dict[str, str] = field(default_factory=dict)  # image name -> why it has no depth map
+    poor_views: dict[str, str] = field(default_factory=dict)  # image name -> where its depth range came from
+    turns: dict[int, int] = field(default_factory=dict)  # quarter turns (0-3) -> reference views turned so
 
 
 def feature_cache_order(plans: list, capacity: int) -> list:
@@ -76,6 +80,14 @@ def feature_cache_order(plans: list, capacity: int) -> list:
             recent.append(v.image_id)
         recent = recent[-capacity:]
     return order
+
+
+def turn_counts(plans: list) -> dict[int, int]:
+    """Reference views by quarter turns before the network: {0: n0, 1: n90, 2: n180, 3: n270}."""
+    out = {q: 0 for q in range(4)}
+    for p in plans:
+        out[p.quarters % 4] += 1
+    return out
 
 
 @dataclass
@@ -183,7 +195,8 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
     tell("scene", 1, 1, f"{len(scene.views)} views")
 
     t = time.perf_counter()
-    plans = plan_views(scene, view_config)
+    skipped_views: dict[str, str] = {}
+    plans = plan_views(scene, view_config, skipped=skipped_views)
     if not plans:
         raise ViewError(f"{scene.model_path}: no registered image shares sparse points with another, so no view "
                         "has source views; check the COLMAP model (its points and their tracks)")
@@ -218,7 +231,10 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
     seconds["fuse"] = time.perf_counter() - t
     res = ReconstructResult(ws, fused.path, len(plans), len(todo), skipped, int(fused.totals["geometric"]),
                             seconds, per_view, where, fused.totals,
-                            (cache.hits, cache.misses) if cache else (0, 0), scene.undistorted)
+                            (cache.hits, cache.misses) if cache else (0, 0), scene.undistorted,
+                            len(scene.views), skipped_views,
+                            {p.ref.name: p.depth.origin for p in plans if p.depth.origin in ("neighbours", "sources")},
+                            turn_counts(plans))
     _write_settings(ws, scene_config, view_config, network, fuse_config, config)  # with the results
     _write_summary(ws, res)
     return res

@@ -151,3 +151,23 @@ def test_cache_friendly_order_and_eviction_need_fewer_feature_computations():
     assert sorted(p.ref.name for p in order) == sorted(p.ref.name for p in plans)
     lru, smart = misses(plans, False), misses(order, True)
     assert smart <= n + 3 and lru > 2 * n, (lru, smart)
+
+
+def test_poor_views_are_counted_not_fatal(tmp_path):
+    """Issue 16.6/16.8: one view without points does not stop reconstruct; the summary counts the
+    skipped and poor views, the feature computations and the turns."""
+    from fastmvs_cli.cli import summary_turns, summary_views
+    from test_views import poor_view_project
+
+    poor_view_project(tmp_path / "p")
+    res = _run(tmp_path / "p", tmp_path / "ws")
+    assert res.registered == 11 and res.views == 10 and res.computed == 10
+    assert res.skipped_views == {"sky.png": "no source views"}
+    assert res.poor_views == {"three.png": "neighbours", "edge.png": "sources"}
+    assert res.points > 0 and sum(res.turns.values()) == 10
+    text = summary_views(res)
+    assert "10 views planned of 11 registered" in text and "1 skipped (sky.png: no source views)" in text
+    assert "1 from their neighbours, 1 from their sources" in text
+    assert summary_turns({0: 3, 1: 0, 2: 5, 3: 2}) == "5 turned by 180°, 2 turned by 270°, 3 not turned"
+    assert summary_turns(res.turns).endswith(("not turned", "no view turned"))
+    assert res.feature_cache[1] >= 10  # every view's features at least once
