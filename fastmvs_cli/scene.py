@@ -9,7 +9,9 @@ Cameras: SIMPLE_PINHOLE and PINHOLE are used as they are, and so are perspective
 distortion parameters are all exactly zero (their distortion is the identity). Any other model
 is undistorted once with ``pycolmap.undistort_images`` into ``<workspace>/undistorted/``
 (images + a PINHOLE model with undistorted 2D points) and reused on later runs while the source
-model and images are unchanged (a fingerprint file marks a complete result). Spherical models
+model and images are unchanged (a fingerprint file marks a complete result); ``load_scene(write=False)``
+(``fastmvs info``) writes nothing and gives such views the cameras and 2D points the undistorter will
+give (``pycolmap.undistort_camera``). Spherical models
 (EQUIRECTANGULAR) and fisheye models without distortion parameters (FISHEYE, SIMPLE_FISHEYE,
 which pycolmap's undistorter copies unchanged) cannot become pinhole images: ProjectError.
 
