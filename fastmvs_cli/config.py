@@ -81,8 +81,10 @@ class ViewConfig:
     fill_min_overlap: float = 0.3
     """Views short of ``num_src`` sources by shared points are filled by view geometry with views that
     see at least this share of what they see (``views.geometric_scores``) ..."""
-    fill_angles: tuple[float, float] = (1.0, 60.0)
-    """... at triangulation angles (degrees) in this range."""
+    fill_angles: tuple[float, float] = (1.0, 30.0)
+    """... at triangulation angles (degrees) in this range. Wider sources make the depth maps worse
+    (filling templeSparseRing's views with their 40-56 degree neighbours: 96.1 -> 93.5 % of sparse
+    points within 1 %), so a capture without closer views keeps fewer sources."""
     upright: bool = True
     """Turn views a quarter at a time so that up (from a ring of cameras, see
     fastmvs_cli.orientation) is at the top of the image before the network; depth maps are turned

@@ -267,8 +267,8 @@ def select_sources(scene: Scene, ref: View, config: ViewConfig = ViewConfig(),
                      len(good), len(extra), ", ".join(scene.views[j].name for j in extra))
         good += extra
     if len(good) < config.num_src:
-        log.warning("view %s: %d source views of the %d asked (no other view overlaps it)", ref.name,
-                    len(good), config.num_src)
+        log.info("view %s: %d source views of the %d asked (no other view sees it within %g degrees)", ref.name,
+                 len(good), config.num_src, config.fill_angles[1])
     return [(scene.views[j], float(S[i, j])) for j in good]
 
 
@@ -500,6 +500,11 @@ def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources
                 skipped[v.name] = "no depth range"
             continue
         plans.append(p)
+    short = [p for p in plans if len(p.sources) < config.num_src]
+    if short and config.num_src > 0:
+        log.warning("%d of %d views have fewer than --num-src %d source views (e.g. %s: %d): no other view sees "
+                    "them at a triangulation angle of %g-%g degrees", len(short), len(plans), config.num_src,
+                    short[0].ref.name, len(short[0].sources), *config.fill_angles)
     return plans
 
 

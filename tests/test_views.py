@@ -254,16 +254,16 @@ def test_dtu_ring_neighbours_and_depth_ranges():
 
 
 def test_thin_sparse_model_sources_filled_by_view_geometry(tmp_path, caplog):
-    """A 16-view ring whose sparse model is thin (8 points sampled per view): the shared-point
-    score alone gives some views fewer than --num-src sources; view geometry fills them up with
-    views that see the same surface, and nothing is filled from the far side of the ring."""
+    """A 16-view ring (10 degree steps) whose sparse model is thin (2 points sampled per view, 30 in all): the
+    shared-point score alone gives some views fewer than --num-src sources; view geometry fills them
+    up with views that see the same surface within 30 degrees."""
     import logging
 
     from fastmvs_cli.synthetic import make_scene
     from fastmvs_cli.views import geometric_scores, select_sources
 
     make_scene(tmp_path, kind="object", num_views=16, size=(160, 128), seed=9_100_008, table=False,
-               view_step_deg=22.5, points_per_view=8)
+               view_step_deg=10.0, points_per_view=2)
     scene = load_scene(tmp_path)
     cfg = ViewConfig()
     S = view_scores(scene, cfg)
@@ -274,9 +274,9 @@ def test_thin_sparse_model_sources_filled_by_view_geometry(tmp_path, caplog):
         for i, v in enumerate(scene.views):
             src = select_sources(scene, v, cfg)
             assert len(src) == cfg.num_src, (v.name, by_points[i])
-            for s, _ in src:  # every source looks at the same part of the scene from within 90 degrees
+            for s, _ in src:  # every source looks at the same part of the scene from within 35 degrees
                 cos = np.dot(v.cam_from_world[2, :3], s.cam_from_world[2, :3])
-                assert cos > 0, (v.name, s.name)
+                assert cos > np.cos(np.deg2rad(35)), (v.name, s.name)
                 assert S[i, scene.index(s)] >= cfg.min_score or G[i, scene.index(s)] >= cfg.fill_min_overlap
     assert "more by view geometry" in caplog.text
 
