@@ -83,14 +83,15 @@ SCENES = [
 
 #: Fusion settings compared by --sweep (name -> FuseConfig fields over the defaults).
 SWEEP = {
-    "rel0.5%_v2": dict(rel_depth=0.005, views=2),
-    "rel1%_v2": dict(rel_depth=0.01, views=2),
-    "rel2%_v2": dict(rel_depth=0.02, views=2),
-    "rel1%_v1": dict(rel_depth=0.01, views=1),
-    "rel1%_v3": dict(rel_depth=0.01, views=3),
-    "rel1%_v2_chk8": dict(rel_depth=0.01, views=2, check_views=8),
-    "rel1%_v2_p0.1": dict(rel_depth=0.01, views=2, prob=0.1),
-    "paper_eta1_v2": dict(eta=1.0, views=2),
+    "rel0.5%": dict(rel_depth=0.005),
+    "rel2%": dict(rel_depth=0.02),
+    "v1": dict(views=1),
+    "v3": dict(views=3),
+    "chk8": dict(check_views=8),
+    "p0.05": dict(prob=0.05),
+    "p0.2": dict(prob=0.2),
+    "eta1_v2": dict(eta=1.0, views=2),
+    "defaults_until_2026_12": dict(eta=0.12, views=3, prob=0.2),  # the paper's rule at --prob 0.2
 }
 
 

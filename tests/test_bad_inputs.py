@@ -309,3 +309,19 @@ def test_a_one_image_project_is_told_mvs_needs_two_views(tmp_path):
             "at least two")
     refused(fastmvs("depth", proj, "--view", "only.jpg", *SMALL, "--weights", any_weights()), "at least two")
     assert not (proj / "fastmvs").exists()
+
+
+def test_fusion_settings_that_cannot_give_a_cloud_are_refused_before_the_depth_stage(tmp_path):
+    """Issue 15: the paper's rule counts --views absolutely, so --eta with more --views than any view
+    has sources keeps nothing; that is said before any depth map is made, with the fix. The default
+    rule counts the neighbours that see each point, so a 2-image project gives a cloud."""
+    proj = project(tmp_path / "two", n_views=2)
+    res = fastmvs("reconstruct", proj, *SMALL, "--eta", "0.12", "--views", "3", "--weights", any_weights())
+    line = refused(res, "--views 3", "lower --views")
+    assert not (proj / "fastmvs" / "depth").exists() or not any((proj / "fastmvs" / "depth").glob("*.pfm")), line
+    res = fastmvs("reconstruct", project(tmp_path / "six"), *SMALL[:-4], "--num-src", "1", "--eta", "0.12",
+                  "--views", "2", "--device", "cpu", "--weights", any_weights())
+    refused(res, "--views 2", "--num-src")
+    res = fastmvs("reconstruct", proj, *SMALL, "--weights", any_weights())
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert (proj / "fastmvs" / "fused.ply").is_file()

@@ -629,3 +629,21 @@ def test_fuse_uses_the_views_that_have_depth_maps(tmp_path):
     part = run_fuse(scene, FuseConfig(views=2), device=DEVICE)
     assert len(part.cloud_stats) == len(full.cloud_stats) - 1
     assert 0 < part.totals["geometric"] < full.totals["geometric"]
+
+
+def test_a_cloud_under_one_percent_of_the_survivors_warns_naming_filter_and_views(caplog):
+    import logging
+
+    from fastmvs_cli.fusion import warn_if_sparse
+
+    items = analytic_inputs(noise={i: 0.01 for i in range(6)}, seed=5)
+    tight = FuseConfig(eta=0.001, views=3)
+    cloud = fuse_views(items, tight, DEVICE)
+    assert cloud.num_points < 0.01 * cloud.totals()["photometric"]
+    with caplog.at_level(logging.WARNING, logger="fastmvs"):
+        warn_if_sparse(cloud, tight)
+    assert "--eta 0.001, --views 3" in caplog.text and "v0" in caplog.text and "neighbours" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="fastmvs"):
+        warn_if_sparse(fuse_views(items, FuseConfig(), DEVICE), FuseConfig())  # the default keeps most: silent
+    assert caplog.text == ""
