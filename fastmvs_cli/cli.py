@@ -43,6 +43,8 @@ OUTPUT_OPT = typer.Option(
 )
 MAX_SIZE_OPT = typer.Option(SceneConfig.max_size, "--max-size", help="Longest image side for the network (1600x1200 -> 1280x960).")
 UPSCALE_OPT = typer.Option(SceneConfig.upscale, "--upscale/--no-upscale", help="Allow upscaling images smaller than --max-size.")
+PAD_OPT = typer.Option(SceneConfig.pad, "--pad", help="How the network input reaches a multiple of 64: edge or reflect "
+                       "(pad; every pixel of the resized image gets depth) or crop (centre crop, as the reference).")
 NUM_SRC_OPT = typer.Option(ViewConfig.num_src, "--num-src", help="Source views per reference view (best MVSNet scores).")
 SOURCES_OPT = typer.Option(None, "--sources", help="Explicit source views, comma-separated image ids or names (overrides --num-src).")
 NUM_DEPTH_OPT = typer.Option(ViewConfig.num_depth, "--num-depth", help="Depth hypotheses D (a multiple of 8).")
@@ -53,9 +55,9 @@ UPRIGHT_OPT = typer.Option(ViewConfig.upright, "--upright/--no-upright",
                            help="Turn views a quarter at a time so that up (from a ring of cameras) is at the top before the network.")
 
 
-def scene_config(max_size: int, upscale: bool) -> SceneConfig:
+def scene_config(max_size: int, upscale: bool, pad: str = SceneConfig.pad) -> SceneConfig:
     """SceneConfig from the shared scene options."""
-    return replace_some(SceneConfig(), max_size=max_size, upscale=upscale)
+    return replace_some(SceneConfig(), max_size=max_size, upscale=upscale, pad=pad)
 
 
 def view_config(num_src: int, num_depth: int, depth_min: Optional[float], depth_max: Optional[float],
@@ -132,6 +134,7 @@ def fuse_cmd(
     output: Optional[Path] = OUTPUT_OPT,
     max_size: int = MAX_SIZE_OPT,
     upscale: bool = UPSCALE_OPT,
+    pad: str = PAD_OPT,
     num_src: int = NUM_SRC_OPT,
     colmap_workspace: Optional[Path] = typer.Option(None, "--colmap-workspace", help="Also export the depth maps there as a COLMAP dense workspace."),
     per_view: bool = typer.Option(False, "--per-view", help="Also print what each filter kept in every view."),
@@ -139,7 +142,7 @@ def fuse_cmd(
 ) -> None:
     """Fuse the depth maps of DIR/depth/ into DIR/fused.ply (photometric + geometric filter).
 
-    Use the --max-size/--upscale/--num-src the depth maps were made with."""
+    Use the --max-size/--upscale/--pad/--num-src the depth maps were made with."""
     from fastmvs_cli.fusion import check_config, run_fuse
     from fastmvs_cli.scene import load_scene, verify_images, workspace_of
     from fastmvs_cli.workspace import session as workspace_session
@@ -149,7 +152,7 @@ def fuse_cmd(
     vcfg = replace_some(ViewConfig(), num_src=num_src)
     ws = workspace_of(project, images, output)
     with workspace_session(ws):
-        scene = load_scene(project, images=images, workspace=ws, config=scene_config(max_size, upscale))
+        scene = load_scene(project, images=images, workspace=ws, config=scene_config(max_size, upscale, pad))
         verify_images(scene)
         res = run_fuse(scene, cfg, scene.workspace, device=device, view_config=vcfg)
     t = res.totals
@@ -181,6 +184,7 @@ def export_cmd(
     output: Optional[Path] = OUTPUT_OPT,
     max_size: int = MAX_SIZE_OPT,
     upscale: bool = UPSCALE_OPT,
+    pad: str = PAD_OPT,
     num_src: int = NUM_SRC_OPT,
     device: str = FUSE_DEVICE_OPT,
 ) -> None:
@@ -189,7 +193,7 @@ def export_cmd(
     from fastmvs_cli.scene import load_scene
 
     cfg = fuse_config(None, None, prob, check_views)
-    scene = load_scene(project, images=images, workspace=output, config=scene_config(max_size, upscale))
+    scene = load_scene(project, images=images, workspace=output, config=scene_config(max_size, upscale, pad))
     out = run_export(scene, cfg, scene.workspace, to, view_config=replace_some(ViewConfig(), num_src=num_src),
                      device=device)
     console.print(f"COLMAP workspace ({len(scene.views)} views) -> {out}", highlight=False)
@@ -234,6 +238,7 @@ def info(
     view: Optional[str] = typer.Option(None, "--view", help="Only these views (comma-separated image ids or names)."),
     max_size: int = MAX_SIZE_OPT,
     upscale: bool = UPSCALE_OPT,
+    pad: str = PAD_OPT,
     num_src: int = NUM_SRC_OPT,
     sources: Optional[str] = SOURCES_OPT,
     num_depth: int = NUM_DEPTH_OPT,
@@ -250,7 +255,7 @@ def info(
     if src and (not keys or len(keys) != 1):
         raise ViewError("--sources needs exactly one reference view: add --view ID_OR_NAME")
     with console.status("reading the project"):
-        scene, report = run_info(project, images, output, scene_config(max_size, upscale),
+        scene, report = run_info(project, images, output, scene_config(max_size, upscale, pad),
                                  view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright),
                                  views=keys, sources=src)
     if scene.undistorted:
@@ -297,6 +302,7 @@ def depth(
     save_stages: bool = typer.Option(False, "--save-stages", help="Also write the coarse and propagated depth maps."),
     max_size: int = MAX_SIZE_OPT,
     upscale: bool = UPSCALE_OPT,
+    pad: str = PAD_OPT,
     num_src: int = NUM_SRC_OPT,
     sources: Optional[str] = SOURCES_OPT,
     num_depth: int = NUM_DEPTH_OPT,
@@ -317,7 +323,7 @@ def depth(
     from fastmvs_cli.workspace import session as workspace_session
 
     t0 = time.perf_counter()
-    scfg = scene_config(max_size, upscale)
+    scfg = scene_config(max_size, upscale, pad)
     vcfg = view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright)
     check_scene(scfg)
     check_views(vcfg)                                   # every option and the weights before any work
@@ -372,6 +378,7 @@ def reconstruct(
     save_stages: bool = typer.Option(False, "--save-stages", help="Also write the coarse and propagated depth maps."),
     max_size: int = MAX_SIZE_OPT,
     upscale: bool = UPSCALE_OPT,
+    pad: str = PAD_OPT,
     num_src: int = NUM_SRC_OPT,
     num_depth: int = NUM_DEPTH_OPT,
     depth_min: Optional[float] = DEPTH_MIN_OPT,
@@ -393,7 +400,7 @@ def reconstruct(
     bars, tell = _progress_bars()
     with bars:
         res = run_reconstruct(
-            project, images, output, scene_config(max_size, upscale),
+            project, images, output, scene_config(max_size, upscale, pad),
             view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright),
             replace_some(NetworkConfig(), device=device, precision=precision, weights=str(weights) if weights else None),
             fuse_config(eta, views, prob, check_views, rel_depth),

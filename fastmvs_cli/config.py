@@ -21,9 +21,15 @@ class SceneConfig:
     max_size: int = 1280
     """Longest image side after resizing (1600x1200 DTU -> 1280x960, as in the paper)."""
     multiple: int = 64
-    """Network images are centre-cropped to a multiple of this (three stride-2 3D stages on 1/8)."""
+    """The network input is a multiple of this on each side (three stride-2 3D stages on 1/8)."""
     upscale: bool = False
     """Allow images smaller than ``max_size`` to be upscaled (never done unless asked)."""
+    pad: str = "edge"
+    """How the resized image becomes a multiple of ``multiple``: ``"edge"`` (pad by replicating the
+    border pixels) or ``"reflect"`` (pad by mirroring them); the depth and confidence maps are
+    cropped back, so every pixel of the resized image has depth (maps are ceil(W1/2) x ceil(H1/2)).
+    ``"crop"``: the reference's centre crop to a multiple, dropping up to ``multiple - 1`` columns
+    and rows (docs/measurements.md, "Whole frame (issue 16.4)")."""
 
 
 @dataclass(frozen=True)

@@ -5,8 +5,16 @@ Files in ``DIR/depth/`` (see :mod:`fastmvs_cli.depth_io`): ``<stem>.pfm`` (refin
 world->camera extrinsic, K at the depth map's resolution, depth range), ``<stem>.png`` (preview:
 coloured depth beside confidence), ``<stem>.made_with.json`` (weights, precision, sources, depth
 range: a rerun redoes a view whose file differs). ``--save-stages`` adds ``<stem>.coarse.pfm`` and
-``<stem>.propagated.pfm``. The refined depth is at half the network input size, so its K is the
-network K scaled by 1/2 (pixel centres at +0.5 make this exact).
+``<stem>.propagated.pfm``.
+
+Sizes: the view's network image (``view.camera``, :mod:`fastmvs_cli.scene`: the resized image with
+even sides) is turned upright, padded to the network input (a multiple of ``SceneConfig.multiple``,
+``SceneConfig.pad`` 'edge' or 'reflect', :func:`fastmvs_cli.scene.input_padding`; K shifted by the
+left/top padding), and every output map is cropped back to the network image at its own scale and
+turned back. So the refined depth and the confidence are exactly half the network image,
+``(ceil(W1 / 2), ceil(H1 / 2))`` for a resized image of W1 x H1 (every resized pixel has depth),
+and their K is the network K scaled by 1/2 (pixel centres at +0.5 make this exact); the coarse and
+propagated stages are ``ceil`` of 1/8 and 1/4 of it.
 """
 
 from __future__ import annotations
@@ -24,7 +32,8 @@ import torch
 from fastmvs_cli import depth_io
 from fastmvs_cli.errors import DepthFileError, ViewError
 from fastmvs_cli.devices import resolve_device  # noqa: F401  (re-exported for callers)
-from fastmvs_cli.geometry import scale_intrinsics, turn_cameras, turn_image
+from fastmvs_cli.geometry import crop_intrinsics, scale_intrinsics, turn_cameras, turn_image
+from fastmvs_cli.scene import input_padding, pad_array
 
 log = logging.getLogger("fastmvs")
 
@@ -44,16 +53,16 @@ def depth_paths(out_dir: Path, view_name: str) -> dict[str, Path]:
     }
 
 
-def made_with(plan, model) -> dict:
+def made_with(plan, model, pad: str = "edge") -> dict:
     """Everything besides the images that decides a view's depth map: weights, precision, network
-    input size, sources, turn and depth hypotheses. Written beside the maps (``<stem>.made_with.json``)
+    image size and padding (``SceneConfig.pad``), sources, turn and depth hypotheses. Written beside the maps (``<stem>.made_with.json``)
     so that a rerun redoes a view made with other settings instead of keeping it."""
     from fastmvs_cli.devices import precision_name
 
     r = plan.depth
     cam = plan.ref.camera
     return {"weights": model.weights_id, "precision": precision_name(model.precision),
-            "size": [int(cam.width), int(cam.height)], "sources": [v.name for v, _ in plan.sources],
+            "size": [int(cam.width), int(cam.height)], "pad": pad, "sources": [v.name for v, _ in plan.sources],
             "quarters": int(plan.quarters), "source_quarters": plan.view_quarters[1:],
             "depth": [float(r.depth_min), float(r.depth_interval), int(r.num_depth), float(r.depth_max)]}
 
@@ -141,6 +150,32 @@ class DepthResult:
     skipped: bool = False
 
 
+def network_input(img: np.ndarray, K: np.ndarray, config) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int, int]]:
+    """A (turned) network image padded to the network input, a multiple of ``config.multiple``
+    (``config.pad``: 'edge' or 'reflect'; :func:`fastmvs_cli.scene.input_padding`).
+
+    img: [C, H, W], K: [3, 3] at H x W -> (img [C, Hp, Wp], K at Hp x Wp, (left, top, right, bottom)).
+    """
+    pads = input_padding((img.shape[-1], img.shape[-2]), config.multiple)
+    mode = "edge" if config.pad == "crop" else config.pad
+    return pad_array(img, *pads, mode), crop_intrinsics(K, -pads[0], -pads[1]), pads
+
+
+def crop_output(a: np.ndarray, pads: tuple[int, int, int, int], input_size: tuple[int, int]) -> np.ndarray:
+    """An output map [..., h, w] of the padded network input (size (Wp, Hp)) cropped back to the
+    network image at the map's own scale f = Wp / w (2, 4, 8): rows top/f .. top/f + ceil(H/f),
+    columns left/f .. left/f + ceil(W/f), where (W, H) is the network image (before padding)."""
+    left, top, right, bottom = pads
+    Wp, Hp = input_size
+    h, w = a.shape[-2:]
+    fx, fy = Wp // w, Hp // h
+    if fx * w != Wp or fy * h != Hp or left % fx or top % fy:
+        raise ValueError(f"output map {w}x{h} does not divide the network input {Wp}x{Hp} with padding {pads}")
+    W, H = Wp - left - right, Hp - top - bottom
+    x0, y0 = left // fx, top // fy
+    return np.ascontiguousarray(a[..., y0:y0 + -(-H // fy), x0:x0 + -(-W // fx)])
+
+
 def image_tensor(scene, view, size: tuple[int, int] | None = None) -> tuple[torch.Tensor, np.ndarray]:
     """A view's network image as raw BGR floats [3, H, W] and its K [3, 3].
 
@@ -169,7 +204,7 @@ class FeatureCache:
 
     def __init__(self, model, scene, device: torch.device, capacity: int = 12):
         self.model, self.scene, self.device, self.capacity = model, scene, device, capacity
-        self._items: dict[tuple[int, tuple[int, int]], tuple] = {}
+        self._items: dict[tuple, tuple] = {}  # (image id, size, quarters, multiple, pad) -> item
         self._future: list[int] = []      # image ids of the coming requests, in order
         self._pos = 0
         self.hits = self.misses = 0
@@ -181,10 +216,12 @@ class FeatureCache:
 
     def _compute(self, view, size: tuple[int, int], quarters: int = 0):
         img, K = image_tensor(self.scene, view, size)
+        img = img.numpy()
         if quarters:
             K, _ = turn_cameras(K, view.cam_from_world, size, quarters)
-            img = torch.from_numpy(turn_image(img.numpy(), quarters))
-        img = img[None].to(self.device)
+            img = turn_image(img, quarters)
+        img, K, _ = network_input(img, K, self.scene.config)
+        img = torch.from_numpy(img)[None].to(self.device)
         return img, self.model.extract_features(img[:, None]), K
 
     def _victim(self):
@@ -205,9 +242,10 @@ class FeatureCache:
         return self.model.settings.bn_mode == "eval"
 
     def get(self, view, size: tuple[int, int], quarters: int = 0):
-        """(image [1, 3, H, W], FeatureSet of 1 view, K [3, 3]) for a view at network size ``size``,
-        turned ``quarters`` times clockwise."""
-        key = (view.image_id, tuple(size), quarters % 4)
+        """(image [1, 3, Hp, Wp], FeatureSet of 1 view, K [3, 3]) for a view at network size ``size``,
+        turned ``quarters`` times clockwise, then padded to the network input (:func:`network_input`)."""
+        cfg = self.scene.config
+        key = (view.image_id, tuple(size), quarters % 4, cfg.multiple, cfg.pad)
         if self._pos < len(self._future) and self._future[self._pos] == view.image_id:
             self._pos += 1
         if key in self._items:
@@ -225,7 +263,8 @@ class FeatureCache:
 @torch.inference_mode()
 def infer_view(model, scene, plan, device: torch.device, cache: FeatureCache | None = None) -> dict[str, np.ndarray]:
     """Run the network on one plan. -> maps [h, w] float32: refined_depth, confidence (both at half
-    the network size), coarse_depth, propagated_depth; plus 'seconds' per stage in model.stage_times."""
+    the view's network size, the padding cropped off), coarse_depth, propagated_depth (1/8, 1/4,
+    rounded up); plus 'seconds' per stage in model.stage_times."""
     from fastmvs_cli.network.fastmvsnet import FeatureSet
 
     if not plan.sources:
@@ -246,11 +285,18 @@ def infer_view(model, scene, plan, device: torch.device, cache: FeatureCache | N
         out = model.forward_from_features(items[0][0], features, K, T, dv)
     else:
         pairs = [image_tensor(scene, v, size) for v in views]
-        images = np.stack([turn_image(p[0].numpy(), t) for p, t in zip(pairs, turns)])  # [V, 3, H, W]
-        K = np.stack([turn_cameras(p[1], v.cam_from_world, size, t)[0] for p, v, t in zip(pairs, views, turns)])  # [V, 3, 3]
+        padded = [network_input(turn_image(p[0].numpy(), t), turn_cameras(p[1], v.cam_from_world, size, t)[0],
+                                scene.config) for p, v, t in zip(pairs, views, turns)]
+        images = np.stack([p[0] for p in padded])  # [V, 3, Hp, Wp]
+        K = np.stack([p[1] for p in padded])  # [V, 3, 3] at Hp x Wp
         out = model(torch.from_numpy(images)[None].to(device), torch.from_numpy(K).float()[None].to(device), T, dv)
+    # the views' turned sizes agree (sources turn by 0 or 2 quarters more than the reference)
+    turned = size if q % 2 == 0 else (size[1], size[0])
+    pads = input_padding(turned, scene.config.multiple)
+    input_size = (turned[0] + pads[0] + pads[2], turned[1] + pads[1] + pads[3])
     keys = ("refined_depth", "confidence", "coarse_depth", "propagated_depth")
-    return {k: turn_image(out[k][0, 0].float().cpu().numpy(), -q) for k in keys if k in out}
+    return {k: turn_image(crop_output(out[k][0, 0].float().cpu().numpy(), pads, input_size), -q)
+            for k in keys if k in out}
 
 
 def run_depth(scene, plan, model, workspace: Path, device: torch.device, save_stages: bool = False,
@@ -258,7 +304,7 @@ def run_depth(scene, plan, model, workspace: Path, device: torch.device, save_st
     """Depth and confidence of one reference view into ``workspace/depth/`` (skipped when valid
     outputs made with the same settings exist and not ``overwrite``)."""
     out_dir = Path(workspace) / "depth"
-    settings = made_with(plan, model)
+    settings = made_with(plan, model, scene.config.pad)
     if not overwrite and outputs_valid(out_dir, plan.ref.name, settings):
         return DepthResult(plan.ref.name, depth_paths(out_dir, plan.ref.name), skipped=True)
     t0 = time.perf_counter()

@@ -97,7 +97,7 @@ def compute_depth_maps(scene, plans: list, model, workspace: Path, device, confi
     todo, skipped, redone = [], 0, 0     # redone: valid files, but made with other settings
     for p in plans:
         if not config.overwrite and outputs_valid(out_dir, p.ref.name):
-            if made_with_matches(out_dir, p.ref.name, made_with(p, model)):
+            if made_with_matches(out_dir, p.ref.name, made_with(p, model, scene.config.pad)):
                 skipped += 1
                 continue
             redone += 1

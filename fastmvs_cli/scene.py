@@ -16,9 +16,19 @@ which pycolmap's undistorter copies unchanged) cannot become pinhole images: Pro
 Network size (see :class:`~fastmvs_cli.config.SceneConfig`): the image is resized so that its
 longest side is ``max_size`` (bilinear, ``cv2.INTER_LINEAR``; never upscaled unless asked), to
 ``(W1, H1) = (round(W * s), round(H * s))`` with exact per-axis factors ``sx = W1 / W``,
-``sy = H1 / H``, then centre-cropped to a multiple of ``multiple`` with offsets
-``((W1 - Wc) // 2, (H1 - Hc) // 2)``. K follows exactly (pixel centres at +0.5):
-``crop_intrinsics(scale_intrinsics(K, sx, sy), x0, y0)``; 2D observations follow the same map.
+``sy = H1 / H``. Then (``SceneConfig.pad``):
+
+- ``"edge"`` / ``"reflect"`` (default, the whole frame gets depth): the view's network image is
+  the resized image, filled up to even sides ``(Wc, Hc) = (W1 + W1 % 2, H1 + H1 % 2)`` by at most
+  one replicated/mirrored column on the right and row at the bottom (``crop = (0, 0)``), so that
+  the depth map (half the network image) is exactly ``(ceil(W1 / 2), ceil(H1 / 2))`` with K / 2.
+  The depth stage pads it further to a multiple of ``multiple`` (:func:`input_padding`, offsets
+  multiples of 8, about centred) and crops the network's outputs back (:mod:`fastmvs_cli.depth`).
+- ``"crop"`` (the reference's way): centre-cropped to a multiple of ``multiple`` with offsets
+  ``((W1 - Wc) // 2, (H1 - Hc) // 2)``; up to ``multiple - 1`` columns and rows get no depth.
+
+K follows exactly (pixel centres at +0.5): ``crop_intrinsics(scale_intrinsics(K, sx, sy), x0, y0)``
+(padding at the right and bottom leaves K as it is); 2D observations follow the same map.
 """
 
 from __future__ import annotations
@@ -104,14 +114,14 @@ class View:
     image_id: int
     name: str  # image name as in the model (may contain '/')
     path: Path  # pinhole image on disk (the undistorted copy if the camera was distorted)
-    camera: PinholeCamera  # NETWORK-READY camera (after undistortion, resize and centre crop)
+    camera: PinholeCamera  # NETWORK-READY camera (after undistortion, resize and crop or fill to even sides)
     cam_from_world: np.ndarray  # [4, 4] float64 world->camera
     point3D_ids: np.ndarray  # [P] int64 ids of sparse points this image observes
     keypoints_uv: np.ndarray  # [P, 2] float64 the matching observations in NETWORK pixels (+0.5 convention)
     camera_id: int = 0  # camera id in the user's model
     image_camera: PinholeCamera | None = None  # pinhole camera of the image file on disk (before resize)
     scale: tuple[float, float] = (1.0, 1.0)  # (sx, sy) from the file on disk to the resized image
-    crop: tuple[int, int] = (0, 0)  # (x0, y0) columns/rows cut on the left/top after resizing
+    crop: tuple[int, int] = (0, 0)  # (x0, y0) columns/rows cut on the left/top after resizing (pad modes: (0, 0))
 
     @property
     def centre(self) -> np.ndarray:
@@ -185,7 +195,7 @@ class Scene:
             raise ProjectError(
                 f"{view.path}: image is {img.shape[1]}x{img.shape[0]} but its camera in the model is "
                 f"{cam0.width}x{cam0.height}; use the images the model was made from")
-        return fit_image(img, view)
+        return fit_image(img, view, self.config.pad)
 
 
 # --- network size --------------------------------------------------------------------------------
@@ -193,18 +203,22 @@ class Scene:
 
 @dataclass(frozen=True)
 class Fit:
-    """How an image of size (W, H) becomes the network image: resize to (W1, H1), then crop."""
+    """How an image of size (W, H) becomes the network image: resize to (W1, H1), then crop (or
+    fill at the right and bottom) to (Wc, Hc)."""
 
     resized: tuple[int, int]  # (W1, H1)
     scale: tuple[float, float]  # (sx, sy) = (W1 / W, H1 / H)
-    crop: tuple[int, int]  # (x0, y0)
-    size: tuple[int, int]  # (Wc, Hc), multiples of config.multiple
+    crop: tuple[int, int]  # (x0, y0); (0, 0) in the pad modes
+    size: tuple[int, int]  # (Wc, Hc): multiples of config.multiple ('crop'), else (W1, H1) rounded up to even
+
+
+PAD_MODES = ("edge", "reflect", "crop")
 
 
 def network_fit(width: int, height: int, config: SceneConfig = SceneConfig()) -> Fit:
-    """Network size of a (width x height) image: longest side max_size, then a centre crop."""
-    if config.max_size < config.multiple:
-        raise ProjectError(f"--max-size {config.max_size} is below {config.multiple}; the network needs at least {config.multiple} px")
+    """Network size of a (width x height) image: longest side max_size, then fill to even sides
+    (pad modes) or a centre crop to a multiple (``pad='crop'``)."""
+    check_config(config)
     s = config.max_size / max(width, height)
     if s > 1.0 and not config.upscale:
         s = 1.0
@@ -212,12 +226,14 @@ def network_fit(width: int, height: int, config: SceneConfig = SceneConfig()) ->
         w1, h1 = width, height
     else:
         w1, h1 = max(1, int(np.floor(width * s + 0.5))), max(1, int(np.floor(height * s + 0.5)))
+    if config.pad != "crop":
+        return Fit((w1, h1), (w1 / width, h1 / height), (0, 0), (w1 + w1 % 2, h1 + h1 % 2))
     m = config.multiple
     wc, hc = (w1 // m) * m, (h1 // m) * m
     if wc == 0 or hc == 0:
         raise ProjectError(
             f"a {width}x{height} image becomes {w1}x{h1} at --max-size {config.max_size}, smaller than "
-            f"{m} px on one side; raise --max-size (or pass --upscale)")
+            f"{m} px on one side; raise --max-size (or pass --upscale, or leave --pad at edge)")
     return Fit((w1, h1), (w1 / width, h1 / height), ((w1 - wc) // 2, (h1 - hc) // 2), (wc, hc))
 
 
@@ -227,8 +243,33 @@ def network_camera(camera: PinholeCamera, fit: Fit) -> PinholeCamera:
     return PinholeCamera(fit.size[0], fit.size[1], K)
 
 
-def fit_image(img: np.ndarray, view: View) -> np.ndarray:
-    """Resize (bilinear) and centre-crop an image of the file's size to the view's network size.
+def pad_array(a: np.ndarray, left: int, top: int, right: int, bottom: int, mode: str) -> np.ndarray:
+    """Pad the last two axes of ``a`` ([..., H, W]) by replicating ('edge') or mirroring without
+    repeating the border ('reflect') its border pixels. -> [..., top + H + bottom, left + W + right]."""
+    if not (left or top or right or bottom):
+        return a
+    width = [(0, 0)] * (a.ndim - 2) + [(top, bottom), (left, right)]
+    if mode == "reflect" and min(a.shape[-2:]) < 2:
+        mode = "edge"
+    return np.ascontiguousarray(np.pad(a, width, mode="reflect" if mode == "reflect" else "edge"))
+
+
+def input_padding(size: tuple[int, int], multiple: int) -> tuple[int, int, int, int]:
+    """(left, top, right, bottom) that pad a network image of size (W, H) to the network input, a
+    multiple of ``multiple`` on each side: about half on each side, left and top multiples of 8 so
+    that every output stage (1/2, 1/4, 1/8) crops back exactly."""
+    out = []
+    for n in size:
+        extra = -n % multiple
+        lead = (extra // 2) // 8 * 8
+        out.append((lead, extra - lead))
+    (left, right), (top, bottom) = out
+    return left, top, right, bottom
+
+
+def fit_image(img: np.ndarray, view: View, pad: str = "edge") -> np.ndarray:
+    """Resize (bilinear) and crop an image of the file's size to the view's network size, filling
+    a missing last column/row (odd resized sides in the pad modes) by ``pad``.
 
     img: [H0, W0, C] -> [H, W, C] contiguous.
     """
@@ -239,7 +280,10 @@ def fit_image(img: np.ndarray, view: View) -> np.ndarray:
         img = cv2.resize(img, (w1, h1), interpolation=cv2.INTER_LINEAR)
     x0, y0 = view.crop
     w, h = view.camera.width, view.camera.height
-    return np.ascontiguousarray(img[y0:y0 + h, x0:x0 + w])
+    img = img[y0:y0 + h, x0:x0 + w]
+    if img.shape[:2] != (h, w):
+        img = np.moveaxis(pad_array(np.moveaxis(img, -1, 0), 0, 0, w - img.shape[1], h - img.shape[0], pad), 0, -1)
+    return np.ascontiguousarray(img)
 
 
 # --- locating and reading the model --------------------------------------------------------------
@@ -510,6 +554,10 @@ def _inside(path: Path, folder: Path) -> bool:
 
 def check_config(config: SceneConfig) -> None:
     """Refuse scene options that cannot work, before any work."""
+    if config.pad not in PAD_MODES:
+        raise ProjectError(f"--pad {config.pad!r}: use one of {', '.join(PAD_MODES)}")
+    if config.multiple < 8 or config.multiple % 8:
+        raise ProjectError(f"SceneConfig.multiple {config.multiple}: must be a positive multiple of 8")
     if config.max_size < config.multiple:
         raise ProjectError(f"--max-size {config.max_size} is below {config.multiple}; the network needs at least {config.multiple} px")
 
@@ -607,6 +655,6 @@ def load_scene(project: Path, images: Path | None = None, workspace: Path | None
 
 __all__ = [
     "PinholeCamera", "CameraInfo", "View", "Scene", "Fit", "load_scene", "locate_model", "network_fit",
-    "network_camera", "fit_image", "verify_images", "undistort", "camera_kind", "default_workspace", "check_writable",
+    "network_camera", "fit_image", "pad_array", "input_padding", "PAD_MODES", "verify_images", "undistort", "camera_kind", "default_workspace", "check_writable",
     "check_config", "workspace_of",
 ]

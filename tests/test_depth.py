@@ -12,7 +12,8 @@ from shared_data import DTU, GOLDEN_SMALL, OFFICIAL, any_weights, need
 
 runner = CliRunner()
 
-GOLDEN_ARGS = ["--view", "000010.jpg", "--max-size", "640", "--num-depth", "48", "--depth-min", "425",
+# --pad crop: the golden input is the reference's 640x448 centre crop of DTU's 640x480
+GOLDEN_ARGS = ["--view", "000010.jpg", "--max-size", "640", "--pad", "crop", "--num-depth", "48", "--depth-min", "425",
                "--depth-interval", "10.65", "--sources", "000012.jpg,000009.jpg,000000.jpg,000013.jpg"]
 
 

@@ -613,7 +613,9 @@ def test_depth_maps_of_another_network_size_are_refused(tmp_path):
     from fastmvs_cli.scene import load_scene
 
     _, ws = analytic_project(tmp_path / "proj")
-    other = load_scene(tmp_path / "proj", config=SceneConfig(max_size=128))  # 128x64 instead of 192x128
+    # a centre-cropped 128x64 network image instead of 192x128 (the padded default keeps the whole
+    # frame, so only the crop moves the principal point against the depth maps' camera)
+    other = load_scene(tmp_path / "proj", config=SceneConfig(max_size=128, pad="crop"))
     with pytest.raises(FusionError, match=r"_cam\.txt: this depth map was made for another network size.*--max-size"):
         run_fuse(other, FuseConfig(views=2), device=DEVICE)
     assert not (ws / "fused.ply").exists()

@@ -45,7 +45,7 @@ def test_info_json_shape_matches_library(tmp_path):
     assert len(rep["views"]) == 6
     v0 = rep["views"][0]
     assert {"image_id", "name", "camera", "sources", "depth_min", "depth_max", "num_depth"} <= set(v0)
-    assert v0["camera"]["model"] == "PINHOLE" and (v0["camera"]["width"], v0["camera"]["height"]) == (640, 448)
+    assert v0["camera"]["model"] == "PINHOLE" and (v0["camera"]["width"], v0["camera"]["height"]) == (640, 480)  # the whole resized frame
     assert len(v0["camera"]["params"]) == 4
     assert all({"image_id", "name", "score", "turn_deg"} == set(s) for s in v0["sources"]) and len(v0["sources"]) == 3
     assert v0["num_depth"] == 96 and v0["depth_min"] < v0["depth_max"]

@@ -39,19 +39,53 @@ def project_uv(view, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_network_fit_sizes():
+    """Default (pad): the network image is the resized image with even sides (no pixel lost)."""
     f = network_fit(1600, 1200, SceneConfig())
     assert f.resized == (1280, 960) and f.size == (1280, 960) and f.crop == (0, 0)
     f = network_fit(1600, 1200, SceneConfig(max_size=640))
-    assert f.resized == (640, 480) and f.size == (640, 448) and f.crop == (0, 16) and f.scale == (0.4, 0.4)
+    assert f.resized == (640, 480) and f.size == (640, 480) and f.crop == (0, 0) and f.scale == (0.4, 0.4)
     f = network_fit(1298, 1945, SceneConfig())  # lund_door after undistortion (portrait)
-    assert f.resized == (854, 1280) and f.size == (832, 1280) and f.crop == (11, 0)
+    assert f.resized == (854, 1280) and f.size == (854, 1280) and f.crop == (0, 0)
     assert f.scale == (854 / 1298, 1280 / 1945)
+    f = network_fit(1536, 1024, SceneConfig(max_size=1000))  # castle-P30: an odd resized height
+    assert f.resized == (1000, 667) and f.size == (1000, 668) and f.crop == (0, 0)
+    f = network_fit(333, 250, SceneConfig(max_size=201))
+    assert f.resized == (201, 151) and f.size == (202, 152)
     f = network_fit(640, 480, SceneConfig())  # never upscaled unless asked
-    assert f.resized == (640, 480) and f.size == (640, 448)
+    assert f.resized == (640, 480) and f.size == (640, 480)
     f = network_fit(640, 480, SceneConfig(upscale=True))
     assert f.resized == (1280, 960)
+    f = network_fit(100, 50, SceneConfig())  # padded to the network input
+    assert f.size == (100, 50)
+    with pytest.raises(ProjectError, match="--pad"):
+        network_fit(100, 50, SceneConfig(pad="zeros"))
+
+
+def test_network_fit_sizes_crop():
+    """pad='crop': the reference's centre crop to a multiple of 64."""
+    f = network_fit(1600, 1200, SceneConfig(max_size=640, pad="crop"))
+    assert f.resized == (640, 480) and f.size == (640, 448) and f.crop == (0, 16) and f.scale == (0.4, 0.4)
+    f = network_fit(1298, 1945, SceneConfig(pad="crop"))
+    assert f.resized == (854, 1280) and f.size == (832, 1280) and f.crop == (11, 0)
+    f = network_fit(640, 480, SceneConfig(pad="crop"))
+    assert f.resized == (640, 480) and f.size == (640, 448)
     with pytest.raises(ProjectError):
-        network_fit(100, 50, SceneConfig())  # 50 rows cannot hold 64
+        network_fit(100, 50, SceneConfig(pad="crop"))  # 50 rows cannot hold 64
+
+
+def test_input_padding():
+    from fastmvs_cli.scene import input_padding, pad_array
+
+    assert input_padding((640, 480), 64) == (0, 16, 0, 16)
+    assert input_padding((202, 152), 64) == (24, 16, 30, 24)
+    for w in range(2, 300, 2):
+        left, top, right, bottom = input_padding((w, w + 2), 64)
+        assert (w + left + right) % 64 == 0 and left % 8 == 0 and 0 <= right - left < 16
+    a = np.arange(12.0).reshape(1, 3, 4)
+    e = pad_array(a, 1, 0, 2, 1, "edge")
+    assert e.shape == (1, 4, 7) and e[0, 0].tolist() == [0, 0, 1, 2, 3, 3, 3] and e[0, 3].tolist() == e[0, 2].tolist()
+    r = pad_array(a, 1, 0, 2, 1, "reflect")
+    assert r[0, 0].tolist() == [1, 0, 1, 2, 3, 2, 1] and r[0, 3].tolist() == r[0, 1].tolist()
 
 
 def test_known_point_lands_on_its_pixel_after_resize_and_crop(tmp_path):
@@ -60,7 +94,7 @@ def test_known_point_lands_on_its_pixel_after_resize_and_crop(tmp_path):
     cam = CameraSpec("PINHOLE", 1000, 750, [900.0, 910.0, 497.3, 371.9])
     pts = sphere_points(200, seed=1)
     ring_project(tmp_path, n_views=4, camera=cam, n_points=200)
-    scene = load_scene(tmp_path, config=SceneConfig(max_size=640))
+    scene = load_scene(tmp_path, config=SceneConfig(max_size=640, pad="crop"))
     v = scene.views[0]
     assert (v.camera.width, v.camera.height) == (640, 448) and v.crop == (0, 16)
     # one target point near the image centre, drawn as a Gaussian blob (sigma 4 px) in the original
@@ -105,7 +139,7 @@ def test_reads_text_model_ids_subfolders_cameras_unregistered(tmp_path):
     assert scene.unregistered == ["set_a/unposed.png"]
     assert sorted(v.image_id for v in scene.views) == sorted(100 - 7 * k for k in range(6))
     assert {v.camera_id for v in scene.views} == {1, 2}
-    assert {v.camera.size for v in scene.views} == {(320, 192), (384, 256)}
+    assert {v.camera.size for v in scene.views} == {(320, 240), (400, 300)}
     assert not scene.undistorted and scene.workspace == tmp_path / "fastmvs"
     # lookups: id, digits, name, stem; unknown and unregistered ones are clear errors
     v = scene.view(93)
@@ -116,7 +150,7 @@ def test_reads_text_model_ids_subfolders_cameras_unregistered(tmp_path):
     with pytest.raises(ViewError, match="no view"):
         scene.view("nope.png")
     img = scene.load_image(scene.view("set_a/img0.png"))
-    assert img.shape == (192, 320, 3) and img.dtype == np.uint8
+    assert img.shape == (240, 320, 3) and img.dtype == np.uint8
 
 
 def test_model_folder_with_images_option(tmp_path):
@@ -166,7 +200,7 @@ def test_zero_distortion_is_pinhole_without_undistorting(tmp_path):
     ring_project(tmp_path, n_views=3, camera=CameraSpec("SIMPLE_RADIAL", 320, 240, [300.0, 160.0, 120.0, 0.0]))
     scene = load_scene(tmp_path)
     assert not scene.undistorted and not (tmp_path / "fastmvs").exists()
-    assert scene.views[0].camera.params == [300.0, 300.0, 160.0, 120.0 - 24.0]
+    assert scene.views[0].camera.params == [300.0, 300.0, 160.0, 120.0]  # nothing cropped
 
 
 def test_distorted_camera_is_undistorted_once_and_reused(tmp_path):
@@ -231,13 +265,19 @@ def test_dtu_golden_preprocessing():
     need(DATA / "dtu_scan65")
     need(GOLDEN)
     g = np.load(GOLDEN)
-    scene = load_scene(DATA / "dtu_scan65", config=SceneConfig(max_size=640))
+    scene = load_scene(DATA / "dtu_scan65", config=SceneConfig(max_size=640, pad="crop"))
     v = scene.view("000010.jpg")
     assert v.image_id == 12  # ids are not in name order
     img = scene.load_image(v)
     ref = g["imgs"][0].transpose(1, 2, 0)
     assert img.shape == ref.shape == (448, 640, 3)
     assert np.array_equal(img.astype(np.float32), ref)
+    # the default (pad) keeps the whole resized image: the reference's crop is rows 16..464 of it
+    padded = load_scene(DATA / "dtu_scan65", config=SceneConfig(max_size=640))
+    vp = padded.view("000010.jpg")
+    full = padded.load_image(vp)
+    assert full.shape == (480, 640, 3) and np.array_equal(full[16:464].astype(np.float32), ref)
+    assert np.abs(vp.camera.K[1, 2] - 16 - v.camera.K[1, 2]) < 1e-9
     K = g["intrinsics"][0].astype(np.float64)
     K[0, 1] = 0.0  # COLMAP's PINHOLE drops DTU's -2.5e-4 px skew
     assert np.abs(v.camera.K - K).max() < 1e-3  # the golden K is float32
@@ -259,7 +299,7 @@ def test_dtu_full_size_and_ids():
 def test_temple_loads():
     need(DATA / "templeSparseRing")
     scene = load_scene(DATA / "templeSparseRing")
-    assert len(scene.views) == 16 and all(v.camera.size == (640, 448) for v in scene.views)
+    assert len(scene.views) == 16 and all(v.camera.size == (640, 480) for v in scene.views)
     v = scene.views[0]
     idx = np.searchsorted(scene.point_ids, v.point3D_ids)
     uv, z = project_uv(v, scene.points_xyz[idx])
@@ -276,10 +316,10 @@ def test_lund_door_comes_out_undistorted(tmp_path):
     assert {c.model.name for c in rec.cameras.values()} == {"PINHOLE"}
     assert len(scene.views) == 12
     v = scene.views[0]
-    assert v.camera.size == (832, 1280)  # portrait, longest side 1280, width cropped to 64s
+    assert v.camera.size == (854, 1280)  # portrait, longest side 1280, nothing cropped
     assert v.image_camera.size == (rec.cameras[1].width, rec.cameras[1].height)
     img = scene.load_image(v)
-    assert img.shape == (1280, 832, 3)
+    assert img.shape == (1280, 854, 3)
     idx = np.searchsorted(scene.point_ids, v.point3D_ids)
     uv, z = project_uv(v, scene.points_xyz[idx])
     assert np.all(z > 0)
