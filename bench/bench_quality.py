@@ -77,6 +77,7 @@ class SceneSpec:
     thresholds: tuple[float, ...] | None = None  # eval absolute thresholds (None: automatic)
     masks: bool = False  # also score inside the project's masks
     fuse: bool = False  # fuse and score the cloud
+    pad: str = "crop"  # SceneConfig.pad: the recorded tables were made with the centre crop (issue 16.4 made 'edge' the default)
 
 
 def scene_set(full: bool) -> list[SceneSpec]:
@@ -216,7 +217,7 @@ def run_scene(spec: SceneSpec, w: WeightsEntry, out: Path, device: torch.device,
         project = synthetic_project(spec, out / "scenes")
     else:
         project = SHARED / "data" / spec.project
-    scene_cfg = SceneConfig(max_size=spec.max_size)
+    scene_cfg = SceneConfig(max_size=spec.max_size, pad=spec.pad)
     view_cfg = replace(ViewConfig(), num_depth=spec.num_depth)
     fuse_cfg = FuseConfig()
     eval_cfg = replace(EvalConfig(), thresholds=spec.thresholds)

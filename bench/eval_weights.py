@@ -3,7 +3,8 @@
     python bench/eval_weights.py --weights weights/fastmvsnet.safetensors \
         --weights ../shared/reference/fastmvsnet_official/pretrained.pth --json runs/eval.json
 
-DTU scan65 (../shared/data/dtu_scan65): images resized to 640x480 and centre-cropped to 640x448,
+DTU scan65 (../shared/data/dtu_scan65): images resized to 640x480 and centre-cropped to 640x448
+(``pad="crop"``, as the recorded numbers were made; the default now pads the whole frame),
 D = 48, 4 source views per reference (the project's own view selection and depth ranges); the
 refined depth (320x224) is compared with the triangulated sparse points each view observes
 (ground-truth poses, so the points are a fair depth reference): median |error| in mm, share
@@ -84,7 +85,7 @@ def widened(plans, factor: float):
 def eval_dtu(model, device, every: int = 1, workspace: Path | None = None, widen: float = 1.0) -> dict:
     project = SHARED / "data" / "dtu_scan65"
     ws = Path(workspace or tempfile.mkdtemp(prefix="fastmvs_eval_dtu_"))
-    scene = load_scene(project, workspace=ws, config=SceneConfig(max_size=640))
+    scene = load_scene(project, workspace=ws, config=SceneConfig(max_size=640, pad="crop"))
     plans = widened(plan_views(scene, ViewConfig(num_src=4, num_depth=48))[::every], widen)
     inside = set(np.loadtxt(project / "points3D_ids_inside_all_masks.txt", dtype=np.int64).ravel().tolist())
     index = {int(pid): i for i, pid in enumerate(scene.point_ids)}
@@ -153,7 +154,7 @@ def eval_synthetic(model, device, root: Path, every: int = 1, validation: bool =
     for path in scenes:
         seed, kind = path.name.split("_")[1:3]
         with tempfile.TemporaryDirectory(prefix="fastmvs_eval_syn_") as ws:
-            scene = load_scene(path, workspace=Path(ws), config=SceneConfig(max_size=640))
+            scene = load_scene(path, workspace=Path(ws), config=SceneConfig(max_size=640, pad="crop"))
             plans = widened(plan_views(scene, ViewConfig(num_src=4, num_depth=48))[::every], widen)
             cache = FeatureCache(model, scene, device)
             scene_rel = []
@@ -185,7 +186,7 @@ def eval_rolled(model, device, root: Path) -> dict:
         if not (path / "gt" / "scene.json").is_file():
             make_scene(path, **ROLL_RING, **opts)
         with tempfile.TemporaryDirectory(prefix="fastmvs_eval_roll_") as ws:
-            scene = load_scene(path, workspace=Path(ws), config=SceneConfig(max_size=640))
+            scene = load_scene(path, workspace=Path(ws), config=SceneConfig(max_size=640, pad="crop"))
             rel = [rel_to_gt(path, plan, infer_view(model, scene, plan, device)["refined_depth"])
                    for plan in plan_views(scene, replace(ViewConfig(num_src=2, num_depth=48), upright=upright))]
         rel = np.concatenate(rel)

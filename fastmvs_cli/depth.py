@@ -244,8 +244,8 @@ class FeatureCache:
     def get(self, view, size: tuple[int, int], quarters: int = 0):
         """(image [1, 3, Hp, Wp], FeatureSet of 1 view, K [3, 3]) for a view at network size ``size``,
         turned ``quarters`` times clockwise, then padded to the network input (:func:`network_input`)."""
-        cfg = self.scene.config
-        key = (view.image_id, tuple(size), quarters % 4, cfg.multiple, cfg.pad)
+        cfg = getattr(self.scene, "config", None)  # the padding decides the input, so the features
+        key = (view.image_id, tuple(size), quarters % 4, cfg and (cfg.multiple, cfg.pad))
         if self._pos < len(self._future) and self._future[self._pos] == view.image_id:
             self._pos += 1
         if key in self._items:
