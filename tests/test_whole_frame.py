@@ -160,24 +160,56 @@ def test_network_depth_at_the_border_is_sane(odd, network_run):
         assert np.median(b) < 4 * np.median(i) + 0.02, (np.median(b), np.median(i))
 
 
-def test_fused_exact_depth_at_odd_size_recovers_surface_and_colour(odd, tmp_path):
-    """Exact depth maps written at the odd size with the depth stage's camera: fused points lie on
-    the mesh, and each point's colour is the original image's colour where it projects."""
+def exact_workspace(syn, ws: Path):
+    """A workspace of exact depth maps (GT at the depth-map pixel centres) with the depth stage's
+    cameras (depth.depth_camera), every view at --max-size 201. -> (scene, ws)."""
     from fastmvs_cli.depth import depth_camera
-    from fastmvs_cli.eval.cloud import mesh_distances, read_mesh
-    from fastmvs_cli.fusion import fuse_views, neighbour_stems, run_fuse, scene_inputs
     from fastmvs_cli.views import plan_view
 
-    name, syn, scene0, _ = odd
-    ws = tmp_path / "ws"
     scene = load_scene(syn.path, workspace=ws, config=SceneConfig(max_size=MAX_SIZE))
     for v in scene.views:
         d = exact_maps(syn, v)
-        plan = plan_view(scene, v, VIEWS)
         stem = depth_io.stem_of(v.name)
         depth_io.write_pfm(ws / "depth" / f"{stem}.pfm", d)
         depth_io.write_pfm(ws / "depth" / f"{stem}.conf.pfm", np.ones_like(d))
-        depth_io.write_cam_txt(ws / "depth" / f"{stem}_cam.txt", depth_camera(plan, d.shape))
+        depth_io.write_cam_txt(ws / "depth" / f"{stem}_cam.txt", depth_camera(plan_view(scene, v, VIEWS), d.shape))
+    return scene, ws
+
+
+def test_export_at_odd_size_puts_keypoints_where_points_project(odd, tmp_path):
+    """The COLMAP workspace of odd-sized depth maps: images and cameras at the depth maps' size,
+    the sparse observations where the points project with those cameras."""
+    import pycolmap
+
+    from fastmvs_cli.export import run_export
+
+    name, syn, _, _ = odd
+    scene, ws = exact_workspace(syn, tmp_path / "ws")
+    out = run_export(scene, FuseConfig(), ws, view_config=VIEWS, device="cpu")
+    rec = pycolmap.Reconstruction(str(out / "sparse"))
+    assert rec.num_points3D() > 100
+    worst = 0.0
+    for img in rec.images.values():
+        cam = rec.cameras[img.camera_id]
+        W1, H1 = resized_size(scene.view(img.name))
+        assert (cam.width, cam.height) == ((W1 + 1) // 2, (H1 + 1) // 2)
+        assert cv2.imread(str(out / "images" / img.name)).shape[:2] == (cam.height, cam.width)
+        for p in img.points2D:
+            if p.has_point3D():
+                xyz = rec.points3D[p.point3D_id].xyz
+                uv = cam.img_from_cam(img.cam_from_world() * xyz)
+                worst = max(worst, float(np.abs(np.asarray(uv) - np.asarray(p.xy)).max()))
+    assert worst < 1e-3, worst
+
+
+def test_fused_exact_depth_at_odd_size_recovers_surface_and_colour(odd, tmp_path):
+    """Exact depth maps written at the odd size with the depth stage's camera: fused points lie on
+    the mesh, and each point's colour is the original image's colour where it projects."""
+    from fastmvs_cli.eval.cloud import mesh_distances, read_mesh
+    from fastmvs_cli.fusion import fuse_views, neighbour_stems, run_fuse, scene_inputs
+
+    name, syn, scene0, _ = odd
+    scene, ws = exact_workspace(syn, tmp_path / "ws")
     res = run_fuse(scene, FuseConfig(), ws, device="cpu", view_config=VIEWS)  # the camera check passes
     assert res.totals["geometric"] > 0.3 * res.totals["with_depth"], res.totals
     items = scene_inputs(scene, ws / "depth", neighbour_stems(scene, FuseConfig(), VIEWS))
