@@ -55,8 +55,9 @@ def depth_paths(out_dir: Path, view_name: str) -> dict[str, Path]:
 
 def made_with(plan, model, pad: str = "edge") -> dict:
     """Everything besides the images that decides a view's depth map: weights, precision, network
-    image size and padding (``SceneConfig.pad``), sources, turn and depth hypotheses. Written beside the maps (``<stem>.made_with.json``)
-    so that a rerun redoes a view made with other settings instead of keeping it."""
+    image size and padding (``SceneConfig.pad``), sources, turn and depth hypotheses. Written
+    beside the maps (``<stem>.made_with.json``) so that a rerun redoes a view made with other
+    settings instead of keeping it."""
     from fastmvs_cli.devices import precision_name
 
     r = plan.depth
