@@ -632,10 +632,11 @@ def check_depth_camera(cam: DepthCamera, view, path: Path) -> None:
     K, Kv = np.asarray(cam.K), np.asarray(view.camera.K)
     f = K[0, 0] / Kv[0, 0]
     expect = geometry.scale_intrinsics(Kv, f, K[1, 1] / Kv[1, 1])
-    if not np.allclose(K[:2, 2], expect[:2, 2], rtol=0, atol=0.05 + 1e-4 * abs(K[:2, 2]).max()):
+    # the depth stage writes maps at half the network size, so the focal length is exactly halved
+    if abs(f - 0.5) > 1e-3 or not np.allclose(K[:2, 2], expect[:2, 2], rtol=0, atol=0.05 + 1e-4 * abs(K[:2, 2]).max()):
         raise FusionError(
             f"{path}: this depth map was made for another network size than the scene gives now "
-            f"({view.camera.width}x{view.camera.height}); pass the --max-size/--upscale used for `fastmvs depth`")
+            f"({view.camera.width}x{view.camera.height}); pass the --max-size/--upscale/--pad used for `fastmvs depth`")
 
 
 def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = None,
