@@ -1,15 +1,27 @@
-"""Depth-map fusion: photometric and geometric filters of Fast-MVSNet, one coloured PLY.
+"""Depth-map fusion: a photometric and a geometric filter, one coloured PLY.
 
 For every reference view r (depth D_r, confidence C_r, camera K_r, cam_from_world T_r):
 
 1. photometric filter: keep pixels with ``D_r > 0`` and ``C_r >= prob``;
 2. geometric filter: back-project each kept pixel p to X (ref camera frame), project it into each
-   neighbour j (pixel p'), sample the neighbour's depth there and back-project p' to X_j. With
-   z_j the depth of X_j *in the reference camera* (both depths are compared in one frame), the
-   discrepancy is ``f_r * baseline_rj * |1 / D_r(p) - 1 / z_j|`` in pixels of disparity
-   (f_r: reference focal length at the depth-map resolution, baseline: distance between the camera
-   centres). Neighbour j is consistent when it is below ``eta``; p is kept when at least ``views``
-   neighbours are consistent, and its point is the mean of X and the consistent X_j.
+   neighbour j (pixel p', depth z_j of X in j's frame), sample the neighbour's depth D_j(p') and
+   back-project p' to X_j (on j's ray through X: X_j = c_j + s (X - c_j), s = D_j(p') / z_j).
+
+   - Default rule (``FuseConfig.rel_depth``): j agrees when ``|D_j(p') - z_j| / z_j < rel_depth``,
+     i.e. |s - 1|: the two depth maps agree to that share, which is also |X_j - X| relative to
+     j's distance; the same test whatever the baseline-to-depth ratio. p is kept when at least
+     ``min(views, n_seen)`` neighbours agree (at least one), n_seen counting the neighbours that
+     can see X: it projects into their frame and is not hidden behind a nearer surface there
+     (D_j(p') < z_j (1 - rel_depth)). So a pixel that only two views see can be fused, and a wide
+     ring (templeSparseRing, 22.5 degrees between views) is not emptied.
+   - The paper's rule (``FuseConfig.eta`` set, ``--eta``): with z'_j the depth of X_j in the
+     reference camera, j is consistent when ``f_r * baseline_rj * |1 / D_r(p) - 1 / z'_j| < eta``
+     pixels of disparity (f_r: reference focal length at the depth-map resolution, baseline:
+     distance between the camera centres), and p is kept when at least ``views`` neighbours are
+     (absolute count). Its tolerance in depth shrinks with the baseline-to-depth ratio: at 0.12 px
+     a ring 22.5 degrees apart needs ~0.04 % depth agreement.
+
+   The point is the mean of X and the agreeing X_j.
 
 Sampling D_j at p': bilinear interpolation of the *inverse* depth, and only where all four taps
 are valid. Inverse depth is affine in (u, v) over a plane, so planar pieces are reproduced
