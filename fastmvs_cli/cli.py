@@ -60,6 +60,28 @@ def scene_config(max_size: int, upscale: bool, pad: str = SceneConfig.pad) -> Sc
     return replace_some(SceneConfig(), max_size=max_size, upscale=upscale, pad=pad)
 
 
+# fuse and export read the depth maps a run made: their scene options default to what that run
+# recorded in the workspace (settings.json), so they need not be repeated
+_RECORDED = "as the depth maps were made (WORKSPACE/settings.json), else "
+REC_MAX_SIZE_OPT = typer.Option(None, "--max-size", help="Longest image side the depth maps were made with.",
+                                show_default=_RECORDED + str(SceneConfig.max_size))
+REC_UPSCALE_OPT = typer.Option(None, "--upscale/--no-upscale", help="Whether the depth run allowed upscaling.",
+                               show_default=_RECORDED + str(SceneConfig.upscale).lower())
+REC_PAD_OPT = typer.Option(None, "--pad", help="The depth run's --pad (edge, reflect or crop).",
+                           show_default=_RECORDED + SceneConfig.pad)
+
+
+def recorded_scene_config(project: Path, images: Optional[Path], output: Optional[Path], max_size: Optional[int],
+                          upscale: Optional[bool], pad: Optional[str]) -> SceneConfig:
+    """SceneConfig for reading a workspace's depth maps: the options given, else the workspace's record."""
+    from fastmvs_cli.scene import workspace_of
+    from fastmvs_cli.workspace import recorded_settings
+
+    rec = recorded_settings(workspace_of(project, images, output)).get("scene", {})
+    given = {"max_size": max_size, "upscale": upscale, "pad": pad}
+    return replace_some(SceneConfig(), **{k: v if v is not None else rec.get(k) for k, v in given.items()})
+
+
 def view_config(num_src: int, num_depth: int, depth_min: Optional[float], depth_max: Optional[float],
                 depth_interval: Optional[float], upright: bool = ViewConfig.upright) -> ViewConfig:
     """ViewConfig from the shared view options (None leaves the automatic value)."""
@@ -132,9 +154,9 @@ def fuse_cmd(
     check_views: Optional[int] = CHECK_VIEWS_OPT,
     images: Optional[Path] = IMAGES_OPT,
     output: Optional[Path] = OUTPUT_OPT,
-    max_size: int = MAX_SIZE_OPT,
-    upscale: bool = UPSCALE_OPT,
-    pad: str = PAD_OPT,
+    max_size: Optional[int] = REC_MAX_SIZE_OPT,
+    upscale: Optional[bool] = REC_UPSCALE_OPT,
+    pad: Optional[str] = REC_PAD_OPT,
     num_src: int = NUM_SRC_OPT,
     colmap_workspace: Optional[Path] = typer.Option(None, "--colmap-workspace", help="Also export the depth maps there as a COLMAP dense workspace."),
     per_view: bool = typer.Option(False, "--per-view", help="Also print what each filter kept in every view."),
@@ -142,7 +164,8 @@ def fuse_cmd(
 ) -> None:
     """Fuse the depth maps of DIR/depth/ into DIR/fused.ply (photometric + geometric filter).
 
-    Use the --max-size/--upscale/--pad/--num-src the depth maps were made with."""
+    Each view is checked against the sources its depth map was made with (its made_with.json), and
+    the image size is the one the depth run recorded, unless given here."""
     from fastmvs_cli.fusion import check_config, run_fuse
     from fastmvs_cli.scene import load_scene, verify_images, workspace_of
     from fastmvs_cli.workspace import session as workspace_session
@@ -152,7 +175,8 @@ def fuse_cmd(
     vcfg = replace_some(ViewConfig(), num_src=num_src)
     ws = workspace_of(project, images, output)
     with workspace_session(ws):
-        scene = load_scene(project, images=images, workspace=ws, config=scene_config(max_size, upscale, pad))
+        scfg = recorded_scene_config(project, images, output, max_size, upscale, pad)
+        scene = load_scene(project, images=images, workspace=ws, config=scfg)
         verify_images(scene)
         res = run_fuse(scene, cfg, scene.workspace, device=device, view_config=vcfg)
     t = res.totals
@@ -182,9 +206,9 @@ def export_cmd(
     check_views: Optional[int] = CHECK_VIEWS_OPT,
     images: Optional[Path] = IMAGES_OPT,
     output: Optional[Path] = OUTPUT_OPT,
-    max_size: int = MAX_SIZE_OPT,
-    upscale: bool = UPSCALE_OPT,
-    pad: str = PAD_OPT,
+    max_size: Optional[int] = REC_MAX_SIZE_OPT,
+    upscale: Optional[bool] = REC_UPSCALE_OPT,
+    pad: Optional[str] = REC_PAD_OPT,
     num_src: int = NUM_SRC_OPT,
     device: str = FUSE_DEVICE_OPT,
 ) -> None:
@@ -193,7 +217,8 @@ def export_cmd(
     from fastmvs_cli.scene import load_scene
 
     cfg = fuse_config(None, None, prob, check_views)
-    scene = load_scene(project, images=images, workspace=output, config=scene_config(max_size, upscale, pad))
+    scfg = recorded_scene_config(project, images, output, max_size, upscale, pad)
+    scene = load_scene(project, images=images, workspace=output, config=scfg)
     out = run_export(scene, cfg, scene.workspace, to, view_config=replace_some(ViewConfig(), num_src=num_src),
                      device=device)
     console.print(f"COLMAP workspace ({len(scene.views)} views) -> {out}", highlight=False)

@@ -607,6 +607,21 @@ def write_json(path: Path, data: dict) -> None:
         tmp.write_text(json.dumps(data, indent=2))
 
 
+def recorded_sources(scene, depth_dir: Path) -> dict[str, list[str]]:
+    """Stem -> the source stems each view's depth map was made with (its ``<stem>.made_with.json``),
+    for the views that have that record."""
+    from fastmvs_cli.depth import depth_paths
+
+    out = {}
+    for v in scene.views:
+        try:
+            names = json.loads(depth_paths(Path(depth_dir), v.name)["made_with"].read_text())["sources"]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        out[stem_of(v.name)] = [stem_of(str(n)) for n in names]
+    return out
+
+
 def neighbour_stems(scene, config: FuseConfig, view_config: ViewConfig = ViewConfig()) -> dict[str, list[str]]:
     """Neighbours per view stem: the view's selected sources (``view_config.num_src`` best MVSNet
     scores, as the depth stage picks them), or the ``config.check_views`` best-scored views."""
@@ -634,7 +649,14 @@ def workspace_inputs(scene, config: FuseConfig, workspace: Path | None, view_con
     depth_dir = ws / "depth"
     if not depth_dir.is_dir():
         raise DepthFileError(f"{depth_dir}: no depth maps folder; run `fastmvs depth` first (or pass --output)")
-    nbs = neighbour_stems(scene, config, view_config) if neighbours is None else neighbours
+    if neighbours is None:
+        # each view is checked against the sources its depth map was made with (as reconstruct
+        # does), else (or with --check-views) the best-scored views
+        nbs = neighbour_stems(scene, config, view_config)
+        if config.check_views is None:
+            nbs.update(recorded_sources(scene, depth_dir))
+    else:
+        nbs = neighbours
     return ws, depth_dir, nbs, scene_inputs(scene, depth_dir, nbs)
 
 
@@ -709,6 +731,6 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
 
 __all__ = [
     "FuseInput", "FusedCloud", "FuseResult", "ViewStats", "FusionError", "fuse_views", "run_fuse",
-    "write_ply", "ply_header", "depth_normals", "neighbour_stems", "scene_inputs", "resolve_device",
+    "write_ply", "ply_header", "depth_normals", "neighbour_stems", "recorded_sources", "scene_inputs", "resolve_device",
     "check_config", "check_neighbour_counts", "warn_if_sparse", "PLY_PROPERTIES",
 ]

@@ -23,6 +23,7 @@ from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, Sce
 from fastmvs_cli.depth import FeatureCache, made_with, made_with_matches, outputs_valid, resolve_device, run_depth
 from fastmvs_cli.devices import precision_name
 from fastmvs_cli.network.fastmvsnet import Scratch
+from fastmvs_cli.workspace import SETTINGS_NAME
 
 log = logging.getLogger("fastmvs")
 
@@ -244,7 +245,7 @@ def _write_settings(ws: Path, *configs) -> None:
     """The resolved settings of this run, beside the outputs (so a result says how it was made)."""
     names = ("scene", "views", "network", "fuse", "reconstruct")
     data = {n: to_dict(c) for n, c in zip(names, configs)}
-    _write_json(ws / "settings.json", data)
+    _write_json(ws / SETTINGS_NAME, data)
 
 
 def _write_summary(ws: Path, res: ReconstructResult) -> None:

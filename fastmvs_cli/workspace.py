@@ -194,3 +194,18 @@ def _remove_if_empty(ws: Path) -> None:
             ws.rmdir()
     except OSError:
         pass
+
+
+SETTINGS_NAME = "settings.json"
+
+
+def recorded_settings(workspace: Path) -> dict:
+    """The settings a finished run wrote beside its results (``WORKSPACE/settings.json``: scene,
+    views, network, fuse, reconstruct sections), or {} when there is none or it cannot be read."""
+    import json
+
+    try:
+        data = json.loads((Path(workspace) / SETTINGS_NAME).read_text())
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}

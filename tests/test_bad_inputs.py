@@ -325,3 +325,17 @@ def test_fusion_settings_that_cannot_give_a_cloud_are_refused_before_the_depth_s
     res = fastmvs("reconstruct", proj, *SMALL, "--weights", any_weights())
     assert res.returncode == 0, res.stderr[-2000:]
     assert (proj / "fastmvs" / "fused.ply").is_file()
+
+
+def test_fuse_reads_what_the_depth_run_used(finished, tmp_path):
+    """Issue 17.6: `fastmvs fuse` after a reconstruct at --max-size 128 needs neither --max-size nor
+    --num-src: the image size comes from WORKSPACE/settings.json and each view's neighbours from its
+    made_with.json, so the cloud is the one reconstruct fused. A size that disagrees is refused."""
+    proj = tmp_path / "proj"
+    shutil.copytree(finished[0], proj)
+    ws = proj / "fastmvs"
+    before = json.loads((ws / "reconstruct.json").read_text())["points"]
+    res = fastmvs("fuse", proj, "--views", "1", "--device", "cpu")
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert json.loads((ws / "fused.json").read_text())["points"] == before
+    refused(fastmvs("fuse", proj, "--views", "1", "--device", "cpu", "--max-size", "96"), "--max-size")
