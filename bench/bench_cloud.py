@@ -260,26 +260,39 @@ def main(argv: list[str] | None = None) -> None:
     print(table(results))
 
 
+MAIN_COLUMNS = ("default", "paper", "colmap", "defaults_until_2026_12")
+
+
+def _cell(r: dict | None) -> str:
+    if r is None:
+        return ""
+    if "error" in r:
+        return "error"
+    if "F@0.5%" in r:
+        f = r["F@0.5%"]
+        return "-" if f != f else f"F {f:.1f} (P {r['P@0.5%']:.1f} / R {r['R@0.5%']:.1f}), {r['points']:,}"
+    extra = f"; mask R@1mm {r['mask_R@1mm']:.1f} %, median {r['mask_median_mm']:.3f} mm" if "mask_R@1mm" in r else ""
+    return f"{r['cover@0.5%']:.1f} %, {r['points']:,}{extra}"
+
+
 def table(results: dict) -> str:
-    """Markdown: one row per (weights, scene), one cell per column with the scene's key figures."""
+    """Markdown: per weights, the main columns per scene (synthetic: F-score at 0.5 % with precision /
+    recall and points; real: sparse points covered within 0.5 % and points), then every column's
+    mean synthetic F@0.5 % and mean real coverage (the sweep)."""
     lines = []
     for label, scenes in results.items():
-        cols = sorted({c for r in scenes.values() for c in r}, key=lambda c: (c != "default", c != "paper", c != "colmap", c))
-        lines += [f"\n### {label}\n", "| scene | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+        lines += [f"\n### {label}\n", "| scene | " + " | ".join(MAIN_COLUMNS) + " |", "|---" * (len(MAIN_COLUMNS) + 1) + "|"]
         for name, row in scenes.items():
-            cells = []
-            for c in cols:
-                r = row.get(c)
-                if r is None:
-                    cells.append("")
-                elif "error" in r:
-                    cells.append("error")
-                elif "F@0.5%" in r:
-                    cells.append(f"F {r['F@0.5%']:.1f} (P {r['P@0.5%']:.1f} R {r['R@0.5%']:.1f}), {r['points']:,}")
-                else:
-                    extra = f", mask R@1mm {r['mask_R@1mm']:.1f} med {r['mask_median_mm']:.2f}" if "mask_R@1mm" in r else ""
-                    cells.append(f"{r['cover@0.5%']:.1f} %, {r['points']:,}{extra}")
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+            lines.append(f"| {name} | " + " | ".join(_cell(row.get(c)) for c in MAIN_COLUMNS) + " |")
+        cols = sorted({c for r in scenes.values() for c in r}, key=lambda c: (c not in MAIN_COLUMNS, c))
+        lines += ["", "| column | mean synthetic F@0.5 % | mean real cover@0.5 % | seconds (all scenes) |", "|---|---|---|---|"]
+        for c in cols:
+            f = [r[c]["F@0.5%"] for r in scenes.values() if "F@0.5%" in r.get(c, {})]
+            cov = [r[c]["cover@0.5%"] for r in scenes.values() if "cover@0.5%" in r.get(c, {})]
+            sec = sum(r[c].get("seconds", 0.0) for r in scenes.values() if c in r)
+            fm = sum(0.0 if x != x else x for x in f) / len(f) if f else float("nan")
+            cm = sum(cov) / len(cov) if cov else float("nan")
+            lines.append(f"| {c} | {fm:.1f} | {cm:.1f} | {sec:.1f} |")
     return "\n".join(lines) + "\n"
 
 
