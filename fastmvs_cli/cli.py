@@ -49,6 +49,12 @@ NUM_DEPTH_OPT = typer.Option(ViewConfig.num_depth, "--num-depth", help="Depth hy
 DEPTH_MIN_OPT = typer.Option(None, "--depth-min", help="Fixed near depth (scene units); default: from the view's sparse points.")
 DEPTH_MAX_OPT = typer.Option(None, "--depth-max", help="Fixed far depth (scene units); default: from the view's sparse points.")
 DEPTH_INTERVAL_OPT = typer.Option(None, "--depth-interval", help="Fixed spacing of the hypotheses: depth_max = depth_min + (D-1) * interval.")
+DEPTH_SAMPLING_OPT = typer.Option(ViewConfig.depth_sampling, "--depth-sampling",
+                                  help="Spacing of the depth hypotheses: linear, inverse (even in 1/depth) or auto "
+                                       f"(inverse where far/near >= {ViewConfig.inverse_ratio:g}).")
+SECOND_PASS_OPT = typer.Option(ViewConfig.second_pass_ratio, "--second-pass",
+                               help="Run views whose far/near depth ratio is at least this twice, the second time over "
+                                    "the range of their confident first-pass depths; default: off.")
 UPRIGHT_OPT = typer.Option(ViewConfig.upright, "--upright/--no-upright",
                            help="Turn views a quarter at a time so that up (from a ring of cameras) is at the top before the network.")
 
@@ -59,10 +65,12 @@ def scene_config(max_size: int, upscale: bool) -> SceneConfig:
 
 
 def view_config(num_src: int, num_depth: int, depth_min: Optional[float], depth_max: Optional[float],
-                depth_interval: Optional[float], upright: bool = ViewConfig.upright) -> ViewConfig:
+                depth_interval: Optional[float], upright: bool = ViewConfig.upright,
+                depth_sampling: Optional[str] = None, second_pass: Optional[float] = None) -> ViewConfig:
     """ViewConfig from the shared view options (None leaves the automatic value)."""
     return replace_some(ViewConfig(), num_src=num_src, num_depth=num_depth, depth_min=depth_min,
-                        depth_max=depth_max, depth_interval=depth_interval, upright=upright)
+                        depth_max=depth_max, depth_interval=depth_interval, upright=upright,
+                        depth_sampling=depth_sampling, second_pass_ratio=second_pass)
 
 
 def view_keys(text: Optional[str]) -> Optional[list[str]]:
@@ -241,6 +249,8 @@ def info(
     depth_max: Optional[float] = DEPTH_MAX_OPT,
     depth_interval: Optional[float] = DEPTH_INTERVAL_OPT,
     upright: bool = UPRIGHT_OPT,
+    depth_sampling: str = DEPTH_SAMPLING_OPT,
+    second_pass: Optional[float] = SECOND_PASS_OPT,
 ) -> None:
     """Show what the project becomes for the network: cameras, images, points; per view its sources and depth range."""
     from fastmvs_cli.errors import ViewError
@@ -251,7 +261,7 @@ def info(
         raise ViewError("--sources needs exactly one reference view: add --view ID_OR_NAME")
     with console.status("reading the project"):
         scene, report = run_info(project, images, output, scene_config(max_size, upscale),
-                                 view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright),
+                                 view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright, depth_sampling, second_pass),
                                  views=keys, sources=src)
     if scene.undistort_pending:
         err_console.print("[yellow]note:[/] the model's cameras are not pinhole: shown as pycolmap will undistort them "
@@ -307,6 +317,8 @@ def depth(
     depth_max: Optional[float] = DEPTH_MAX_OPT,
     depth_interval: Optional[float] = DEPTH_INTERVAL_OPT,
     upright: bool = UPRIGHT_OPT,
+    depth_sampling: str = DEPTH_SAMPLING_OPT,
+    second_pass: Optional[float] = SECOND_PASS_OPT,
 ) -> None:
     """Depth and confidence of one reference view into DIR/depth/ (<stem>.pfm, .conf.pfm, _cam.txt, .png)."""
     import time
@@ -321,7 +333,7 @@ def depth(
 
     t0 = time.perf_counter()
     scfg = scene_config(max_size, upscale)
-    vcfg = view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright)
+    vcfg = view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright, depth_sampling, second_pass)
     check_scene(scfg)
     check_views(vcfg)                                   # every option and the weights before any work
     ws = workspace_of(project, images, output)
@@ -405,6 +417,8 @@ def reconstruct(
     depth_max: Optional[float] = DEPTH_MAX_OPT,
     depth_interval: Optional[float] = DEPTH_INTERVAL_OPT,
     upright: bool = UPRIGHT_OPT,
+    depth_sampling: str = DEPTH_SAMPLING_OPT,
+    second_pass: Optional[float] = SECOND_PASS_OPT,
     rel_depth: Optional[float] = REL_DEPTH_OPT,
     eta: Optional[float] = ETA_OPT,
     views: Optional[int] = VIEWS_OPT,
@@ -421,7 +435,7 @@ def reconstruct(
     with bars:
         res = run_reconstruct(
             project, images, output, scene_config(max_size, upscale),
-            view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright),
+            view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright, depth_sampling, second_pass),
             replace_some(NetworkConfig(), device=device, precision=precision, weights=str(weights) if weights else None),
             fuse_config(eta, views, prob, check_views, rel_depth),
             replace_some(ReconstructConfig(), overwrite=overwrite, save_stages=save_stages), progress=tell)

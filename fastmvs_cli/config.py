@@ -59,6 +59,23 @@ class ViewConfig:
     """... and the far/near depth ratio across the gap exceeds this."""
     min_points: int = 10
     """Views observing fewer sparse points get their range from their neighbours (with a warning)."""
+    depth_sampling: str = "linear"
+    """Spacing of the D hypotheses (views.DepthRange.values): 'linear' (even in depth, Fast-MVSNet's
+    own), 'inverse' (even in 1/depth: dense near, sparse far), or 'auto' (inverse only where
+    depth_max / depth_min is at least inverse_ratio, linear elsewhere). See docs/measurements.md,
+    "Wide depth ranges (issue 16.2)", for the measurements behind the default."""
+    inverse_ratio: float = 3.0
+    """'auto' sampling: a view's range is sampled in inverse depth when far/near reaches this."""
+    second_pass_ratio: float | None = None
+    """Second pass for wide ranges: views whose far/near is at least this are run twice, the second
+    time over the range narrowed to their confident first-pass depths (see the second_pass_*
+    fields; views.narrowed_range). None: off."""
+    second_pass_percentiles: tuple[float, float] = (2.0, 98.0)
+    """Second pass: low and high percentiles of the confident first-pass depths ..."""
+    second_pass_margin: float = 0.1
+    """... widened by this share (near * (1 - m), far * (1 + m)) and kept within the first range ..."""
+    second_pass_min_confidence: float = 0.3
+    """... where the first pass's confidence is at least this (fewer than 5 % of the pixels: no second pass)."""
     theta0: float = 5.0
     """MVSNet view-selection score: preferred triangulation angle in degrees."""
     sigma_low: float = 1.0

@@ -4,7 +4,7 @@ Files in ``DIR/depth/`` (see :mod:`fastmvs_cli.depth_io`): ``<stem>.pfm`` (refin
 ``<stem>.conf.pfm`` (confidence at the same resolution), ``<stem>_cam.txt`` (that map's camera:
 world->camera extrinsic, K at the depth map's resolution, depth range), ``<stem>.png`` (preview:
 coloured depth beside confidence), ``<stem>.made_with.json`` (weights, precision, sources, depth
-range: a rerun redoes a view whose file differs). ``--save-stages`` adds ``<stem>.coarse.pfm`` and
+range, its spacing when not linear: a rerun redoes a view whose file differs). ``--save-stages`` adds ``<stem>.coarse.pfm`` and
 ``<stem>.propagated.pfm``. The refined depth is at half the network input size, so its K is the
 network K scaled by 1/2 (pixel centres at +0.5 make this exact).
 """
@@ -55,7 +55,19 @@ def made_with(plan, model) -> dict:
     return {"weights": model.weights_id, "precision": precision_name(model.precision),
             "size": [int(cam.width), int(cam.height)], "sources": [v.name for v, _ in plan.sources],
             "quarters": int(plan.quarters), "source_quarters": plan.view_quarters[1:],
-            "depth": [float(r.depth_min), float(r.depth_interval), int(r.num_depth), float(r.depth_max)]}
+            "depth": [float(r.depth_min), float(r.depth_interval), int(r.num_depth), float(r.depth_max)],
+            **_sampling_settings(r)}
+
+
+def _sampling_settings(r) -> dict:
+    """made_with entries of uneven or two-pass hypotheses (none for plain linear planes, so the
+    files of earlier runs stay valid): the cam.txt interval does not tell inverse-depth planes."""
+    out = {}
+    if r.sampling != "linear":
+        out["sampling"] = r.sampling
+    if r.second_pass is not None:
+        out["second_pass"] = list(r.second_pass)
+    return out
 
 
 def made_with_matches(out_dir: Path, view_name: str, settings: dict) -> bool:
@@ -253,6 +265,22 @@ def infer_view(model, scene, plan, device: torch.device, cache: FeatureCache | N
     return {k: turn_image(out[k][0, 0].float().cpu().numpy(), -q) for k in keys if k in out}
 
 
+def infer_two_pass(model, scene, plan, device: torch.device, cache: FeatureCache | None = None):
+    """infer_view, then, for a view with a second pass (``plan.depth.second_pass``), infer_view again
+    over the range narrowed to its confident first-pass depths (views.narrowed_range).
+    -> (maps, the plan of the last pass: its range goes into the cam.txt)."""
+    from dataclasses import replace
+
+    from fastmvs_cli.views import narrowed_range
+
+    maps = infer_view(model, scene, plan, device, cache)
+    narrow = narrowed_range(plan.depth, maps["refined_depth"], maps["confidence"])
+    if narrow is not None:
+        plan = replace(plan, depth=narrow)
+        maps = infer_view(model, scene, plan, device, cache)
+    return maps, plan
+
+
 def run_depth(scene, plan, model, workspace: Path, device: torch.device, save_stages: bool = False,
               overwrite: bool = True, cache: FeatureCache | None = None) -> DepthResult:
     """Depth and confidence of one reference view into ``workspace/depth/`` (skipped when valid
@@ -262,7 +290,7 @@ def run_depth(scene, plan, model, workspace: Path, device: torch.device, save_st
     if not overwrite and outputs_valid(out_dir, plan.ref.name, settings):
         return DepthResult(plan.ref.name, depth_paths(out_dir, plan.ref.name), skipped=True)
     t0 = time.perf_counter()
-    maps = infer_view(model, scene, plan, device, cache)
+    maps, plan = infer_two_pass(model, scene, plan, device, cache)
     t1 = time.perf_counter()
     paths = write_view_outputs(out_dir, plan, maps, save_stages, settings)
     seconds = dict(model.stage_times)

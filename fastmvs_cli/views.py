@@ -49,7 +49,10 @@ _PAIR_CHUNK = 4_000_000
 
 @dataclass(frozen=True)
 class DepthRange:
-    """Depth hypotheses d_k = depth_min + k * depth_interval, k = 0 .. num_depth - 1."""
+    """Depth hypotheses from depth_min to depth_max, num_depth of them: evenly spaced in depth
+    (``sampling`` 'linear': d_k = depth_min + k * depth_interval) or in inverse depth ('inverse':
+    1/d_k = 1/depth_min + k * (1/depth_max - 1/depth_min) / (D - 1); depth_interval is then the
+    mean spacing, informational, as in the MVSNet cam.txt)."""
 
     depth_min: float
     depth_interval: float
@@ -57,10 +60,50 @@ class DepthRange:
     depth_max: float  # depth_min + (num_depth - 1) * depth_interval
     origin: str = "points"  # 'points' (own sparse points), 'neighbours', 'sources', 'fixed' (all given by the user)
     num_points: int = 0  # sparse points the automatic part was computed from
+    sampling: str = "linear"  # 'linear' or 'inverse'
+    second_pass: tuple[float, float, float, float] | None = None
+    """(low percentile, high percentile, margin, min confidence) when this view gets a second pass
+    over its narrowed range (ViewConfig.second_pass_ratio; narrowed_range), else None."""
 
     def values(self) -> np.ndarray:
-        """[D] float64 hypotheses."""
-        return self.depth_min + self.depth_interval * np.arange(self.num_depth, dtype=np.float64)
+        """[D] float64 hypotheses, increasing."""
+        k = np.arange(self.num_depth, dtype=np.float64)
+        if self.sampling == "inverse" and self.num_depth > 1:
+            a, b = 1.0 / self.depth_min, 1.0 / self.depth_max
+            v = 1.0 / (a + (b - a) * k / (self.num_depth - 1))
+            v[0], v[-1] = self.depth_min, self.depth_max
+            return v
+        return self.depth_min + self.depth_interval * k
+
+
+#: Depth-sampling names (ViewConfig.depth_sampling).
+DEPTH_SAMPLINGS = ("linear", "inverse", "auto")
+
+
+def sampling_for(dmin: float, dmax: float, config: ViewConfig) -> str:
+    """'linear' or 'inverse' for a range under ``config.depth_sampling`` ('auto': by far/near)."""
+    if config.depth_sampling == "auto":
+        return "inverse" if dmax / dmin >= config.inverse_ratio else "linear"
+    return config.depth_sampling
+
+
+def narrowed_range(r: DepthRange, depth: np.ndarray, conf: np.ndarray) -> DepthRange | None:
+    """The range of a second pass (``r.second_pass`` settings): percentiles of the first pass's
+    depths [h, w] where its confidence [h, w] is high enough, widened by the margin and kept within
+    ``r``; same D and sampling rule (linear, as the narrowed range is no longer wide). None when
+    the view has no second pass, too few confident pixels (< 5 %), or the range would not shrink."""
+    if r.second_pass is None:
+        return None
+    lo_p, hi_p, margin, min_conf = r.second_pass
+    ok = np.isfinite(depth) & (depth > 0) & (conf >= min_conf)
+    if ok.sum() < 0.05 * depth.size:
+        return None
+    lo, hi = np.percentile(depth[ok], [lo_p, hi_p])
+    lo, hi = max(float(lo) * (1 - margin), r.depth_min), min(float(hi) * (1 + margin), r.depth_max)
+    if hi <= lo or (hi - lo) >= 0.9 * (r.depth_max - r.depth_min):
+        return None
+    D = r.num_depth
+    return DepthRange(lo, (hi - lo) / (D - 1), D, hi, r.origin, r.num_points, "linear", None)
 
 
 @dataclass(frozen=True)
@@ -351,6 +394,12 @@ def check_config(config: ViewConfig) -> None:
 
 def _check_depth_options(config: ViewConfig) -> None:
     D = config.num_depth
+    if config.depth_sampling not in DEPTH_SAMPLINGS:
+        raise ViewError(f"--depth-sampling {config.depth_sampling}: must be one of {', '.join(DEPTH_SAMPLINGS)}")
+    if not config.inverse_ratio > 1:
+        raise ViewError(f"inverse_ratio {config.inverse_ratio:g}: must be above 1 (far/near of a wide range)")
+    if config.second_pass_ratio is not None and not config.second_pass_ratio >= 1:
+        raise ViewError(f"--second-pass {config.second_pass_ratio:g}: must be a far/near ratio of at least 1")
     if D < 8 or D % 8:
         raise ViewError(f"--num-depth {D}: must be a positive multiple of 8 (e.g. 48 or 96)")
     dmin, dmax, step = config.depth_min, config.depth_max, config.depth_interval
@@ -444,7 +493,13 @@ def depth_range(scene: Scene, view: View, config: ViewConfig = ViewConfig(),
         raise ViewError(f"view {view.name}: depth_max {dmax:g} is not above depth_min {dmin:g}; "
                         "check --depth-min/--depth-max")
     step = (dmax - dmin) / (D - 1)
-    return DepthRange(float(dmin), float(step), int(D), float(dmin + (D - 1) * step), origin, npts)
+    dmax = dmin + (D - 1) * step
+    ratio = config.second_pass_ratio
+    second = (None if ratio is None or dmax / dmin < ratio else
+              (*map(float, config.second_pass_percentiles), float(config.second_pass_margin),
+               float(config.second_pass_min_confidence)))
+    return DepthRange(float(dmin), float(step), int(D), float(dmax), origin, npts,
+                      sampling_for(dmin, dmax, config), second)
 
 
 # --- plans ---------------------------------------------------------------------------------------
@@ -508,6 +563,6 @@ def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources
     return plans
 
 
-__all__ = ["DepthRange", "ViewPlan", "NoDepthRange", "check_config", "need_two_views", "view_scores", "geometric_scores",
+__all__ = ["DepthRange", "DEPTH_SAMPLINGS", "sampling_for", "narrowed_range", "ViewPlan", "NoDepthRange", "check_config", "need_two_views", "view_scores", "geometric_scores",
            "select_sources", "view_depths", "trim_tails",
            "robust_range", "depth_range", "plan_view", "plan_views"]

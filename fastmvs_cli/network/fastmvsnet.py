@@ -219,7 +219,7 @@ class FastMVSNet(nn.Module):
     def forward(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
                 depth_values: torch.Tensor) -> dict[str, torch.Tensor]:
         """images: [B, V, 3, H, W] raw BGR 0-255 floats, reference first; K: [B, V, 3, 3] at input
-        resolution; cam_from_world: [B, V, 4, 4]; depth_values: [B, D] evenly spaced, increasing.
+        resolution; cam_from_world: [B, V, 4, 4]; depth_values: [B, D] increasing (evenly spaced, or not: inverse depth).
 
         Returns (B leading everywhere): prob_volume [B, D, H/8, W/8], coarse_depth and
         coarse_prob_lowres [B, 1, H/8, W/8], coarse_prob and coarse_depth_up [B, 1, H/4, W/4],

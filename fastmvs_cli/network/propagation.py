@@ -22,17 +22,35 @@ def soft_argmax(prob: torch.Tensor, depth_values: torch.Tensor) -> torch.Tensor:
 
 
 def two_bin_confidence(prob: torch.Tensor, depth: torch.Tensor, depth_values: torch.Tensor) -> torch.Tensor:
-    """P[floor(i)] + P[ceil(i)] with i = (depth - d_min) / interval (an integer i counts its bin twice).
+    """P[floor(i)] + P[ceil(i)] with i the fractional bin index of ``depth`` (an integer i counts its
+    bin twice): i = (depth - d_min) / interval for evenly spaced planes; for uneven ones (inverse
+    depth) the bin k with d_k <= depth < d_{k+1} is found by searchsorted and i = k + (depth - d_k) /
+    (d_{k+1} - d_k).
 
-    prob: [B, D, h, w], depth: [B, 1, h, w], depth_values: [B, D] (evenly spaced) -> [B, 1, h, w].
+    prob: [B, D, h, w], depth: [B, 1, h, w], depth_values: [B, D] (increasing) -> [B, 1, h, w].
     """
     d = prob.shape[1]
     d_min = depth_values[:, :1].view(-1, 1, 1, 1)
-    interval = ((depth_values[:, -1:] - depth_values[:, :1]) / (d - 1)).view(-1, 1, 1, 1) if d > 1 else torch.ones_like(d_min)
-    idx = ((depth - d_min) / interval).detach()
+    if d > 1 and not _evenly_spaced(depth_values):
+        b, _, h, w = depth.shape
+        dv = depth_values.to(depth.dtype).contiguous()
+        x = depth.detach().reshape(b, -1).contiguous()
+        k = (torch.searchsorted(dv, x, right=True) - 1).clamp(0, d - 2)  # [B, N]
+        lo_v, hi_v = dv.gather(1, k), dv.gather(1, k + 1)
+        idx = (k.to(x.dtype) + (x - lo_v) / (hi_v - lo_v)).view(b, 1, h, w)
+    else:
+        interval = ((depth_values[:, -1:] - depth_values[:, :1]) / (d - 1)).view(-1, 1, 1, 1) if d > 1 else torch.ones_like(d_min)
+        idx = ((depth - d_min) / interval).detach()
     lo = idx.floor().long().clamp(0, d - 1)
     hi = idx.ceil().long().clamp(0, d - 1)
     return prob.gather(1, lo) + prob.gather(1, hi)
+
+
+def _evenly_spaced(depth_values: torch.Tensor, tol: float = 1e-4) -> bool:
+    """True when every step of depth_values [B, D] is within ``tol`` of its row's mean step."""
+    steps = depth_values[:, 1:] - depth_values[:, :-1]
+    mean = steps.mean(1, keepdim=True)
+    return bool(((steps - mean).abs() <= tol * mean.abs()).all())
 
 
 def propagate(depth: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

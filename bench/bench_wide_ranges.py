@@ -1,0 +1,148 @@
+"""Wide depth ranges (issue 16.2), a measurement, not a test: depth hypotheses of the views whose
+automatic range is wide (far / near large), linear vs inverse-depth planes vs a second pass over
+the narrowed range, per scene and per view.
+
+    python bench/bench_wide_ranges.py --scenes lund_door templeSparseRing --weights default official \
+        --methods linear inverse second --out runs/wide --views all
+
+Every scene at max side 640 with D = 48 and 4 sources (the project's own view selection and
+ranges); each view's refined depth is scored against the sparse points it observes (share within
+1 % of their depth; on DTU also the median error in mm and the share beyond 10 mm) and, on
+synthetic scenes, against the exact GT depth (share of pixels within 1 %, where the GT lies in the
+view's first range). Synthetic scenes: ``room`` (make_scene kind room, its ranges as they come) and
+``object_far`` (an object ring whose far ends are stretched 3x, as far background points do).
+Methods: ``linear`` (even planes), ``inverse`` (planes even in 1/d), ``second`` (linear, then a
+second pass over the narrowed range, ViewConfig.second_pass_*), ``inverse_second``. ``--views
+wide`` runs the non-linear methods only on the views with far/near >= --ratio (the others are
+unchanged by 'auto' settings); per-view results are cached in OUT/<weights>/<scene>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from fastmvs_cli.config import DEFAULT_WEIGHTS, SceneConfig, ViewConfig  # noqa: E402
+from fastmvs_cli.depth import FeatureCache, infer_view  # noqa: E402
+from fastmvs_cli.depth_io import read_pfm, stem_of  # noqa: E402
+from fastmvs_cli.eval.metrics import sparse_pairs  # noqa: E402
+from fastmvs_cli.geometry import scale_intrinsics  # noqa: E402
+from fastmvs_cli.scene import load_scene  # noqa: E402
+from fastmvs_cli.views import narrowed_range, plan_views  # noqa: E402
+from fastmvs_cli.weights import load_model  # noqa: E402
+
+SHARED = REPO.parent / "shared"
+WEIGHTS = {"default": DEFAULT_WEIGHTS, "official": SHARED / "reference" / "fastmvsnet_official" / "pretrained.pth"}
+REAL = ("dtu_scan65", "lund_door", "templeSparseRing", "castle-P30", "entry-P10")
+SECOND = (2.0, 98.0, 0.1, 0.3)
+
+
+def synthetic(root: Path, name: str) -> Path:
+    from fastmvs_cli.synthetic import make_scene
+
+    path = root / name
+    if not (path / "gt" / "scene.json").is_file():
+        kind, seed = {"room": ("room", 9_100_001), "object_far": ("object", 9_100_002)}[name]
+        make_scene(path, kind=kind, num_views=8, size=(640, 512), seed=seed, dense_points=False)
+    return path
+
+
+def method_plan(plan, method: str):
+    r = plan.depth
+    r = replace(r, sampling="inverse" if method.startswith("inverse") else "linear",
+                second_pass=SECOND if method.endswith("second") else None)
+    return replace(plan, depth=r)
+
+
+def score(scene, plan, out, index, gt_dir: Path | None, first_range, dtu: bool) -> dict:
+    ref = plan.ref
+    ids = np.unique(ref.point3D_ids)
+    ids = ids[[int(i) in index for i in ids]]
+    xyz = scene.points_xyz[[index[int(i)] for i in ids]]
+    pairs, _ = sparse_pairs(out["refined_depth"], scale_intrinsics(ref.camera.K, 0.5), ref.cam_from_world, xyz)
+    err = np.abs(pairs.pred - pairs.true)
+    res = {"n": int(err.size), "w1": int((err <= 0.01 * pairs.true).sum())}
+    if dtu:
+        res["err_mm"] = err.astype(np.float32).tolist()
+    if gt_dir is not None:
+        gt_full = read_pfm(gt_dir / f"{stem_of(ref.name)}.pfm")
+        pred = out["refined_depth"]
+        h, w = pred.shape
+        sy, sx = gt_full.shape[0] // h, gt_full.shape[1] // w
+        gt = gt_full[sy // 2::sy, sx // 2::sx][:h, :w]
+        ok = (gt > first_range[0]) & (gt < first_range[1]) & np.isfinite(pred)
+        rel = np.abs(pred[ok] - gt[ok]) / gt[ok]
+        res.update(gt_n=int(ok.sum()), gt_w1=int((rel <= 0.01).sum()))
+    return res
+
+
+def run_scene(name: str, wname: str, methods, views_mode: str, ratio: float, out: Path, root: Path) -> dict:
+    f = out / wname / f"{name}.json"
+    cache_res = json.loads(f.read_text()) if f.is_file() else {}
+    if name in REAL:
+        project, gt_dir = SHARED / "data" / name, None
+    else:
+        project = synthetic(root, name)
+        gt_dir = project / "gt" / "depth"
+    ws = root / f"ws_{name}"
+    scene = load_scene(project, workspace=ws, config=SceneConfig(max_size=640))
+    plans = plan_views(scene, ViewConfig(num_src=4, num_depth=48))
+    if name == "object_far":  # far background: the far end of every range stretched 3x
+        plans = [replace(p, depth=replace(p.depth, depth_max=3 * p.depth.depth_max,
+                                          depth_interval=(3 * p.depth.depth_max - p.depth.depth_min) / 47))
+                 for p in plans]
+    index = {int(pid): i for i, pid in enumerate(scene.point_ids)}
+    model, _ = load_model(str(WEIGHTS[wname]), torch.device("cpu"))
+    fc = FeatureCache(model, scene, torch.device("cpu"))
+    for plan in plans:
+        r = plan.depth
+        rat = r.depth_max / r.depth_min
+        vres = cache_res.setdefault(plan.ref.name, {"range": [r.depth_min, r.depth_max], "ratio": rat})
+        for m in methods:
+            if m in vres or (m != "linear" and views_mode == "wide" and rat < ratio):
+                continue
+            t0 = time.perf_counter()
+            p = method_plan(plan, m)
+            o = infer_view(model, scene, p, torch.device("cpu"), fc)
+            narrow = narrowed_range(p.depth, o["refined_depth"], o["confidence"])
+            if narrow is not None:
+                o = infer_view(model, scene, replace(p, depth=narrow), torch.device("cpu"), fc)
+            vres[m] = score(scene, p, o, index, gt_dir, (r.depth_min, r.depth_max), name == "dtu_scan65")
+            if narrow is not None:
+                vres[m]["narrow"] = [narrow.depth_min, narrow.depth_max]
+            print(f"{wname} {name} {plan.ref.name} ratio {rat:.2f} {m}: {vres[m]['w1'] / max(vres[m]['n'], 1):.3f}"
+                  f" ({time.perf_counter() - t0:.1f} s)", flush=True)
+            f.parent.mkdir(parents=True, exist_ok=True)
+            f.write_text(json.dumps(cache_res))
+    return cache_res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", nargs="+", default=list(REAL) + ["room", "object_far"])
+    ap.add_argument("--weights", nargs="+", default=["default", "official"])
+    ap.add_argument("--methods", nargs="+", default=["linear", "inverse", "second"])
+    ap.add_argument("--views", choices=("all", "wide"), default="all")
+    ap.add_argument("--ratio", type=float, default=3.0, help="--views wide: far/near of the views run")
+    ap.add_argument("--out", type=Path, default=Path("/tmp/fastmvs_wide"))
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    root = a.out / "scenes"
+    for w in a.weights:
+        for s in a.scenes:
+            run_scene(s, w, a.methods, a.views, a.ratio, a.out, root)
+
+
+if __name__ == "__main__":
+    main()
