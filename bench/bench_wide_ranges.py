@@ -10,7 +10,8 @@ ranges); each view's refined depth is scored against the sparse points it observ
 1 % of their depth; on DTU also the median error in mm and the share beyond 10 mm) and, on
 synthetic scenes, against the exact GT depth (share of pixels within 1 %, where the GT lies in the
 view's first range). Synthetic scenes: ``room`` (make_scene kind room, its ranges as they come) and
-``object_far`` (an object ring whose far ends are stretched 3x, as far background points do).
+``object_far`` (an object ring whose far ends are stretched 3x, as far background points do);
+``NAME@farF``: any scene with the far ends stretched F times (``object@farF``: the object_far scene).
 Methods: ``linear`` (even planes), ``inverse`` (planes even in 1/d), ``second`` (linear, then a
 second pass over the narrowed range, ViewConfig.second_pass_*), ``inverse_second``. ``--views
 wide`` runs the non-linear methods only on the views with far/near >= --ratio (the others are
@@ -89,6 +90,10 @@ def score(scene, plan, out, index, gt_dir: Path | None, first_range, dtu: bool) 
 def run_scene(name: str, wname: str, methods, views_mode: str, ratio: float, out: Path, root: Path) -> dict:
     f = out / wname / f"{name}.json"
     cache_res = json.loads(f.read_text()) if f.is_file() else {}
+    far = 3.0 if name == "object_far" else 1.0
+    if "@far" in name:  # NAME@farF: the far end of every range stretched F times (far background points)
+        name, far = name.split("@far")[0], float(name.split("@far")[1])
+        name = "object_far" if name == "object" else name
     if name in REAL:
         project, gt_dir = SHARED / "data" / name, None
     else:
@@ -97,9 +102,9 @@ def run_scene(name: str, wname: str, methods, views_mode: str, ratio: float, out
     ws = root / f"ws_{name}"
     scene = load_scene(project, workspace=ws, config=SceneConfig(max_size=640))
     plans = plan_views(scene, ViewConfig(num_src=4, num_depth=48))
-    if name == "object_far":  # far background: the far end of every range stretched 3x
-        plans = [replace(p, depth=replace(p.depth, depth_max=3 * p.depth.depth_max,
-                                          depth_interval=(3 * p.depth.depth_max - p.depth.depth_min) / 47))
+    if far != 1.0:  # far background: the far end of every range stretched
+        plans = [replace(p, depth=replace(p.depth, depth_max=far * p.depth.depth_max,
+                                          depth_interval=(far * p.depth.depth_max - p.depth.depth_min) / 47))
                  for p in plans]
     index = {int(pid): i for i, pid in enumerate(scene.point_ids)}
     model, _ = load_model(str(WEIGHTS[wname]), torch.device("cpu"))

@@ -59,13 +59,16 @@ class ViewConfig:
     """... and the far/near depth ratio across the gap exceeds this."""
     min_points: int = 10
     """Views observing fewer sparse points get their range from their neighbours (with a warning)."""
-    depth_sampling: str = "linear"
+    depth_sampling: str = "auto"
     """Spacing of the D hypotheses (views.DepthRange.values): 'linear' (even in depth, Fast-MVSNet's
     own), 'inverse' (even in 1/depth: dense near, sparse far), or 'auto' (inverse only where
-    depth_max / depth_min is at least inverse_ratio, linear elsewhere). See docs/measurements.md,
-    "Wide depth ranges (issue 16.2)", for the measurements behind the default."""
-    inverse_ratio: float = 3.0
-    """'auto' sampling: a view's range is sampled in inverse depth when far/near reaches this."""
+    depth_max / depth_min is at least inverse_ratio, linear elsewhere). Measured (docs/measurements.md,
+    "Wide depth ranges (issue 16.2)"): ranges stretched by far background (far/near 4-8) keep 2-4x
+    more points within 1 % with inverse planes; at far/near up to 3.6 (every real view we have)
+    inverse is no better than linear, and on narrow ranges slightly worse (lund_door 89.2 -> 87.0 %)."""
+    inverse_ratio: float = 4.0
+    """'auto' sampling: a view's range is sampled in inverse depth when far/near reaches this (above
+    the widest real view we measured, entry-P10's 3.6, where inverse is not better)."""
     second_pass_ratio: float | None = None
     """Second pass for wide ranges: views whose far/near is at least this are run twice, the second
     time over the range narrowed to their confident first-pass depths (see the second_pass_*

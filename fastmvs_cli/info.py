@@ -54,6 +54,7 @@ def plan_dict(plan: ViewPlan) -> dict:
         "num_depth": int(d.num_depth),
         "depth_interval": float(d.depth_interval),
         "depth_origin": d.origin,
+        "depth_sampling": d.sampling,  # 'linear' or 'inverse' (planes even in 1/depth; ViewConfig.depth_sampling)
         "turn_deg": 90 * (plan.quarters % 4),  # clockwise, before the network (fastmvs_cli.orientation)
         "num_points": int(len(v.point3D_ids)),
         "camera_id": v.camera_id,
@@ -159,6 +160,7 @@ def render(report: dict) -> list:
         src = ", ".join(f"{s['name']}:{s['score']:.0f}" + (" +180°" if s["turn_deg"] != v["turn_deg"] else "")
                         for s in v["sources"]) or "[red]none[/]"
         origin = "" if v["depth_origin"] == "points" else f" [yellow]{v['depth_origin']}[/]"
+        origin += " 1/d" if v.get("depth_sampling") == "inverse" else ""
         views.add_row(str(v["image_id"]), v["name"], f"{cam['width']}x{cam['height']}",
                       str(v["num_points"]), src,
                       f"{v['depth_min']:.4g}..{v['depth_max']:.4g} /{v['num_depth']}{origin}",
