@@ -99,14 +99,40 @@ def write_pfm(path: Path, array: np.ndarray) -> None:
         check_written(cv2.imwrite(str(tmp), np.ascontiguousarray(array, dtype=np.float32)), Path(path), "PFM file")
 
 
+def _check_pfm_size(path: Path) -> None:
+    """DepthFileError unless the file is a PFM header (``Pf``/``PF``, ``W H``, scale) followed by
+    exactly W * H * channels float32 values (so a truncated map never reaches OpenCV, which would
+    log its own error on stderr)."""
+    fix = "delete it and rerun `fastmvs depth` for this view (or rerun `fastmvs reconstruct`, which redoes it)"
+    try:
+        with open(path, "rb") as f:
+            head = f.read(256)
+        size = path.stat().st_size
+    except OSError as exc:
+        raise DepthFileError(f"{path}: cannot read the depth file ({exc.strerror}); {fix}") from None
+    parts = head.split(b"\n", 3)
+    try:
+        kind, (w, h), _ = parts[0].strip(), map(int, parts[1].split()), float(parts[2])
+        channels = {b"Pf": 1, b"PF": 3}[kind]
+    except (ValueError, KeyError, IndexError):
+        raise DepthFileError(f"{path}: not a PFM file (damaged header); {fix}") from None
+    offset = sum(len(p) + 1 for p in parts[:3])
+    need = offset + 4 * w * h * channels
+    if size != need:
+        what = "truncated" if size < need else "corrupt"
+        raise DepthFileError(f"{path}: {what} PFM file ({size} bytes, a {w}x{h} map needs {need}); {fix}")
+
+
 def read_pfm(path: Path) -> np.ndarray:
     """Read a single-channel PFM map -> float32 [H, W]; clear error when missing or corrupt."""
     path = Path(path)
     if not path.is_file():
         raise DepthFileError(f"{path}: depth file missing; run `fastmvs depth` for this view first")
+    _check_pfm_size(path)
     arr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if arr is None or arr.ndim != 2 or arr.dtype != np.float32:
-        raise DepthFileError(f"{path}: not a valid single-channel PFM file; delete it and rerun `fastmvs depth`")
+        raise DepthFileError(f"{path}: not a valid single-channel PFM file; delete it and rerun `fastmvs depth` "
+                             "for this view (or rerun `fastmvs reconstruct`, which redoes it)")
     return arr
 
 
@@ -149,5 +175,6 @@ def read_cam_txt(path: Path) -> DepthCamera:
         num = int(float(rest[2])) if len(rest) > 2 else 0
         dmax = float(rest[3]) if len(rest) > 3 else dmin + dint * max(num - 1, 0)
     except (ValueError, IndexError) as exc:
-        raise DepthFileError(f"{path}: corrupt camera file ({exc}); delete it and rerun `fastmvs depth`") from None
+        raise DepthFileError(f"{path}: corrupt camera file ({exc}); delete it and rerun `fastmvs depth` for this view "
+                             "(or rerun `fastmvs reconstruct`, which redoes it)") from None
     return DepthCamera(ext, K, dmin, dint, num, dmax)

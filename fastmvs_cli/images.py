@@ -122,6 +122,8 @@ def image_size(path: Path | str) -> tuple[int, int]:
         data = path.read_bytes()
     except OSError as exc:
         raise ImageFileError(f"{path}: cannot read the image ({exc.strerror}); check the file and --images") from None
+    if not data:
+        raise ImageFileError(_fix(path).format("empty file (0 bytes)"))
     if data[:3] == b"\xff\xd8\xff":
         return _jpeg_size(path, data)
     if data[:8] == PNG_SIGNATURE:

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fastmvs_cli.errors import ProjectError
+
 log = logging.getLogger("fastmvs")
 
 _POINT2D = np.dtype([("x", "<f8"), ("y", "<f8"), ("id", "<i8")])
@@ -115,4 +117,215 @@ def points(rec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndar
     return ids[order], xyz[order], rgb[order], err[order], tlen[order]
 
 
-__all__ = ["observations", "points", "Observations"]
+
+
+# --- checking the model files before pycolmap reads them -------------------------------------------
+#
+# pycolmap reads a truncated cameras.bin without complaint (a camera with garbage parameters, then a
+# singular K far downstream), names no file for a truncated images.bin ("unordered_map::at") and
+# accepts NaN poses. check_model walks cameras / images / points3D (.bin or .txt) record by record
+# and raises ModelFileError naming the file, the record (byte offset or line) and the fix.
+
+
+class ModelFileError(ProjectError):
+    """A COLMAP model file is truncated, corrupt or holds a non-finite pose."""
+
+
+def _fix_model(path: Path, what: str) -> ModelFileError:
+    return ModelFileError(f"{path}: {what}; export the model again from COLMAP (or copy the file again)")
+
+
+def _num_params(model_id: int) -> int | None:
+    import pycolmap
+
+    try:
+        cam = pycolmap.Camera.create_from_model_id(0, pycolmap.CameraModelId(model_id), 1.0, 1, 1)
+    except (ValueError, TypeError, RuntimeError):
+        return None
+    return len(cam.params) if int(cam.model.value) == model_id else None
+
+
+def _num_params_named(name: str) -> int | None:
+    import pycolmap
+
+    model = pycolmap.CameraModelId.__members__.get(name)
+    return None if model is None or int(model.value) < 0 else _num_params(int(model.value))
+
+
+class _Reader:
+    """Bounds-checked little-endian reads over a file's bytes."""
+
+    def __init__(self, path: Path):
+        self.path, self.data, self.off = path, path.read_bytes(), 0
+
+    def take(self, fmt: str, what: str):
+        size = struct.calcsize(fmt)
+        if self.off + size > len(self.data):
+            raise _fix_model(self.path, f"truncated: the file ends at byte {len(self.data)}, inside {what} "
+                                        f"(needs bytes {self.off}..{self.off + size})")
+        out = struct.unpack_from(fmt, self.data, self.off)
+        self.off += size
+        return out
+
+    def skip(self, size: int, what: str) -> None:
+        if self.off + size > len(self.data):
+            raise _fix_model(self.path, f"truncated: the file ends at byte {len(self.data)}, inside {what} "
+                                        f"(needs {self.off + size - len(self.data)} more bytes)")
+        self.off += size
+
+    def name(self, what: str) -> str:
+        end = self.data.find(b"\0", self.off)
+        if end < 0:
+            raise _fix_model(self.path, f"truncated: the file ends at byte {len(self.data)}, inside {what}")
+        s = self.data[self.off:end].decode("utf-8", "replace")
+        self.off = end + 1
+        return s
+
+    def done(self) -> None:
+        if self.off != len(self.data):
+            raise _fix_model(self.path, f"corrupt: {len(self.data) - self.off} bytes after the last record "
+                                        f"(ends at byte {self.off} of {len(self.data)})")
+
+
+def _pose_check(path: Path, where: str, name: str, qvec, tvec) -> None:
+    q, t = np.asarray(qvec, np.float64), np.asarray(tvec, np.float64)
+    if not (np.isfinite(q).all() and np.isfinite(t).all()):
+        raise ModelFileError(f"{path}{where}: image {name} has a non-finite pose (qvec {' '.join(map(str, q))}, "
+                             f"tvec {' '.join(map(str, t))}); register it again in COLMAP or remove it from the model")
+    if not np.linalg.norm(q) > 1e-12:
+        raise ModelFileError(f"{path}{where}: image {name} has a zero rotation quaternion; register it again in "
+                             "COLMAP or remove it from the model")
+
+
+def _check_cameras_bin(path: Path) -> None:
+    r = _Reader(path)
+    (n,) = r.take("<Q", "the camera count")
+    for k in range(n):
+        cid, model_id, _, _ = r.take("<IiQQ", f"camera {k + 1} of {n}")
+        m = _num_params(model_id)
+        if m is None:
+            raise _fix_model(path, f"corrupt: camera {cid} (record {k + 1} of {n}) has unknown model id {model_id}")
+        r.skip(8 * m, f"the parameters of camera {cid} (record {k + 1} of {n})")
+    r.done()
+
+
+def _check_images_bin(path: Path, poses: bool = True) -> None:
+    r = _Reader(path)
+    (n,) = r.take("<Q", "the image count")
+    for k in range(n):
+        head = r.take("<I4d3dI", f"image {k + 1} of {n}")
+        name = r.name(f"the name of image {head[0]} (record {k + 1} of {n})")
+        if poses:
+            _pose_check(path, "", name, head[1:5], head[5:8])
+        (m,) = r.take("<Q", f"the 2D point count of {name}")
+        r.skip(m * _POINT2D.itemsize, f"the {m} 2D points of {name}")
+    r.done()
+
+
+def _check_points_bin(path: Path) -> None:
+    r = _Reader(path)
+    (n,) = r.take("<Q", "the point count")
+    for k in range(n):
+        pid, x, y, z, _, _, _, _, t = r.take("<Q3d3BdQ", f"point {k + 1} of {n}")
+        r.skip(8 * t, f"the track of point {pid} (record {k + 1} of {n})")
+    r.done()
+
+
+def _text_lines(path: Path):
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as exc:
+        raise _fix_model(path, f"corrupt: not a text file ({exc.reason} at byte {exc.start})") from None
+    return text.splitlines()
+
+
+def _broken(path: Path, k: int, line: str, what: str) -> ModelFileError:
+    shown = line if len(line) <= 60 else line[:57] + "..."
+    return _fix_model(path, f"line {k + 1} is broken ({what}: {shown!r})")
+
+
+def _check_cameras_txt(path: Path) -> None:
+    for k, line in enumerate(_text_lines(path)):
+        w = line.split()
+        if not w or w[0].startswith("#"):
+            continue
+        try:
+            int(w[0]), int(w[2]), int(w[3])
+            [float(x) for x in w[4:]]
+        except (ValueError, IndexError):
+            raise _broken(path, k, line, "expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]") from None
+        m = _num_params_named(w[1])
+        if m is None or len(w) - 4 != m:
+            raise _broken(path, k, line, f"model {w[1]} needs {m} parameters, the line has {len(w) - 4}"
+                          if m is not None else f"unknown camera model {w[1]}")
+
+
+def _check_images_txt(path: Path, poses: bool = True) -> None:
+    lines = _text_lines(path)
+    k = 0
+    while k < len(lines):
+        line = lines[k].strip()
+        if not line or line.startswith("#"):
+            k += 1
+            continue
+        w = line.split()
+        try:
+            int(w[0]), int(w[8])
+            vals = [float(x) for x in w[1:8]]
+            name = w[9]
+        except (ValueError, IndexError):
+            raise _broken(path, k, line, "expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME") from None
+        if poses:
+            _pose_check(path, f" line {k + 1}", name, vals[:4], vals[4:])
+        if k + 1 >= len(lines):
+            raise _fix_model(path, f"truncated: image {name} (line {k + 1}) has no line of 2D points after it")
+        pts = lines[k + 1].split()
+        try:
+            [float(x) for x in pts]
+            if len(pts) % 3:
+                raise ValueError
+        except ValueError:
+            raise _broken(path, k + 1, lines[k + 1], f"expected X Y POINT3D_ID triples for {name}") from None
+        k += 2
+
+
+def _check_points_txt(path: Path) -> None:
+    for k, line in enumerate(_text_lines(path)):
+        w = line.split()
+        if not w or w[0].startswith("#"):
+            continue
+        try:
+            int(w[0]), [float(x) for x in w[1:4]], [int(x) for x in w[4:7]], float(w[7])
+            [int(x) for x in w[8:]]
+            if len(w) % 2:
+                raise ValueError
+        except (ValueError, IndexError):
+            raise _broken(path, k, line, "expected POINT3D_ID X Y Z R G B ERROR (IMAGE_ID POINT2D_IDX)*") from None
+
+
+_CHECKS = {"cameras.bin": _check_cameras_bin, "images.bin": _check_images_bin, "points3D.bin": _check_points_bin,
+           "cameras.txt": _check_cameras_txt, "images.txt": _check_images_txt, "points3D.txt": _check_points_txt}
+
+
+def check_model(model: Path) -> None:
+    """Walk the model files pycolmap will read from folder ``model`` (binary when cameras.bin is
+    there, as pycolmap chooses, else text): every record complete, nothing after the last one, every
+    image pose finite. A COLMAP 4 model (with frames.bin/txt) takes its poses from the frames, and
+    pycolmap ignores the images' qvec/tvec: those are checked after reading (scene.load_scene).
+    ModelFileError naming the file, the record and the fix."""
+    model = Path(model)
+    ext = ".bin" if (model / "cameras.bin").is_file() else ".txt"
+    frames = (model / f"frames{ext}").is_file()
+    for stem in ("cameras", "images", "points3D"):
+        path = model / f"{stem}{ext}"
+        if path.is_file():
+            try:
+                if stem == "images":
+                    _CHECKS[path.name](path, poses=not frames)
+                else:
+                    _CHECKS[path.name](path)
+            except OSError as exc:
+                raise ModelFileError(f"{path}: cannot read the model file ({exc.strerror}); check the file") from None
+
+
+__all__ = ["observations", "points", "Observations", "check_model", "ModelFileError"]

@@ -347,6 +347,9 @@ def locate_model(project: Path, images: Path | None = None) -> tuple[Path, Path]
 def _read_reconstruction(model: Path):
     import pycolmap
 
+    from fastmvs_cli.model_arrays import check_model
+
+    check_model(model)  # names the file and record pycolmap would not (a truncated cameras.bin reads "fine")
     try:
         rec = pycolmap.Reconstruction()
         rec.read(str(model))
@@ -659,6 +662,7 @@ def load_scene(project: Path, images: Path | None = None, workspace: Path | None
 
     views: list[View] = []
     fits: dict[tuple[int, int], Fit] = {}
+    seen, behind = 0, []  # views with sparse points, and those whose points are all behind them
     for im in sorted(_registered(view_rec), key=lambda im: im.name):
         cam = pinholes.get(im.camera_id) or view_rec.cameras[im.camera_id]
         cam0 = pinhole_of(cam)
@@ -668,9 +672,16 @@ def load_scene(project: Path, images: Path | None = None, workspace: Path | None
         fit = fits[key]
         T = np.eye(4)
         T[:3, :4] = im.cam_from_world().matrix()
+        if not np.isfinite(T).all():
+            raise ProjectError(f"{view_model}: image {im.name} has a non-finite pose; register it again in COLMAP or "
+                               "remove it from the model")
         ids, uv = observations[int(im.image_id)]
         ok = np.isin(ids, pids)
         ids, uv = ids[ok], uv[ok]
+        z = xyz[np.searchsorted(pids, ids)] @ T[2, :3] + T[2, 3]  # depth of the view's own points
+        seen += bool(len(ids))
+        if len(ids) and not (z > 0).any():
+            behind.append(im.name)
         if pending:
             uv = undistort_points(rec.cameras[im.camera_id], cam, uv)
         uv = uv * np.array(fit.scale) - np.array(fit.crop, dtype=np.float64)
@@ -679,6 +690,11 @@ def load_scene(project: Path, images: Path | None = None, workspace: Path | None
             camera=network_camera(cam0, fit), cam_from_world=T, point3D_ids=ids, keypoints_uv=uv,
             camera_id=int(im.camera_id), image_camera=cam0, scale=fit.scale, crop=fit.crop,
         ))
+    if behind:  # COLMAP triangulates only in front of the cameras: the poses do not fit the points
+        every = "every view's" if len(behind) == seen else f"{len(behind)} view(s)' ({', '.join(behind[:3])})"
+        raise ProjectError(f"{view_model}: {every} sparse points are all behind the camera (depth <= 0), so no depth "
+                           "range can be found; the poses are not COLMAP's world-to-camera ones (mirrored or inverted?): "
+                           "export the model again from COLMAP")
     return Scene(project=project, workspace=workspace, views=views, point_ids=pids, points_xyz=xyz,
                  undistorted=undistorted, model_path=model, images_dir=images_dir, cameras=cameras,
                  unregistered=unregistered, points_rgb=rgb, points_error=err, track_length=tlen,

@@ -339,3 +339,133 @@ def test_fuse_reads_what_the_depth_run_used(finished, tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     assert json.loads((ws / "fused.json").read_text())["points"] == before
     refused(fastmvs("fuse", proj, "--views", "1", "--device", "cpu", "--max-size", "96"), "--max-size")
+
+
+# --- 6. damaged COLMAP models, poses and points (issue 17, rest of the corpus) --------------------------
+
+
+def _as_text(proj: Path) -> Path:
+    """Rewrite the project's model as a text model; returns the model folder."""
+    import pycolmap
+
+    model = proj / "sparse" / "0"
+    rec = pycolmap.Reconstruction(str(model))
+    for f in model.iterdir():
+        f.unlink()
+    rec.write_text(str(model))
+    return model
+
+
+def _data_lines(path: Path) -> list[int]:
+    return [k for k, ln in enumerate(path.read_text().splitlines()) if ln.strip() and not ln.startswith("#")]
+
+
+@pytest.mark.parametrize("name, words", [
+    ("cameras.bin", ["cameras.bin", "truncated", "parameters of camera 1"]),
+    ("images.bin", ["images.bin", "truncated", "2D points of v2.jpg"]),
+    ("points3D.bin", ["points3D.bin", "truncated", "track of point"]),
+])
+def test_a_truncated_binary_model_file_is_named(fresh, name, words):
+    f = fresh / "sparse" / "0" / name
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    refused(fastmvs("reconstruct", fresh, *SMALL, "--weights", any_weights()), *words, "export the model again")
+    assert not (fresh / "fastmvs").exists()
+
+
+@pytest.mark.parametrize("name, line, words", [
+    ("cameras.txt", 0, ["cameras.txt: line 4 is broken", "CAMERA_ID MODEL WIDTH HEIGHT"]),
+    ("images.txt", 2, ["images.txt: line 7 is broken", "IMAGE_ID QW"]),
+    ("points3D.txt", 2, ["points3D.txt: line 6 is broken", "POINT3D_ID X Y Z"]),
+])
+def test_a_broken_line_of_a_text_model_is_named(fresh, name, line, words):
+    f = _as_text(fresh) / name
+    lines = f.read_text().splitlines()
+    k = _data_lines(f)[line]
+    lines[k] = lines[k][:12]
+    f.write_text("\n".join(lines) + "\n")
+    refused(fastmvs("reconstruct", fresh, *SMALL, "--weights", any_weights()), *words, "export the model again")
+    assert not (fresh / "fastmvs").exists()
+
+
+def test_a_zero_byte_image_is_refused(fresh):
+    (fresh / "images" / "v3.jpg").write_bytes(b"")
+    refused(fastmvs("reconstruct", fresh, *SMALL, "--weights", any_weights()), "v3.jpg", "empty file (0 bytes)",
+            "copy the image again")
+    assert not (fresh / "fastmvs").exists()
+
+
+def test_a_nan_pose_is_refused(fresh, tmp_path):
+    """COLMAP 3 layout (images.txt holds the poses; no frames file): the file and line are named.
+    COLMAP 4 layout (frames.bin holds them, pycolmap ignores images.bin's): the image is named."""
+    model = _as_text(fresh)
+    for f in ("frames.txt", "rigs.txt"):
+        (model / f).unlink(missing_ok=True)
+    f = model / "images.txt"
+    lines = f.read_text().splitlines()
+    k = _data_lines(f)[0]
+    w = lines[k].split()
+    w[5] = "nan"                                    # TX of the first image
+    lines[k] = " ".join(w)
+    f.write_text("\n".join(lines) + "\n")
+    refused(fastmvs("reconstruct", fresh, *SMALL, "--weights", any_weights()), "images.txt line", w[9],
+            "non-finite pose", "register it again")
+    proj = project(tmp_path / "bin")
+    frames = proj / "sparse" / "0" / "frames.bin"
+    data = bytearray(frames.read_bytes())
+    at = data.index(struct.pack("<3d", 0.0, 0.0, 4.0))  # v0's translation (identity rotation, 4 from the centre)
+    struct.pack_into("<d", data, at, float("nan"))
+    frames.write_bytes(bytes(data))
+    refused(fastmvs("reconstruct", proj, *SMALL, "--weights", any_weights()), "v0.jpg", "non-finite pose")
+    assert not (proj / "fastmvs").exists() and not (fresh / "fastmvs").exists()
+
+
+def test_sparse_points_all_behind_the_cameras_are_refused(fresh):
+    """Every camera turned by 180 degrees about its y axis (a mirrored/inverted export): the sparse
+    points are all at depth < 0, which COLMAP's triangulation never gives."""
+    import pycolmap
+
+    model = _as_text(fresh)
+    f = model / "frames.txt"
+    lines = f.read_text().splitlines()
+    flip = np.diag([-1.0, 1.0, -1.0])
+    for k in _data_lines(f):
+        w = lines[k].split()
+        qw, qx, qy, qz, tx, ty, tz = map(float, w[2:9])
+        R = pycolmap.Rotation3d(np.array([qx, qy, qz, qw])).matrix()
+        q = pycolmap.Rotation3d(flip @ R).quat            # x y z w
+        w[2:9] = [repr(float(v)) for v in [q[3], q[0], q[1], q[2], *(flip @ np.array([tx, ty, tz]))]]
+        lines[k] = " ".join(w)
+    f.write_text("\n".join(lines) + "\n")
+    refused(fastmvs("reconstruct", fresh, *SMALL, "--weights", any_weights()), "every view's sparse points",
+            "behind the camera", "export the model again")
+    assert not (fresh / "fastmvs").exists()
+
+
+# --- 7. a damaged file in a finished workspace ------------------------------------------------------
+
+
+@pytest.mark.parametrize("damage", ["pfm", "cam"])
+def test_a_corrupt_depth_file_is_named_by_fuse_and_redone_by_reconstruct(finished, tmp_path, damage):
+    proj = tmp_path / "proj"
+    shutil.copytree(finished[0], proj)
+    ws = proj / "fastmvs"
+    good = snapshot(ws)
+    if damage == "pfm":
+        bad = ws / "depth" / "v2.pfm"
+        bad.write_bytes(bad.read_bytes()[:100])
+        words = ["v2.pfm", "truncated PFM file", "rerun `fastmvs reconstruct`"]
+    else:
+        bad = ws / "depth" / "v3_cam.txt"
+        bad.write_text("extrinsic\n1 0 0\n")
+        words = ["v3_cam.txt", "corrupt camera file", "rerun `fastmvs reconstruct`"]
+    before = snapshot(ws)
+    refused(fastmvs("fuse", proj, "--views", "1", "--device", "cpu"), *words)
+    assert snapshot(ws) == before, "fuse wrote something"
+    res = fastmvs("reconstruct", proj, *SMALL, "--views", "1", "--weights", any_weights())
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "Traceback" not in res.stderr and "ERROR" not in res.stderr, res.stderr   # OpenCV's own log stays out
+    after = snapshot(ws)
+    assert after[f"depth/{bad.name}"] == good[f"depth/{bad.name}"]   # redone (deterministic on the CPU)
+    stem = bad.name.split(".")[0].split("_cam")[0]
+    kept = [k for k in good if k.startswith("depth/") and not k.startswith(f"depth/{stem}.") and stem + "_" not in k]
+    assert all(after[k] == good[k] for k in kept), "other views were touched"
