@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from fastmvs_cli import depth_io
-from fastmvs_cli.errors import DepthFileError, ViewError
+from fastmvs_cli.errors import DepthFileError, FastMVSError, ViewError
 from fastmvs_cli.devices import resolve_device  # noqa: F401  (re-exported for callers)
 from fastmvs_cli.geometry import crop_intrinsics, scale_intrinsics, turn_cameras, turn_image
 from fastmvs_cli.scene import input_padding, pad_array
@@ -316,3 +316,110 @@ def run_depth(scene, plan, model, workspace: Path, device: torch.device, save_st
     seconds.update(network=t1 - t0, write=time.perf_counter() - t1)
     log.info("depth %s: %.2f s", plan.ref.name, t1 - t0)
     return DepthResult(plan.ref.name, paths, seconds)
+
+
+# --- memory of the depth stage (issue 17) -----------------------------------------------------------
+#
+# The peak memory one view's inference adds to the process, as a function of the network input
+# (Wp x Hp pixels, padded to SceneConfig.multiple), the number D of depth planes and the number V
+# of views (reference + sources): every map scales with the pixels; the cost volume and the
+# regulariser with D, the features and the warped sources with V:
+#
+#     bytes = Wp * Hp * (MEMORY_PER_PIXEL + MEMORY_PER_PIXEL_VIEW * V + MEMORY_PER_PIXEL_PLANE * D)
+#
+# fitted (least squares) to the peak RSS of `fastmvs depth` on the CPU (bench/depth_memory.py,
+# docs/measurements.md "Bad inputs (issue 17)"); the process' own memory (torch, the weights) is
+# already in use when the available memory is read, so it is not part of the estimate. On CUDA the
+# same estimate is compared with the free GPU memory (torch.cuda.mem_get_info).
+
+#: Bytes per input pixel, per pixel and view, per pixel and depth plane: the least-squares fit to 20
+#: runs (128x64 .. 1024x768, D 16/48, 2/4 sources; 283, 48.5 and 0.82 B, residuals within +-100 MiB
+#: over a 387 MiB process), rounded up (checked at 1280x960, D 96, 4 sources: 782 MiB measured,
+#: 813 MiB estimated). On the CPU the planes cost little: the cost volume is built
+#: at 1/4 of the input and regularised in place (docs/measurements.md).
+MEMORY_PER_PIXEL = 300.0
+MEMORY_PER_PIXEL_VIEW = 50.0
+MEMORY_PER_PIXEL_PLANE = 1.5
+#: Share of the available memory the depth stage may plan to use (the rest: images, fusion, others).
+MEMORY_SHARE = 0.8
+#: Environment variable: the available memory in MiB, instead of what the system reports.
+MEMORY_LIMIT_ENV = "FASTMVS_MEMORY_LIMIT_MB"
+
+
+def depth_memory_bytes(width: int, height: int, num_depth: int, num_src: int) -> int:
+    """Estimated peak bytes one view's inference adds, for a network input of ``width`` x ``height``
+    (after padding), ``num_depth`` planes and ``num_src`` sources (formula above)."""
+    pixels = float(width) * float(height)
+    views = num_src + 1
+    return int(pixels * (MEMORY_PER_PIXEL + MEMORY_PER_PIXEL_VIEW * views + MEMORY_PER_PIXEL_PLANE * num_depth))
+
+
+def available_memory(device: torch.device | str = "cpu") -> tuple[int, str]:
+    """(bytes, where the figure comes from): ``$FASTMVS_MEMORY_LIMIT_MB`` when set; on CUDA the free
+    GPU memory; else psutil's available memory when psutil is installed, else the available
+    physical pages (os.sysconf SC_AVPHYS_PAGES, which does not count the reclaimable page cache)."""
+    import os
+
+    limit = os.environ.get(MEMORY_LIMIT_ENV)
+    if limit:
+        try:
+            return int(float(limit) * 2**20), f"${MEMORY_LIMIT_ENV}"
+        except ValueError:
+            raise ViewError(f"${MEMORY_LIMIT_ENV}={limit!r}: give the available memory in MiB (e.g. 4096)") from None
+    if torch.device(device).type == "cuda":
+        return int(torch.cuda.mem_get_info(torch.device(device))[0]), "free GPU memory"
+    try:
+        import psutil
+
+        return int(psutil.virtual_memory().available), "available memory"
+    except ImportError:
+        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")), "free physical memory"
+
+
+def network_input_sizes(scene, scene_config) -> list[tuple[int, int]]:
+    """The distinct network inputs (Wp, Hp) the scene's views get under ``scene_config`` (resized
+    by :func:`fastmvs_cli.scene.network_fit`, then padded to ``multiple``), largest first."""
+    from fastmvs_cli.scene import network_fit
+
+    out = set()
+    for w, h in {(v.image_camera.width, v.image_camera.height) for v in scene.views}:
+        fw, fh = network_fit(w, h, scene_config).size
+        l, t, r, b = input_padding((fw, fh), scene_config.multiple)
+        out.add((fw + l + r, fh + t + b))
+    return sorted(out, key=lambda s: -s[0] * s[1])
+
+
+def fit_to_memory(scene, scene_config, view_config, device: torch.device | str = "cpu"):
+    """``scene_config`` with ``max_size`` lowered (in steps of ``multiple``) until the depth stage's
+    estimate (:func:`depth_memory_bytes` of the largest network input) fits ``MEMORY_SHARE`` of
+    :func:`available_memory`, with a warning naming --max-size; ``scene_config`` itself when it
+    already fits. ViewError when not even ``--max-size multiple`` fits."""
+    import dataclasses
+
+    budget, source = available_memory(device)
+    allowed = MEMORY_SHARE * budget
+    D, S = view_config.num_depth, view_config.num_src
+
+    def need(config) -> tuple[int, tuple[int, int]]:
+        size = network_input_sizes(scene, config)[0]
+        return depth_memory_bytes(*size, D, S), size
+
+    first, first_size = need(scene_config)
+    if first <= allowed:
+        return scene_config
+    for max_size in range(scene_config.max_size - scene_config.multiple, scene_config.multiple - 1,
+                          -scene_config.multiple):
+        config = dataclasses.replace(scene_config, max_size=max_size)
+        try:
+            est, size = need(config)
+        except FastMVSError:                        # e.g. an image that no longer reaches the multiple
+            break
+        if est <= allowed:
+            log.warning("--max-size %d: the depth stage would need about %.0f MiB (network input %dx%d, %d planes, "
+                        "%d sources) but %s is %.0f MiB; lowered to --max-size %d (%dx%d, about %.0f MiB). Pass "
+                        "--max-size (or a smaller --num-depth) to choose yourself", scene_config.max_size,
+                        first / 2**20, *first_size, D, S, source, budget / 2**20, max_size, *size, est / 2**20)
+            return config
+    raise ViewError(f"--max-size {scene_config.max_size}: the depth stage would need about {first / 2**20:.0f} MiB but "
+                    f"{source} is {budget / 2**20:.0f} MiB, and not even --max-size {scene_config.multiple} fits; "
+                    "lower --num-depth or --num-src, or free memory")

@@ -20,7 +20,7 @@ from typing import Callable
 
 from fastmvs_cli import depth_io
 from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig, to_dict
-from fastmvs_cli.depth import FeatureCache, made_with, made_with_matches, outputs_valid, resolve_device, run_depth
+from fastmvs_cli.depth import FeatureCache, fit_to_memory, made_with, made_with_matches, outputs_valid, resolve_device, run_depth
 from fastmvs_cli.devices import precision_name
 from fastmvs_cli.network.fastmvsnet import Scratch
 from fastmvs_cli.workspace import SETTINGS_NAME
@@ -190,6 +190,10 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
     t = time.perf_counter()
     tell("scene", 0, 1, "reading the project")
     scene = load_scene(project, images=images, workspace=workspace, config=scene_config)
+    fitted = fit_to_memory(scene, scene_config, view_config, device)   # may lower --max-size, with a warning
+    if fitted != scene_config:
+        scene_config = fitted
+        scene = load_scene(project, images=images, workspace=workspace, config=scene_config)
     need_two_views(scene)
     verify_images(scene)  # every image complete and of its camera's size, before the first view
     seconds["scene"] = time.perf_counter() - t

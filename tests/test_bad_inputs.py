@@ -469,3 +469,49 @@ def test_a_corrupt_depth_file_is_named_by_fuse_and_redone_by_reconstruct(finishe
     stem = bad.name.split(".")[0].split("_cam")[0]
     kept = [k for k in good if k.startswith("depth/") and not k.startswith(f"depth/{stem}.") and stem + "_" not in k]
     assert all(after[k] == good[k] for k in kept), "other views were touched"
+
+
+# --- 8. a very large image: the depth stage's memory is estimated first ----------------------------------
+
+
+def test_depth_memory_estimate_grows_with_size_planes_and_sources():
+    from fastmvs_cli.depth import depth_memory_bytes
+
+    base = depth_memory_bytes(1280, 960, 96, 4)
+    assert 600 * 2**20 < base < 1200 * 2**20          # measured on the CPU: about 760 MiB over the process
+    assert depth_memory_bytes(640, 480, 96, 4) * 4 == pytest.approx(base, rel=1e-6)
+    assert depth_memory_bytes(1280, 960, 48, 4) < base and depth_memory_bytes(1280, 960, 96, 2) < base
+
+
+def test_a_very_large_image_lowers_max_size_to_fit_the_memory(tmp_path, monkeypatch):
+    """8000x6000 flat JPEGs with their camera: at --max-size 1280 (1280x960) the estimate exceeds a
+    $FASTMVS_MEMORY_LIMIT_MB of 150 MiB, so the run warns naming --max-size and uses a size that fits;
+    settings.json records it (so `fastmvs fuse` uses it too)."""
+    proj = tmp_path / "big"
+    big = CameraSpec(width=8000, height=6000, params=[7500.0, 7500.0, 4000.0, 3000.0])
+    ring_project(proj, n_views=4, n_points=300, camera=big, names=NAMES[:4], write_images=False)
+    (proj / "images").mkdir()
+    flat = proj / "images" / NAMES[0]
+    cv2.imwrite(str(flat), np.full((6000, 8000, 3), 128, np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 50])
+    for name in NAMES[1:4]:
+        shutil.copyfile(flat, proj / "images" / name)
+    monkeypatch.setenv("FASTMVS_MEMORY_LIMIT_MB", "150")     # the subprocess inherits it
+    res = fastmvs("reconstruct", proj, "--max-size", "1280", "--num-depth", "16", "--num-src", "2", "--views", "1",
+                  "--device", "cpu", "--weights", any_weights(), timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    warning = [ln for ln in res.stderr.splitlines() if "--max-size 1280" in ln]
+    assert warning and "lowered to --max-size" in warning[0] and "$FASTMVS_MEMORY_LIMIT_MB is 150 MiB" in warning[0]
+    used = json.loads((proj / "fastmvs" / "settings.json").read_text())["scene"]["max_size"]
+    from fastmvs_cli.depth import depth_memory_bytes
+    from fastmvs_cli.depth_io import read_pfm
+
+    assert 64 <= used < 1280
+    assert depth_memory_bytes(used, used * 3 // 4, 16, 2) <= 0.8 * 150 * 2**20
+    assert read_pfm(proj / "fastmvs" / "depth" / "v0.pfm").shape == (used * 3 // 8, used // 2)
+
+
+def test_not_even_the_smallest_size_fits_is_refused(fresh, monkeypatch):
+    monkeypatch.setenv("FASTMVS_MEMORY_LIMIT_MB", "0.01")
+    res = fastmvs("reconstruct", fresh, *SMALL, "--weights", any_weights())
+    refused(res, "--max-size 128", "not even --max-size 64 fits", "lower --num-depth")
+    assert not (fresh / "fastmvs" / "depth").exists() or not any((fresh / "fastmvs" / "depth").iterdir())
