@@ -335,8 +335,8 @@ def run_depth(scene, plan, model, workspace: Path, device: torch.device, save_st
 #: Bytes per input pixel, per pixel and view, per pixel and depth plane: the least-squares fit to 20
 #: runs (128x64 .. 1024x768, D 16/48, 2/4 sources; 283, 48.5 and 0.82 B, residuals within +-100 MiB
 #: over a 387 MiB process), rounded up (checked at 1280x960, D 96, 4 sources: 782 MiB measured,
-#: 813 MiB estimated). On the CPU the planes cost little: the cost volume is built
-#: at 1/4 of the input and regularised in place (docs/measurements.md).
+#: 813 MiB estimated). On the CPU the planes cost little (the cost volume is sparse,
+#: Fast-MVSNet's point); docs/measurements.md has the numbers.
 MEMORY_PER_PIXEL = 300.0
 MEMORY_PER_PIXEL_VIEW = 50.0
 MEMORY_PER_PIXEL_PLANE = 1.5
@@ -416,10 +416,10 @@ def fit_to_memory(scene, scene_config, view_config, device: torch.device | str =
             break
         if est <= allowed:
             log.warning("--max-size %d: the depth stage would need about %.0f MiB (network input %dx%d, %d planes, "
-                        "%d sources) but %s is %.0f MiB; lowered to --max-size %d (%dx%d, about %.0f MiB). Pass "
+                        "%d sources) but %s is %.4g MiB; lowered to --max-size %d (%dx%d, about %.0f MiB). Pass "
                         "--max-size (or a smaller --num-depth) to choose yourself", scene_config.max_size,
                         first / 2**20, *first_size, D, S, source, budget / 2**20, max_size, *size, est / 2**20)
             return config
     raise ViewError(f"--max-size {scene_config.max_size}: the depth stage would need about {first / 2**20:.0f} MiB but "
-                    f"{source} is {budget / 2**20:.0f} MiB, and not even --max-size {scene_config.multiple} fits; "
+                    f"{source} is {budget / 2**20:.4g} MiB, and not even --max-size {scene_config.multiple} fits; "
                     "lower --num-depth or --num-src, or free memory")
