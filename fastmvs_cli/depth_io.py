@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 import shutil
 import tempfile
 from contextlib import contextmanager
@@ -100,9 +101,9 @@ def write_pfm(path: Path, array: np.ndarray) -> None:
 
 
 def _check_pfm_size(path: Path) -> None:
-    """DepthFileError unless the file is a PFM header (``Pf``/``PF``, ``W H``, scale) followed by
-    exactly W * H * channels float32 values (so a truncated map never reaches OpenCV, which would
-    log its own error on stderr)."""
+    """DepthFileError unless the file is a PFM header (``Pf``/``PF``, ``W H``, scale, whitespace
+    separated) followed by at least W * H * channels float32 values, so that a truncated map never
+    reaches OpenCV (which would log its own error line on stderr)."""
     fix = "delete it and rerun `fastmvs depth` for this view (or rerun `fastmvs reconstruct`, which redoes it)"
     try:
         with open(path, "rb") as f:
@@ -110,17 +111,15 @@ def _check_pfm_size(path: Path) -> None:
         size = path.stat().st_size
     except OSError as exc:
         raise DepthFileError(f"{path}: cannot read the depth file ({exc.strerror}); {fix}") from None
-    parts = head.split(b"\n", 3)
+    m = re.match(rb"(P[fF])\s+(\d+)\s+(\d+)\s+(\S+)\s", head)
     try:
-        kind, (w, h), _ = parts[0].strip(), map(int, parts[1].split()), float(parts[2])
-        channels = {b"Pf": 1, b"PF": 3}[kind]
-    except (ValueError, KeyError, IndexError):
+        float(m.group(4))
+    except (AttributeError, ValueError):
         raise DepthFileError(f"{path}: not a PFM file (damaged header); {fix}") from None
-    offset = sum(len(p) + 1 for p in parts[:3])
-    need = offset + 4 * w * h * channels
-    if size != need:
-        what = "truncated" if size < need else "corrupt"
-        raise DepthFileError(f"{path}: {what} PFM file ({size} bytes, a {w}x{h} map needs {need}); {fix}")
+    w, h, channels = int(m.group(2)), int(m.group(3)), 1 if m.group(1) == b"Pf" else 3
+    need = m.end() + 4 * w * h * channels
+    if size < need:
+        raise DepthFileError(f"{path}: truncated PFM file ({size} bytes, a {w}x{h} map needs {need}); {fix}")
 
 
 def read_pfm(path: Path) -> np.ndarray:

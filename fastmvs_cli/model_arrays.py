@@ -280,8 +280,8 @@ def _check_images_txt(path: Path, poses: bool = True) -> None:
         if k + 1 >= len(lines):
             raise _fix_model(path, f"truncated: image {name} (line {k + 1}) has no line of 2D points after it")
         pts = lines[k + 1].split()
-        try:
-            [float(x) for x in pts]
+        try:  # the count and the last triple only: a 400-view model has millions of points (and a cut
+            [float(x) for x in pts[-3:]]            # line ends mid-triple or mid-number)
             if len(pts) % 3:
                 raise ValueError
         except ValueError:
@@ -296,7 +296,7 @@ def _check_points_txt(path: Path) -> None:
             continue
         try:
             int(w[0]), [float(x) for x in w[1:4]], [int(x) for x in w[4:7]], float(w[7])
-            [int(x) for x in w[8:]]
+            [int(x) for x in w[-2:]]                # the track: its length and last pair only (see above)
             if len(w) % 2:
                 raise ValueError
         except (ValueError, IndexError):

@@ -20,7 +20,8 @@ from typing import Callable
 
 from fastmvs_cli import depth_io
 from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig, to_dict
-from fastmvs_cli.depth import FeatureCache, fit_to_memory, made_with, made_with_matches, outputs_valid, resolve_device, run_depth
+from fastmvs_cli.depth import (FeatureCache, fit_to_memory, made_with, made_with_matches, outputs_valid, resolve_device,
+                               run_depth)
 from fastmvs_cli.devices import precision_name
 from fastmvs_cli.network.fastmvsnet import Scratch
 from fastmvs_cli.workspace import SETTINGS_NAME
