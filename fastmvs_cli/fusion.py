@@ -341,7 +341,8 @@ def depth_normals(xyz_cam: torch.Tensor, depth: torch.Tensor, step: int = 1) -> 
 
     du, ok_u = along(2)
     dv, ok_v = along(1)
-    n = torch.cross(du, dv, dim=0)
+    # written out: torch.cross on [3, h, w] is ~7x slower on the CPU (15 vs 2 ms at 640x480)
+    n = torch.stack([du[1] * dv[2] - du[2] * dv[1], du[2] * dv[0] - du[0] * dv[2], du[0] * dv[1] - du[1] * dv[0]])
     sq = (n * n).sum(0)
     good = ok_u & ok_v & (sq > 0)
     ray = -xyz_cam * torch.rsqrt((xyz_cam * xyz_cam).sum(0).clamp(min=1e-30))
