@@ -587,19 +587,26 @@ def ply_header(path: Path) -> tuple[str, int, list[str]]:
 
 
 def write_ply(path: Path, cloud: FusedCloud) -> Path:
-    """Binary PLY with x y z nx ny nz (float) red green blue (uchar), via open3d, atomically."""
-    import open3d as o3d
+    """Binary little-endian PLY with x y z nx ny nz (float) red green blue (uchar), atomically.
 
+    Written as one numpy record array rather than through open3d: open3d took 2.6 s for DTU's
+    9.96 M points, this 0.65 s (the same bytes a PLY reader sees; tests read it back with open3d).
+    """
     path = Path(path)
+    n = cloud.num_points
+    rec = np.empty(n, dtype=[(k, "<f4") for k in PLY_PROPERTIES[:6]] + [(k, "u1") for k in PLY_PROPERTIES[6:]])
+    for k, col in zip(PLY_PROPERTIES[:3], np.asarray(cloud.xyz, np.float32).T):
+        rec[k] = col
+    for k, col in zip(PLY_PROPERTIES[3:6], np.asarray(cloud.normals, np.float32).T):
+        rec[k] = col
+    for k, col in zip(PLY_PROPERTIES[6:], np.asarray(cloud.rgb, np.uint8).T):
+        rec[k] = col
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    header += [f"property float {k}" for k in PLY_PROPERTIES[:6]] + [f"property uchar {k}" for k in PLY_PROPERTIES[6:]]
     with atomic_file(path) as tmp:
-        pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(cloud.xyz, np.float32)))
-        pcd.point.normals = o3d.core.Tensor(np.ascontiguousarray(cloud.normals, np.float32))
-        pcd.point.colors = o3d.core.Tensor(np.ascontiguousarray(cloud.rgb, np.uint8))
-        if not o3d.t.io.write_point_cloud(str(tmp), pcd, write_ascii=False, compressed=False):
-            raise FusionError(f"{path}: open3d could not write the point cloud; check the folder is writable")
-        fmt, count, props = ply_header(tmp)
-        if not fmt.startswith("binary") or count != cloud.num_points or not set(PLY_PROPERTIES) <= set(props):
-            raise FusionError(f"{path}: the written PLY lacks binary x/y/z/normals/colours ({fmt}, {props})")
+        with open(tmp, "wb") as fh:
+            fh.write(("\n".join(header + ["end_header"]) + "\n").encode("ascii"))
+            rec.tofile(fh)
     return path
 
 
