@@ -557,8 +557,8 @@ def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources
         plans.append(p)
     short = [p for p in plans if len(p.sources) < config.num_src]
     if short and config.num_src > 0:
-        log.warning("%d of %d views have fewer than --num-src %d source views (e.g. %s: %d): no further view sees "
-                    "them at a triangulation angle of %g-%g degrees (views.geometric_scores)", len(short), len(plans), config.num_src,
+        log.warning("%d of %d views have fewer than --num-src %d source views (e.g. %s: %d): no further view "
+                    "sees them at a triangulation angle of %g-%g degrees", len(short), len(plans), config.num_src,
                     short[0].ref.name, len(short[0].sources), *config.fill_angles)
     return plans
 
