@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from fastmvs_cli.config import DEFAULT_WEIGHTS, FuseConfig, NetworkConfig, SceneConfig, ViewConfig, to_dict
-from fastmvs_cli.depth_io import read_pfm, stem_of
+from fastmvs_cli.depth_io import read_pfm
 from fastmvs_cli.eval import cloud as cloud_mod
 from fastmvs_cli.eval.masks import read_point_ids
 
@@ -129,21 +129,18 @@ def depth_stage(spec: Scene, weights: Path, label: str, out: Path):
 
 def fuse_cloud(scene, plans, ws: Path, config: FuseConfig):
     """FusedCloud of the workspace's maps with ``config`` (neighbours: the sources, as reconstruct)."""
-    from fastmvs_cli.fusion import fuse_views, neighbour_stems, scene_inputs
+    from fastmvs_cli.fusion import fuse_views, neighbour_stems, plan_neighbours, scene_inputs
 
-    if config.check_views is None:
-        nbs = {stem_of(p.ref.name): [stem_of(v.name) for v, _ in p.sources] for p in plans}
-    else:
-        nbs = neighbour_stems(scene, config)
+    nbs = plan_neighbours(plans) if config.check_views is None else neighbour_stems(scene, config)
     return fuse_views(scene_inputs(scene, ws / "depth", nbs), config, "cpu")
 
 
 def colmap_cloud(scene, plans, ws: Path) -> tuple[np.ndarray, float]:
     """pycolmap.stereo_fusion (its defaults) on the maps exported as a COLMAP workspace -> (xyz, seconds)."""
     from fastmvs_cli.export import colmap_fuse, run_export
+    from fastmvs_cli.fusion import plan_neighbours
 
-    nbs = {stem_of(p.ref.name): [stem_of(v.name) for v, _ in p.sources] for p in plans}
-    exp = run_export(scene, FuseConfig(), ws, device="cpu", neighbours=nbs)
+    exp = run_export(scene, FuseConfig(), ws, device="cpu", neighbours=plan_neighbours(plans))
     t = time.perf_counter()
     xyz, _ = colmap_fuse(exp, ws / "colmap_fused.ply")
     return xyz, time.perf_counter() - t

@@ -354,10 +354,10 @@ def depth(
     """Depth and confidence of one reference view into DIR/depth/ (<stem>.pfm, .conf.pfm, _cam.txt, .png)."""
     import time
 
-    from fastmvs_cli.depth import fit_to_memory, run_depth
+    from fastmvs_cli.depth import load_scene_within_memory, run_depth
     from fastmvs_cli.devices import precision_name
     from fastmvs_cli.scene import check_config as check_scene
-    from fastmvs_cli.scene import load_scene, verify_images, workspace_of
+    from fastmvs_cli.scene import verify_images, workspace_of
     from fastmvs_cli.views import check_config as check_views
     from fastmvs_cli.views import plan_view
     from fastmvs_cli.workspace import session as workspace_session
@@ -370,11 +370,7 @@ def depth(
     ws = workspace_of(project, images, output)
     model, settings, dev = load_network(weights, device, precision)
     with workspace_session(ws):
-        scene = load_scene(project, images=images, workspace=ws, config=scfg)
-        fitted = fit_to_memory(scene, scfg, vcfg, dev)      # may lower --max-size, with a warning
-        if fitted != scfg:
-            scfg = fitted
-            scene = load_scene(project, images=images, workspace=ws, config=scfg)
+        scene, scfg = load_scene_within_memory(project, images, ws, scfg, vcfg, dev)  # may lower --max-size
         if scene.undistorted:
             err_console.print(f"[yellow]note:[/] non-pinhole cameras: using the images undistorted by pycolmap in "
                               f"{scene.workspace / 'undistorted'}", highlight=False, soft_wrap=True)

@@ -451,3 +451,15 @@ def fit_to_memory(scene, scene_config, view_config, device: torch.device | str =
     raise ViewError(f"--max-size {scene_config.max_size}: the depth stage would need about {first / 2**20:.0f} MiB but "
                     f"{source} is {budget / 2**20:.4g} MiB, and not even --max-size {scene_config.multiple} fits; "
                     "lower --num-depth or --num-src, or free memory")
+
+
+def load_scene_within_memory(project, images, workspace, scene_config, view_config, device):
+    """``load_scene``, then again at the lower ``--max-size`` :func:`fit_to_memory` chooses when the
+    depth stage would not fit (with its warning). -> (scene, the scene config used)."""
+    from fastmvs_cli.scene import load_scene
+
+    scene = load_scene(project, images=images, workspace=workspace, config=scene_config)
+    fitted = fit_to_memory(scene, scene_config, view_config, device)
+    if fitted != scene_config:
+        scene = load_scene(project, images=images, workspace=workspace, config=fitted)
+    return scene, fitted

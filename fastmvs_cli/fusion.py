@@ -307,14 +307,13 @@ def _load_colour(src: ImageSource, h: int, w: int, stem: str) -> np.ndarray:
 # geometry of one reference view
 
 
-def depth_normals(xyz_cam: torch.Tensor, depth: torch.Tensor, step: int = 1) -> torch.Tensor:
+def depth_normals(xyz_cam: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
     """Per-pixel normals of a depth map, in the camera frame, facing the camera.
 
     xyz_cam: [3, h, w] back-projected pixels, depth: [h, w] (0 = none) -> unit normals [3, h, w];
     pixels without a usable neighbour get the reversed viewing ray. Along u and along v, the
     forward or backward difference is used, whichever has a valid neighbour and the smaller depth
-    change (so an edge between two surfaces does not tilt the normal). ``step``: the differences
-    span this many pixels (depth noise tilts the normal about ``step`` times less).
+    change (so an edge between two surfaces does not tilt the normal).
     """
     inf = torch.tensor(float("inf"), dtype=depth.dtype, device=depth.device)
     F = torch.nn.functional
@@ -323,17 +322,17 @@ def depth_normals(xyz_cam: torch.Tensor, depth: torch.Tensor, step: int = 1) -> 
         n = depth.shape[dim - 1]
         hi = [slice(None)] * 3
         lo = [slice(None)] * 3
-        st = min(step, n - 1)
-        hi[dim], lo[dim] = slice(st, n), slice(0, n - st)
-        diff = xyz_cam[tuple(hi)] - xyz_cam[tuple(lo)]  # [3, ...] X(i+st) - X(i)
+        hi[dim], lo[dim] = slice(1, n), slice(0, n - 1)
+        diff = xyz_cam[tuple(hi)] - xyz_cam[tuple(lo)]  # [3, ...] X(k+1) - X(k)
         dh, dl = depth[tuple(hi[1:])], depth[tuple(lo[1:])]
         dz = torch.where((dh > 0) & (dl > 0), (dh - dl).abs(), inf)
-        pad = (0, 0, st, st) if dim == 1 else (st, st)  # one step of padding on both ends of this axis
+        pad = (0, 0, 1, 1) if dim == 1 else (1, 1)  # one step of padding on both ends of this axis
         diff_p = F.pad(diff, pad)
         dz_p = F.pad(dz[None], pad, value=float("inf"))[0]
+        k = dz_p.shape[dim - 1]
         fwd = [slice(None)] * 2
         bwd = [slice(None)] * 2
-        fwd[dim - 1], bwd[dim - 1] = slice(st, st + n), slice(0, n)  # pixel i: diff[i], diff[i - st]
+        fwd[dim - 1], bwd[dim - 1] = slice(1, k), slice(0, k - 1)
         dz_f, dz_b = dz_p[tuple(fwd)], dz_p[tuple(bwd)]
         use_f = dz_f <= dz_b
         out = torch.where(use_f[None], diff_p[(slice(None),) + tuple(fwd)], diff_p[(slice(None),) + tuple(bwd)])
@@ -615,6 +614,12 @@ def write_json(path: Path, data: dict) -> None:
         tmp.write_text(json.dumps(data, indent=2))
 
 
+def plan_neighbours(plans) -> dict[str, list[str]]:
+    """Stem -> the stems of the sources each plan (views.ViewPlan) computes its depth map with: the
+    neighbours fusion checks it against."""
+    return {stem_of(p.ref.name): [stem_of(v.name) for v, _ in p.sources] for p in plans}
+
+
 def recorded_sources(scene, depth_dir: Path) -> dict[str, list[str]]:
     """Stem -> the source stems each view's depth map was made with (its ``<stem>.made_with.json``),
     for the views that have that record."""
@@ -659,10 +664,10 @@ def workspace_inputs(scene, config: FuseConfig, workspace: Path | None, view_con
         raise DepthFileError(f"{depth_dir}: no depth maps folder; run `fastmvs depth` first (or pass --output)")
     if neighbours is None:
         # each view is checked against the sources its depth map was made with (as reconstruct
-        # does), else (or with --check-views) the best-scored views
-        nbs = neighbour_stems(scene, config, view_config)
-        if config.check_views is None:
-            nbs.update(recorded_sources(scene, depth_dir))
+        # does); views without that record (or all, with --check-views) against the best-scored views
+        nbs = recorded_sources(scene, depth_dir) if config.check_views is None else {}
+        if len(nbs) < len(scene.views):
+            nbs = {**neighbour_stems(scene, config, view_config), **nbs}
     else:
         nbs = neighbours
     return ws, depth_dir, nbs, scene_inputs(scene, depth_dir, nbs)
@@ -739,6 +744,6 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
 
 __all__ = [
     "FuseInput", "FusedCloud", "FuseResult", "ViewStats", "FusionError", "fuse_views", "run_fuse",
-    "write_ply", "ply_header", "depth_normals", "neighbour_stems", "recorded_sources", "scene_inputs", "resolve_device",
+    "write_ply", "ply_header", "depth_normals", "neighbour_stems", "plan_neighbours", "recorded_sources", "scene_inputs", "resolve_device",
     "check_config", "check_neighbour_counts", "warn_if_sparse", "PLY_PROPERTIES",
 ]

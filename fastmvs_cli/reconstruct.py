@@ -20,8 +20,8 @@ from typing import Callable
 
 from fastmvs_cli import depth_io
 from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig, to_dict
-from fastmvs_cli.depth import (FeatureCache, fit_to_memory, made_with, made_with_matches, outputs_valid, resolve_device,
-                               run_depth)
+from fastmvs_cli.depth import (FeatureCache, load_scene_within_memory, made_with, made_with_matches, outputs_valid,
+                               resolve_device, run_depth)
 from fastmvs_cli.devices import precision_name
 from fastmvs_cli.network.fastmvsnet import Scratch
 from fastmvs_cli.workspace import SETTINGS_NAME
@@ -182,19 +182,16 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
                  view_config: ViewConfig, network: NetworkConfig, fuse_config: FuseConfig, config: ReconstructConfig,
                  progress: Progress | None, model, device, model_seconds: float) -> ReconstructResult:
     from fastmvs_cli.errors import ViewError
-    from fastmvs_cli.fusion import check_neighbour_counts, run_fuse
-    from fastmvs_cli.scene import load_scene, verify_images
+    from fastmvs_cli.fusion import check_neighbour_counts, plan_neighbours, run_fuse
+    from fastmvs_cli.scene import verify_images
     from fastmvs_cli.views import need_two_views, plan_views
 
     tell = progress or (lambda *a: None)
     seconds: dict[str, float] = {}
     t = time.perf_counter()
     tell("scene", 0, 1, "reading the project")
-    scene = load_scene(project, images=images, workspace=workspace, config=scene_config)
-    fitted = fit_to_memory(scene, scene_config, view_config, device)   # may lower --max-size, with a warning
-    if fitted != scene_config:
-        scene_config = fitted
-        scene = load_scene(project, images=images, workspace=workspace, config=scene_config)
+    scene, scene_config = load_scene_within_memory(project, images, workspace, scene_config, view_config,
+                                                   device)  # may lower --max-size, with a warning
     need_two_views(scene)
     verify_images(scene)  # every image complete and of its camera's size, before the first view
     seconds["scene"] = time.perf_counter() - t
@@ -230,8 +227,7 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
 
     # Check each view against exactly the sources its depth map was computed with (unless
     # --check-views asks for the K best-scored views instead).
-    neighbours = None if fuse_config.check_views is not None else {
-        depth_io.stem_of(p.ref.name): [depth_io.stem_of(v.name) for v, _ in p.sources] for p in plans}
+    neighbours = None if fuse_config.check_views is not None else plan_neighbours(plans)
     fused = run_fuse(scene, fuse_config, ws, device=device, view_config=view_config, neighbours=neighbours,
                      progress=fuse_progress)
     seconds["fuse"] = time.perf_counter() - t
