@@ -577,7 +577,12 @@ def workspace_of(project: Path, images: Path | None = None, workspace: Path | No
     """The workspace a run on ``project`` writes (``--output`` or PROJECT/fastmvs), checked without
     writing anything: the project has a model and images, and the workspace is not inside images/."""
     _, images_dir = locate_model(Path(project), images)
-    ws = Path(workspace) if workspace is not None else default_workspace(Path(project))
+    return _workspace_beside(Path(project), images_dir, workspace)
+
+
+def _workspace_beside(project: Path, images_dir: Path, workspace: Path | None) -> Path:
+    """``workspace`` or PROJECT/fastmvs, refused when it is inside the image folder."""
+    ws = Path(workspace) if workspace is not None else default_workspace(project)
     if _inside(ws, images_dir):
         raise ProjectError(f"workspace {ws} is inside the image folder {images_dir}; pass another --output DIR")
     return ws
@@ -616,9 +621,7 @@ def load_scene(project: Path, images: Path | None = None, workspace: Path | None
     project = Path(project)
     check_config(config)
     model, images_dir = locate_model(project, images)
-    workspace = Path(workspace) if workspace is not None else default_workspace(project)
-    if _inside(workspace, images_dir):
-        raise ProjectError(f"workspace {workspace} is inside the image folder {images_dir}; pass another --output DIR")
+    workspace = _workspace_beside(project, images_dir, workspace)
     rec = _read_reconstruction(model)
     regs = _registered(rec)
     if not regs:
