@@ -1,7 +1,7 @@
 """fastmvs: Fast-MVSNet multi-view stereo for COLMAP projects.
 
 The public API (fastmvs_cli.api, imported on first use so that ``import fastmvs_cli`` stays quick):
-load_scene, load_model, estimate_depth, compute_depth_maps, fuse, reconstruct.
+load_scene, load_model, estimate_depth, compute_depth_maps, adapt_model, fuse, reconstruct.
 
 Conventions (stated once, used everywhere; see docs/conventions.md):
 - poses are world-to-camera (``cam_from_world``, 4x4): x_cam = R @ x_world + t;
@@ -12,7 +12,7 @@ Conventions (stated once, used everywhere; see docs/conventions.md):
 
 __version__ = "0.1.0"
 
-_API = ("load_scene", "load_model", "estimate_depth", "compute_depth_maps", "fuse", "reconstruct",
+_API = ("load_scene", "load_model", "estimate_depth", "compute_depth_maps", "adapt_model", "fuse", "reconstruct",
         "DepthEstimate", "FusedPoints")
 __all__ = [*_API, "__version__"]
 

@@ -4,8 +4,10 @@
     model = fm.load_model()                              # a DepthEstimator (weights, device, precision)
     est = fm.estimate_depth(scene, "000010.jpg", model)  # arrays only: est.depth, est.confidence, est.camera
     fm.compute_depth_maps(scene, model)                  # every view into WORKSPACE/depth/ (resumable)
+    tuned = fm.adapt_model(scene, model).estimator       # the weights fine-tuned on this scene (--adapt)
     cloud = fm.fuse(scene.workspace)                     # -> points; WORKSPACE/fused.ply unless ply=False
     fm.reconstruct("other/", model=model)                # the whole job, reusing the loaded model
+    fm.reconstruct("other/", adapt=True)                 # the same, the weights adapted to the scene first
 
 Each function checks its options before any work and raises a one-line
 :class:`fastmvs_cli.errors.FastMVSError` naming the file or option and the fix. Functions that
@@ -21,9 +23,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig
+from fastmvs_cli.config import AdaptConfig, FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig
 
-__all__ = ["load_scene", "load_model", "estimate_depth", "compute_depth_maps", "fuse", "reconstruct",
+__all__ = ["load_scene", "load_model", "estimate_depth", "compute_depth_maps", "adapt_model", "fuse", "reconstruct",
            "DepthEstimate", "FusedPoints"]
 
 
@@ -113,6 +115,26 @@ def compute_depth_maps(scene, model, workspace: str | Path | None = None, view_c
         return compute(scene, plans, model, ws, config, progress)
 
 
+def adapt_model(scene, model, workspace: str | Path | None = None, view_config: ViewConfig = ViewConfig(),
+                config: AdaptConfig = AdaptConfig(), progress=None):
+    """``model`` (a DepthEstimator) fine-tuned on ``scene``'s own views with the photometric loss,
+    within ``config``'s budget, each view with the sources, depth range and turns ``view_config``
+    plans for it (fastmvs_cli.adapt: held-out views decide when to stop and whether the adapted
+    weights are kept). The weights and their record go to ``WORKSPACE/adapt/`` (default
+    ``scene.workspace``); a rerun with the same weights, settings and plans reuses them. ``model``
+    is left as it is. -> :class:`fastmvs_cli.adapt.AdaptResult` (``.estimator`` for
+    :func:`compute_depth_maps`, ``.adapted``, ``.record``, ``.message``)."""
+    from fastmvs_cli import workspace as wspace
+    from fastmvs_cli.adapt import adapt_estimator, check_config as check_adapt
+    from fastmvs_cli.views import check_config, plan_views
+
+    check_config(view_config)
+    check_adapt(config)
+    ws = Path(workspace) if workspace is not None else Path(scene.workspace)
+    with wspace.session(ws):
+        return adapt_estimator(scene, plan_views(scene, view_config), model, ws, config, progress)
+
+
 @dataclass
 class FusedPoints:
     """The fused cloud: xyz [N, 3] float64 world points, rgb [N, 3] uint8; ply: the file written
@@ -180,14 +202,18 @@ def reconstruct(project: str | Path, output: str | Path | None = None, *, model=
                 images: str | Path | None = None, scene_config: SceneConfig = SceneConfig(),
                 view_config: ViewConfig = ViewConfig(), fuse_config: FuseConfig = FuseConfig(),
                 config: ReconstructConfig = ReconstructConfig(), network: NetworkConfig = NetworkConfig(),
-                progress=None):
+                adapt: bool | AdaptConfig = False, progress=None):
     """The whole job on a COLMAP project: depth for every registered view (resumable), fusion into
     ``OUTPUT/fused.ply`` (OUTPUT: default PROJECT/fastmvs), settings.json and reconstruct.json.
 
     model: a DepthEstimator from :func:`load_model`, reused as is (load it once for many
     projects); None loads ``network``'s weights, device and precision for this call.
+    adapt: True (AdaptConfig's defaults) or an AdaptConfig: before the depth stage, the weights are
+    fine-tuned on the project's own views (:func:`adapt_model`; the result's ``adapt`` says what
+    was decided).
     -> :class:`fastmvs_cli.reconstruct.ReconstructResult` (counts, seconds per stage, the PLY)."""
     from fastmvs_cli.reconstruct import run_reconstruct
 
     return run_reconstruct(Path(project), images and Path(images), output and Path(output), scene_config,
-                           view_config, network, fuse_config, config, progress=progress, estimator=model)
+                           view_config, network, fuse_config, config, progress=progress, estimator=model,
+                           adapt=AdaptConfig() if adapt is True else (adapt or None))

@@ -16,7 +16,8 @@ from rich.console import Console
 
 from fastmvs_cli import __version__
 from fastmvs_cli.errors import FastMVSError
-from fastmvs_cli.config import DEFAULT_WORKSPACE_NAME, FuseConfig, NetworkConfig, SceneConfig, ViewConfig, replace_some
+from fastmvs_cli.config import (DEFAULT_WORKSPACE_NAME, AdaptConfig, FuseConfig, NetworkConfig, SceneConfig, ViewConfig,
+                                replace_some)
 
 app = typer.Typer(
     name="fastmvs",
@@ -314,6 +315,17 @@ PRECISION_OPT = typer.Option(NetworkConfig.precision, "--precision",
                              help="Convolutions in float32, bfloat16 (CPU with AMX/AVX512-BF16, CUDA), float16 "
                              "(CUDA) or auto (bfloat16 on a CPU with bfloat16 units, float32 for the official "
                              "checkpoint and elsewhere).")
+ADAPT_OPT = typer.Option(False, "--adapt/--no-adapt",
+                         help="Before the depth stage, fine-tune the weights on the project's own views (photometric "
+                              "loss; held-out views decide when to stop and whether the result is kept). The adapted "
+                              "weights stay in DIR/adapt/ and a rerun reuses them.")
+ADAPT_MINUTES_OPT = typer.Option(AdaptConfig.minutes, "--adapt-minutes",
+                                 help="Budget of --adapt in minutes (0: no adaptation).")
+
+
+def adapt_config(adapt: bool, minutes: float) -> Optional[AdaptConfig]:
+    """The AdaptConfig of --adapt/--adapt-minutes (None without --adapt)."""
+    return replace_some(AdaptConfig(), minutes=minutes) if adapt else None
 
 
 def load_network(weights: Optional[Path], device_name: str, precision: str = NetworkConfig.precision):
@@ -345,11 +357,14 @@ def depth(
     upright: bool = UPRIGHT_OPT,
     depth_sampling: str = DEPTH_SAMPLING_OPT,
     second_pass: Optional[float] = SECOND_PASS_OPT,
+    adapt: bool = ADAPT_OPT,
+    adapt_minutes: float = ADAPT_MINUTES_OPT,
 ) -> None:
     """Depth and confidence of one reference view into DIR/depth/ (<stem>.pfm, .conf.pfm, _cam.txt, .png)."""
     import time
 
-    from fastmvs_cli.api import compute_depth_maps
+    from fastmvs_cli.adapt import check_config as check_adapt
+    from fastmvs_cli.api import adapt_model, compute_depth_maps
     from fastmvs_cli.config import ReconstructConfig
     from fastmvs_cli.depth import load_scene_within_memory
     from fastmvs_cli.devices import precision_name
@@ -363,6 +378,9 @@ def depth(
     vcfg = view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright, depth_sampling, second_pass)
     check_scene(scfg)
     check_views(vcfg)                                   # every option and the weights before any work
+    acfg = adapt_config(adapt, adapt_minutes)
+    if acfg is not None:
+        check_adapt(acfg)
     ws = workspace_of(project, images, output)
     model = load_network(weights, device, precision)
     with workspace_session(ws):
@@ -371,6 +389,10 @@ def depth(
             err_console.print(f"[yellow]note:[/] non-pinhole cameras: using the images undistorted by pycolmap in "
                               f"{scene.workspace / 'undistorted'}", highlight=False, soft_wrap=True)
         verify_images(scene)                            # every image, not only this view's
+        if acfg is not None:
+            adaptation = adapt_model(scene, model, scene.workspace, vcfg, acfg)
+            model = adaptation.estimator
+            console.print(f"adapt: {adaptation.message} ({adaptation.seconds:.1f} s)", highlight=False)
         run = compute_depth_maps(scene, model, scene.workspace, vcfg, views=[view], sources=view_keys(sources),
                                  config=replace_some(ReconstructConfig(), overwrite=True, save_stages=save_stages))
     plan, res = run.computed[0], run.results[0]
@@ -453,6 +475,8 @@ def reconstruct(
     views: Optional[int] = VIEWS_OPT,
     prob: Optional[float] = PROB_OPT,
     check_views: Optional[int] = CHECK_VIEWS_OPT,
+    adapt: bool = ADAPT_OPT,
+    adapt_minutes: float = ADAPT_MINUTES_OPT,
 ) -> None:
     """Everything: depth for every registered image (resumable), fusion into DIR/fused.ply, and a summary."""
     from rich.table import Table
@@ -469,7 +493,8 @@ def reconstruct(
             network=replace_some(NetworkConfig(), device=device, precision=precision,
                                  weights=str(weights) if weights else None),
             fuse_config=fuse_config(eta, views, prob, check_views, rel_depth),
-            config=replace_some(ReconstructConfig(), overwrite=overwrite, save_stages=save_stages), progress=tell)
+            config=replace_some(ReconstructConfig(), overwrite=overwrite, save_stages=save_stages),
+            adapt=adapt_config(adapt, adapt_minutes) or False, progress=tell)
     table = Table(title=f"fastmvs reconstruct: {res.workspace}", title_justify="left")
     table.add_column("stage")
     table.add_column("seconds", justify="right")
@@ -477,6 +502,8 @@ def reconstruct(
     s = res.seconds
     table.add_row("scene + views", f"{s['scene'] + s['views']:.1f}", summary_views(res))
     table.add_row("weights", f"{s['load_weights']:.1f}", f"device {res.device}")
+    if res.adapt:
+        table.add_row("adapt", f"{s.get('adapt', 0.0):.1f}", res.adapt["message"])
     table.add_row("depth", f"{s['depth']:.1f}", f"{res.computed} views computed ({res.seconds_per_view:.2f} s/view), "
                   f"{res.skipped} already done; feature maps computed {res.feature_cache[1]} times "
                   f"(cache misses; {res.feature_cache[0]} reused)")

@@ -431,6 +431,48 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
+class AdaptConfig:
+    """Scene adaptation (``reconstruct --adapt``, fastmvs_cli.adapt): the weights fine-tuned on the
+    project's own views with the photometric loss (train.selfsup) before the depth stage. The
+    training recipe is TrainConfig's, with the fields below; docs/measurements.md, "Scene
+    adaptation (issue 20)", has the numbers behind the defaults."""
+
+    minutes: float = 4.0
+    """Wall-clock budget of the whole adaptation (hold-out checks, steps, BatchNorm statistics);
+    0: no adaptation (the base weights, exactly as without --adapt). 4 minutes keeps a 50-view
+    project on 2 CPU cores within 5 minutes more than without (images read, weights saved)."""
+    max_steps: int = 300
+    """Optimizer steps at most (the budget's end on a GPU, where a step takes milliseconds)."""
+    lr: float = 2e-5
+    """RMSprop learning rate (fine-tuning: 1/25 of training's)."""
+    width: int = 320
+    """Training crop width (multiple of 64): the images are resized to cover the crop, then cropped."""
+    height: int = 256
+    """Training crop height (multiple of 64)."""
+    num_depth: int = 48
+    """Depth hypotheses per training sample, over each view's own depth range (the weights' D)."""
+    num_views: int = 3
+    """Views per sample: the reference and two of its own sources."""
+    holdout: float = 0.15
+    """Share of the reference views held out (every k-th planned view, at least one): the
+    photometric loss on them decides when to stop and whether the adapted weights are kept."""
+    max_holdout: int = 8
+    """Held-out views at most (each check runs the network once per held-out view)."""
+    check_every: int = 25
+    """Optimizer steps between held-out checks."""
+    patience: int = 3
+    """Stop after this many checks in a row without a lower held-out loss."""
+    min_gain: float = 0.005
+    """The adapted weights are used only when their held-out loss is at least this share below the
+    base weights'; otherwise the base weights are kept (and the run says so)."""
+    bn_recalibration_samples: int = 32
+    """BatchNorm running statistics re-estimated on this many training samples of the scene (one more
+    candidate, kept only when its held-out loss is lower; 0: never)."""
+    seed: int = 0
+    """Seed of the samples' order, sources and crops."""
+
+
+@dataclass(frozen=True)
 class ReconstructConfig:
     """The whole-project run (``fastmvs reconstruct``)."""
 
@@ -488,6 +530,7 @@ __all__ = [
     "EvalConfig",
     "SyntheticConfig",
     "TrainConfig",
+    "AdaptConfig",
     "to_dict",
     "replace_some",
     "field",

@@ -54,8 +54,8 @@ def depth_paths(out_dir: Path, view_name: str) -> dict[str, Path]:
 
 
 def made_with(plan, estimator, pad: str = "edge") -> dict:
-    """Everything besides the images that decides a view's depth map: weights, precision, network
-    image size and padding (``SceneConfig.pad``), sources, turn and depth hypotheses. Written
+    """Everything besides the images that decides a view's depth map: weights (and the base weights
+    of adapted ones), precision, network image size and padding (``SceneConfig.pad``), sources, turn and depth hypotheses. Written
     beside the maps (``<stem>.made_with.json``) so that a rerun redoes a view made with other
     settings instead of keeping it."""
     from fastmvs_cli.devices import precision_name
@@ -66,7 +66,13 @@ def made_with(plan, estimator, pad: str = "edge") -> dict:
             "size": [int(cam.width), int(cam.height)], "pad": pad, "sources": [v.name for v, _ in plan.sources],
             "quarters": int(plan.quarters), "source_quarters": plan.view_quarters[1:],
             "depth": [float(r.depth_min), float(r.depth_interval), int(r.num_depth), float(r.depth_max)],
-            **_sampling_settings(r)}
+            **_sampling_settings(r), **_adapted_settings(estimator)}
+
+
+def _adapted_settings(estimator) -> dict:
+    """made_with entry of scene-adapted weights (fastmvs_cli.adapt): the base weights' id beside
+    ``weights`` (the adapted file's); none for plain weights, so other files stay valid."""
+    return {"adapted_from": estimator.adapted_from} if estimator.adapted_from else {}
 
 
 def _sampling_settings(r) -> dict:

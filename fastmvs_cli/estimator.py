@@ -30,6 +30,8 @@ class DepthEstimator:
     weights_id: str | None = None
     weights_file: Path | None = None
     run: NetworkRun = field(default_factory=NetworkRun)
+    adapted_from: str | None = None
+    """The weights id of the base weights when these are scene-adapted ones (fastmvs_cli.adapt)."""
 
     @property
     def precision(self) -> torch.dtype:

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Callable
 
 from fastmvs_cli import depth_io
-from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig
+from fastmvs_cli.config import AdaptConfig, FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig
 from fastmvs_cli.depth import (FeatureCache, load_scene_within_memory, made_with, made_with_matches, outputs_valid,
                                resolve_device, run_depth)
 from fastmvs_cli.devices import precision_name
@@ -50,6 +50,7 @@ class ReconstructResult:
     skipped_views: dict[str, str] = field(default_factory=dict)  # image name -> why it has no depth map
     poor_views: dict[str, str] = field(default_factory=dict)  # image name -> where its depth range came from
     turns: dict[int, int] = field(default_factory=dict)  # quarter turns (0-3) -> reference views turned so
+    adapt: dict = field(default_factory=dict)  # --adapt: result, message, weights, reused ({} when off)
 
 
 def feature_cache_order(plans: list, capacity: int) -> list:
@@ -156,11 +157,14 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
                     scene_config: SceneConfig = SceneConfig(), view_config: ViewConfig = ViewConfig(),
                     network: NetworkConfig = NetworkConfig(), fuse_config: FuseConfig = FuseConfig(),
                     config: ReconstructConfig = ReconstructConfig(),
-                    progress: Progress | None = None, estimator=None) -> ReconstructResult:
+                    progress: Progress | None = None, estimator=None,
+                    adapt: AdaptConfig | None = None) -> ReconstructResult:
     """Run every stage on a COLMAP project; returns counts and seconds per stage.
 
     estimator: a loaded :class:`fastmvs_cli.estimator.DepthEstimator` to use (and reuse across
     projects) instead of loading ``network``'s weights; ``network`` is then not read.
+    adapt: fine-tune the weights on the project's own views before the depth stage
+    (:func:`fastmvs_cli.adapt.adapt_estimator`; the estimator passed in is left as it is).
     Before any work: every option, the project, the workspace (a writable folder, locked for this
     run: a second run on it is refused) and every image file (complete, of its camera's size) are
     checked, and the temporary files of a killed earlier run are removed. settings.json is
@@ -173,6 +177,10 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
         network = NetworkConfig(device=str(estimator.device), precision=precision_name(estimator.precision),
                                 weights=estimator.weights_file and str(estimator.weights_file))
     check_options(scene_config, view_config, network, fuse_config)
+    if adapt is not None:
+        from fastmvs_cli.adapt import check_config
+
+        check_config(adapt)
     ws = workspace_of(project, images, workspace)
     t = time.perf_counter()
     # The model is loaded even when every view may be done: which weights and precision made a
@@ -182,12 +190,13 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
     t_model = time.perf_counter() - t
     with wspace.session(ws):
         return _reconstruct(project, images, ws, scene_config, view_config, network, fuse_config, config,
-                            progress, estimator, t_model)
+                            progress, estimator, t_model, adapt)
 
 
 def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_config: SceneConfig,
                  view_config: ViewConfig, network: NetworkConfig, fuse_config: FuseConfig, config: ReconstructConfig,
-                 progress: Progress | None, estimator, model_seconds: float) -> ReconstructResult:
+                 progress: Progress | None, estimator, model_seconds: float,
+                 adapt: AdaptConfig | None = None) -> ReconstructResult:
     from fastmvs_cli.errors import ViewError
     from fastmvs_cli.fusion import check_neighbour_counts, plan_neighbours, run_fuse
     from fastmvs_cli.scene import verify_images
@@ -218,6 +227,17 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
         check_neighbour_counts(fuse_config, {p.ref.name: p.sources for p in plans}, "sources (--num-src)")
     where = f"{device}, {precision_name(estimator.precision)}"
     seconds["load_weights"] = model_seconds
+    adapted: dict = {}
+    if adapt is not None:
+        from fastmvs_cli.adapt import adapt_estimator
+
+        t = time.perf_counter()
+        adaptation = adapt_estimator(scene, plans, estimator, ws, adapt, tell)
+        estimator = adaptation.estimator
+        seconds["adapt"] = time.perf_counter() - t
+        adapted = {"result": adaptation.record.get("result", "off"), "message": adaptation.message,
+                   "weights": estimator.weights_id, "adapted_from": estimator.adapted_from,
+                   "reused": adaptation.reused}
     t = time.perf_counter()
     depth_run = compute_depth_maps(scene, plans, estimator, ws, config, tell)
     seconds["depth"] = time.perf_counter() - t
@@ -244,8 +264,9 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
                             (cache.hits, cache.misses) if cache else (0, 0), scene.undistorted,
                             len(scene.views), skipped_views,
                             {p.ref.name: p.depth.origin for p in plans if p.depth.origin in ("neighbours", "sources")},
-                            turn_counts(plans))
-    _write_settings(ws, project, images, scene_config, view_config, network, fuse_config, config)  # with the results
+                            turn_counts(plans), adapted)
+    _write_settings(ws, project, images, scene_config, view_config, network, fuse_config, config,
+                    adapt)  # with the results
     _write_summary(ws, res)
     return res
 

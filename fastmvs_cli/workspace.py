@@ -200,19 +200,20 @@ SETTINGS_NAME = "settings.json"
 #: The sections of ``WORKSPACE/settings.json``, the one record of how a workspace's results were
 #: made: ``inputs`` (the project and image folder, absolute), then the resolved config dataclass of
 #: each stage as a dict (config.to_dict): scene (SceneConfig), views (ViewConfig), network
-#: (NetworkConfig), fuse (FuseConfig), reconstruct (ReconstructConfig). reconstruct writes it with
+#: (NetworkConfig), fuse (FuseConfig), reconstruct (ReconstructConfig), adapt (AdaptConfig; null
+#: without --adapt). reconstruct writes it with
 #: its results; fuse, export and eval read it (:func:`recorded_scene_config`) so that the options
 #: the depth maps were made with need not be repeated.
-SETTINGS_SECTIONS = ("inputs", "scene", "views", "network", "fuse", "reconstruct")
+SETTINGS_SECTIONS = ("inputs", "scene", "views", "network", "fuse", "reconstruct", "adapt")
 
 
 def settings_record(project: Path, images: Path | None, *configs) -> dict:
     """The settings.json record of a run: ``inputs`` from ``project`` and ``images``, then one
-    section per config, in the order of SETTINGS_SECTIONS[1:]."""
+    section per config (None: null), in the order of SETTINGS_SECTIONS[1:]."""
     from fastmvs_cli.config import to_dict
 
     inputs = {"project": str(Path(project).absolute()), "images": images and str(Path(images).absolute())}
-    return {"inputs": inputs, **{n: to_dict(c) for n, c in zip(SETTINGS_SECTIONS[1:], configs)}}
+    return {"inputs": inputs, **{n: None if c is None else to_dict(c) for n, c in zip(SETTINGS_SECTIONS[1:], configs)}}
 
 
 def recorded_settings(workspace: Path) -> dict:

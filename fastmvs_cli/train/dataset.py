@@ -78,6 +78,11 @@ class ViewSet:
     self_supervised: bool = False
     """No ground truth (a user's COLMAP project, train.selfsup): samples get the photometric loss,
     their depth range is ``fixed_range`` and their images are not photometrically augmented."""
+    references: list[int] | None = None
+    """Views that are samples' references (None: every view); the others serve only as sources."""
+    quarters: list[int] | None = None
+    """Quarter turns (0-3) of each view's samples, as the depth stage turns that reference
+    (views.ViewPlan.quarters), instead of TrainConfig.rotate_fraction's random ones; None: random."""
 
     @property
     def num_views(self) -> int:
@@ -402,7 +407,7 @@ class MVSTrainDataset(Dataset):
         self.items: list[tuple[int, int, int]] = []
         for si, vs in enumerate(self.scenes):
             lights = self.lights if "{light}" in vs.image_paths[0] else [0]
-            for r in range(vs.num_views):
+            for r in (vs.references if vs.references is not None else range(vs.num_views)):
                 for li in lights:
                     self.items.append((si, r, li))
         if lazy is not None:
@@ -474,7 +479,9 @@ class MVSTrainDataset(Dataset):
 
         W, H = vs.image_size
         quarters = 0  # drawn only when on, so the sample streams of older runs stay the same
-        if self.augment and cfg.rotate_fraction > 0 and rng.random() < cfg.rotate_fraction:
+        if vs.quarters is not None:
+            quarters = int(vs.quarters[ref]) % 4
+        elif self.augment and cfg.rotate_fraction > 0 and rng.random() < cfg.rotate_fraction:
             quarters = int(rng.integers(1, 4))
         tw, th = crop_size(cfg, quarters)  # the crop, before the turn
         s = crop_scale((W, H), (tw, th))

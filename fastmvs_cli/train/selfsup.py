@@ -37,36 +37,56 @@ def load_colmap_project(project: Path, workspace: Path, config: TrainConfig = Tr
     from dataclasses import replace
 
     from fastmvs_cli.scene import load_scene
-    from fastmvs_cli.train.dataset import TrainDataError, ViewSet
+    from fastmvs_cli.train.dataset import TrainDataError
     from fastmvs_cli.views import plan_views
 
     scene = load_scene(Path(project), workspace=Path(workspace), config=replace(SceneConfig(), max_size=max_size))
+    plans = plan_views(scene, replace(ViewConfig(), num_depth=config.num_depth,
+                                      num_src=max(config.source_pool, config.num_views - 1)), allow_no_sources=True)
+    by_id = {p.ref.image_id: p for p in plans}
+    for v in scene.views:
+        p = by_id.get(v.image_id)
+        n = len(p.sources) if p is not None else 0
+        if n < config.num_views - 1:
+            raise TrainDataError(f"{project}: view {v.name} has {n} source views, a sample needs "
+                                 f"{config.num_views - 1}; use fewer --views or a project whose views overlap more")
+    return plans_view_set(scene, plans, config.num_depth, Path(project).name)
+
+
+def plans_view_set(scene, plans: list, num_depth: int, name: str, references: list | None = None,
+                   turned: bool = False):
+    """A scene's views as a self-supervised :class:`ViewSet` (images at their size on disk), with
+    each planned view's own sources (best first) and depth range (``plan.depth``'s near and far
+    depths spread over ``num_depth`` linear hypotheses).
+
+    plans: views.ViewPlan of some of ``scene.views``; references: the plans whose views are
+    samples' references (default: all); turned: each reference's samples turned as the depth stage
+    turns it (``plan.quarters``) instead of at random.
+    """
+    from fastmvs_cli.train.dataset import TrainDataError, ViewSet
+
     cams = [v.image_camera for v in scene.views]
     if any(c is None for c in cams):
-        raise TrainDataError(f"{project}: no camera of the image files on disk; re-run COLMAP's image_undistorter")
+        raise TrainDataError(f"{scene.model_path}: no camera of the image files on disk; re-run COLMAP's "
+                             "image_undistorter")
     sizes = sorted({c.size for c in cams})
     if len(sizes) != 1:
-        raise TrainDataError(f"{project}: images of different sizes {sizes}; self-supervised training needs one "
-                             "size per project (undistort with a fixed output size)")
+        raise TrainDataError(f"{scene.model_path}: images of different sizes {sizes}; self-supervised training "
+                             "needs one size per project (undistort with a fixed output size)")
     index = {v.image_id: k for k, v in enumerate(scene.views)}
-    D = config.num_depth
-    plans = {p.ref.image_id: p for p in plan_views(scene, replace(ViewConfig(), num_depth=D,
-                                                                  num_src=max(config.source_pool, config.num_views - 1)),
-                                                   allow_no_sources=True)}
-    ranked, ranges = [], []
-    for v in scene.views:
-        p = plans.get(v.image_id)
-        src = [index[s.image_id] for s, _ in p.sources] if p is not None else []
-        if len(src) < config.num_views - 1:
-            raise TrainDataError(f"{project}: view {v.name} has {len(src)} source views, a sample needs "
-                                 f"{config.num_views - 1}; use fewer --views or a project whose views overlap more")
-        ranked.append(src)
-        r = p.depth
-        ranges.append((float(r.depth_min), float((r.depth_max - r.depth_min) / (D - 1))))
-    return ViewSet(name=Path(project).name, image_paths=[str(v.path) for v in scene.views], image_size=sizes[0],
+    by_view = {index[p.ref.image_id]: p for p in plans}
+    ranked = [[index[s.image_id] for s, _ in by_view[k].sources] if k in by_view else [] for k in range(len(cams))]
+    ranges = []
+    for k in range(len(cams)):
+        r = by_view[k].depth if k in by_view else None
+        ranges.append(None if r is None else
+                      (float(r.depth_min), float((r.depth_max - r.depth_min) / (num_depth - 1))))
+    refs = [index[p.ref.image_id] for p in (plans if references is None else references)]
+    quarters = [int(by_view[k].quarters) if k in by_view else 0 for k in range(len(cams))] if turned else None
+    return ViewSet(name=name, image_paths=[str(v.path) for v in scene.views], image_size=sizes[0],
                    K=np.stack([c.K for c in cams]), cam_from_world=np.stack([v.cam_from_world for v in scene.views]),
                    depth_paths=[], ranked_sources=ranked, fixed_range=ranges, mask_paths=[None] * len(scene.views),
-                   self_supervised=True)
+                   self_supervised=True, references=sorted(refs), quarters=quarters)
 
 
 def _ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,304 @@
+"""Scene adaptation (``reconstruct --adapt``, ``depth --adapt``): the chosen weights fine-tuned on
+the project's own views before the depth stage, safe by construction.
+
+Training is ``fastmvs train --colmap``'s (train.trainer.Trainer over a self-supervised
+:class:`~fastmvs_cli.train.dataset.ViewSet`, the photometric loss of :mod:`fastmvs_cli.train.selfsup`),
+on the depth stage's own view plans: each reference with its own sources, depth range and quarter
+turns. Every k-th planned view is held out as a reference (``AdaptConfig.holdout``); its
+photometric loss, on fixed samples (best sources, centre crop), is measured for the base weights
+first and then every ``check_every`` steps. Training stops at the budget (``minutes``, ``max_steps``)
+or after ``patience`` checks without a lower held-out loss; the state with the lowest held-out
+loss is kept, and a copy of it with BatchNorm statistics re-estimated on the scene is one more
+candidate. The adapted weights are used only when a candidate's held-out loss is at least
+``min_gain`` below the base weights'; otherwise the depth stage runs with the base weights, exactly
+as without ``--adapt``, and the result says so.
+
+Files in ``WORKSPACE/adapt/``: ``fastmvsnet_adapted.safetensors`` (+ ``.json``, the base weights'
+ModelSettings), ``adapt.json`` (the record: base weights' name and sha256, the settings, the plans'
+key, steps, losses, the decision) and ``train_log.jsonl`` (the trainer's lines, held-out checks). A rerun whose
+base weights, settings and plans give the same key reuses the record's decision and weights
+without training. Depth maps made with adapted weights name them in ``made_with.json``
+(``weights``) together with the base weights (``adapted_from``).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+from fastmvs_cli.config import AdaptConfig, TrainConfig, to_dict
+
+log = logging.getLogger("fastmvs")
+
+ADAPT_DIR = "adapt"
+RECORD_NAME = "adapt.json"
+WEIGHTS_NAME = "fastmvsnet_adapted.safetensors"
+RECORD_FORMAT = "fastmvs-adapt-v1"
+
+#: progress(stage, done, total, message), as reconstruct's.
+Progress = Callable[[str, int, int, str], None]
+
+
+@dataclass
+class AdaptResult:
+    """What :func:`adapt_estimator` decided: ``estimator`` is what the depth stage uses (the adapted
+    weights, or the base estimator itself); ``record`` is adapt.json's content ({} when off)."""
+
+    estimator: object
+    adapted: bool
+    reused: bool = False
+    record: dict = field(default_factory=dict)
+    seconds: float = 0.0
+
+    @property
+    def message(self) -> str:
+        """One line for the summary."""
+        r = self.record
+        if not r:
+            return "off (budget 0)"
+        if r.get("result") == "skipped":
+            return f"not adapted: {r['reason']}"
+        held = r.get("held_out", {})
+        loss = f"held-out loss {held.get('base', 0):.4f} -> {held.get('adapted', held.get('best', 0)):.4f}"
+        again = " (reused)" if self.reused else ""
+        if self.adapted:
+            return f"adapted in {r['steps']} steps{again}, {loss}"
+        return f"base weights kept{again}: {r['reason']} ({loss})"
+
+
+def check_config(config: AdaptConfig) -> None:
+    """Refuse settings that cannot work, before any work (one line each)."""
+    from fastmvs_cli.errors import AdaptError
+
+    if not config.minutes >= 0:
+        raise AdaptError(f"--adapt-minutes {config.minutes}: give 0 (off) or more minutes")
+    if config.width % 64 or config.height % 64 or config.width <= 0 or config.height <= 0:
+        raise AdaptError(f"adapt size {config.width}x{config.height}: both sides must be positive multiples of 64")
+    if config.num_depth % 8 or config.num_depth <= 0:
+        raise AdaptError(f"adapt num_depth {config.num_depth}: must be a positive multiple of 8")
+    if config.num_views < 2:
+        raise AdaptError(f"adapt num_views {config.num_views}: a sample needs the reference and a source")
+    if not 0 < config.holdout < 1 or config.max_holdout < 1 or config.check_every < 1 or config.patience < 1:
+        raise AdaptError("adapt holdout must be in (0, 1), max_holdout, check_every and patience at least 1")
+
+
+def train_config(config: AdaptConfig, base) -> TrainConfig:
+    """TrainConfig of an adaptation: TrainConfig's recipe with AdaptConfig's fields, end to end
+    from the first step (no stage 1), a constant learning rate, no random turns (each view is
+    turned as the depth stage turns it), the base weights' input normalisation."""
+    return replace(TrainConfig(), width=config.width, height=config.height, num_views=config.num_views,
+                   num_depth=config.num_depth, lr=config.lr, lr_decay=1.0, stage1_epochs=0.0, epochs=10 ** 6,
+                   max_steps=config.max_steps, rotate_fraction=0.0, seed=config.seed,
+                   input_norm=base.settings.input_norm, bn_recalibration_samples=config.bn_recalibration_samples,
+                   log_every=config.check_every, checkpoint_minutes=float("inf"))
+
+
+def split_plans(plans: list, config: AdaptConfig) -> tuple[list, list]:
+    """(training references, held-out references): every k-th plan with enough sources is held
+    out (k = round(1 / holdout), at most ``max_holdout``, at least one); ([], []) with fewer than
+    two such plans."""
+    usable = [p for p in plans if len(p.sources) >= config.num_views - 1]
+    if len(usable) < 2:
+        return [], []
+    k = max(2, round(1 / config.holdout))
+    held = usable[k // 2::k][:config.max_holdout] or usable[:1]
+    ids = {p.ref.image_id for p in held}
+    return [p for p in usable if p.ref.image_id not in ids], held
+
+
+def adapt_key(base, config: AdaptConfig, plans: list) -> str:
+    """sha256 (hex) of everything an adaptation depends on besides the image files: the base
+    weights (their id), the settings, and each plan's view, sources, depth range and turns."""
+    views = [[p.ref.name, [v.name for v, _ in p.sources], float(p.depth.depth_min), float(p.depth.depth_max),
+              p.view_quarters, list(p.ref.camera.size)] for p in plans]
+    text = json.dumps({"base": base.weights_id, "settings": to_dict(config), "views": views}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _read_record(folder: Path) -> dict:
+    try:
+        rec = json.loads((folder / RECORD_NAME).read_text())
+    except (OSError, ValueError):
+        return {}
+    return rec if isinstance(rec, dict) and rec.get("format") == RECORD_FORMAT else {}
+
+
+def _adapted_estimator(base, path: Path):
+    """A DepthEstimator of the adapted weights at ``path``, run as ``base`` is (device, precision,
+    tuning), naming the base weights (``adapted_from``)."""
+    from fastmvs_cli.estimator import DepthEstimator
+    from fastmvs_cli.network.fastmvsnet import NetworkRun
+    from fastmvs_cli.weights import load_model, weights_id
+
+    model, settings = load_model(path, base.device)
+    run = NetworkRun(precision=base.run.precision, tuning=base.run.tuning)
+    return DepthEstimator(model, settings, base.device, weights_id(path), path, run, adapted_from=base.weights_id)
+
+
+def _batches(dataset, device: torch.device):
+    for k in range(len(dataset)):
+        yield {key: v[None].to(device) for key, v in dataset[k].items()}
+
+
+@torch.no_grad()
+def held_out_loss(model, samples: list, run, config: TrainConfig) -> float:
+    """Mean photometric loss (train.selfsup.self_supervised_loss, both stages) of ``model`` in eval
+    mode (running BatchNorm statistics, as the depth stage runs it) over fixed ``samples``."""
+    from fastmvs_cli.train.selfsup import self_supervised_loss
+
+    model.eval()
+    total = 0.0
+    for b in samples:
+        out = model(b["images"], b["K"], b["cam_from_world"], b["depth_values"], run=run)
+        loss, _ = self_supervised_loss(out, b["images"], b["K"], b["cam_from_world"], config, stage=2)
+        total += float(loss)
+    return total / max(1, len(samples))
+
+
+def adapt_estimator(scene, plans: list, base, workspace: Path, config: AdaptConfig = AdaptConfig(),
+                    progress: Progress | None = None) -> AdaptResult:
+    """Fine-tune ``base`` (a DepthEstimator) on ``scene``'s views as ``plans`` (views.ViewPlan, the
+    depth stage's) use them, within ``config``'s budget; see the module docstring. -> the
+    estimator for the depth stage and the record. Budget 0 (minutes or max_steps): ``base``, nothing
+    written."""
+    t_start = time.perf_counter()
+    tell = progress or (lambda *a: None)
+    if config.minutes <= 0 or config.max_steps <= 0:
+        return AdaptResult(base, adapted=False)
+    check_config(config)
+    folder = Path(workspace) / ADAPT_DIR
+    key = adapt_key(base, config, plans)
+    rec = _read_record(folder)
+    if rec.get("key") == key:
+        reused = _reuse(rec, base, folder)
+        if reused is not None:
+            reused.seconds = time.perf_counter() - t_start
+            return reused
+    train, held = split_plans(plans, config)
+    record = {"format": RECORD_FORMAT, "key": key, "base": _base_record(base), "settings": to_dict(config)}
+    if not train:
+        record.update(result="skipped", reason="fewer than two views with enough sources")
+        _write_record(folder, record)
+        return AdaptResult(base, adapted=False, record=record, seconds=time.perf_counter() - t_start)
+    record, path = _train(scene, plans, train, held, base, folder, config, record, t_start, tell)
+    _write_record(folder, record)
+    adapted = record["result"] == "adapted"
+    est = _adapted_estimator(base, path) if adapted else base
+    where = f"{path}" if adapted else "the base weights"
+    log.info("adaptation: %s; depth with %s", record["reason"], where)
+    return AdaptResult(est, adapted, record=record, seconds=time.perf_counter() - t_start)
+
+
+def _base_record(base) -> dict:
+    from fastmvs_cli.weights import file_sha256
+
+    path = base.weights_file
+    return {"name": path.name if path else None, "sha256": file_sha256(path) if path else None, "id": base.weights_id}
+
+
+def _reuse(rec: dict, base, folder: Path) -> AdaptResult | None:
+    """The recorded decision again (None when its weights file is missing or changed)."""
+    from fastmvs_cli.weights import file_sha256
+
+    if rec.get("result") != "adapted":
+        return AdaptResult(base, adapted=False, reused=True, record=rec)
+    path = folder / WEIGHTS_NAME
+    if not path.is_file() or file_sha256(path) != rec.get("weights_sha256"):
+        log.warning("%s: the adapted weights are missing or changed; adapting again", path)
+        return None
+    return AdaptResult(_adapted_estimator(base, path), adapted=True, reused=True, record=rec)
+
+
+def _write_record(folder: Path, record: dict) -> None:
+    from fastmvs_cli.depth_io import atomic_file
+
+    folder.mkdir(parents=True, exist_ok=True)
+    with atomic_file(folder / RECORD_NAME) as tmp:
+        tmp.write_text(json.dumps(record, indent=1))
+
+
+def _train(scene, plans, train, held, base, folder: Path, config: AdaptConfig, record: dict, t_start: float,
+           tell: Progress) -> tuple[dict, Path]:
+    from fastmvs_cli.train.dataset import MVSTrainDataset
+    from fastmvs_cli.train.selfsup import plans_view_set
+    from fastmvs_cli.train.trainer import LOG_NAME, Trainer, recalibrate_bn, summarise
+    from fastmvs_cli.weights import file_sha256, save_weights
+
+    tcfg = train_config(config, base)
+    budget = 60.0 * config.minutes
+    train_set = MVSTrainDataset([plans_view_set(scene, plans, tcfg.num_depth, scene.model_path.name, train, True)],
+                                tcfg)
+    held_set = MVSTrainDataset([plans_view_set(scene, plans, tcfg.num_depth, scene.model_path.name, held, True)],
+                               tcfg, augment=False)
+    model = copy.deepcopy(base.model).float()
+    (folder / LOG_NAME).unlink(missing_ok=True)  # one adaptation per log
+    trainer = Trainer(model, train_set, tcfg, folder, base.device)
+    trainer.log_event("start", train_views=len(train), held_out_views=len(held), config=to_dict(tcfg))
+    run = trainer.network_run
+    samples = list(_batches(held_set, base.device))
+    t = time.perf_counter()
+    base_loss = held_out_loss(model, samples, run, tcfg)
+    per_forward = (time.perf_counter() - t) / max(1, len(samples))
+    # kept in reserve: the BatchNorm candidate (its samples forward, then one check) and saving
+    reserve = per_forward * (config.bn_recalibration_samples + 2 * len(samples)) + 2.0
+    best_loss, best_step, best_state, losses = base_loss, 0, None, [[0, round(base_loss, 6)]]
+    since_best, window = 0, []
+    tell("adapt", 0, config.max_steps, f"held-out loss {base_loss:.4f}")
+    while trainer.state.step < config.max_steps:
+        if time.perf_counter() - t_start + reserve + per_forward * 3 > budget:
+            break
+        res = trainer.train_step()
+        trainer.state.wall_s += res.seconds
+        window.append(res)
+        step = trainer.state.step
+        if step % config.check_every == 0 or step == config.max_steps:
+            trainer.log_line(summarise(window, trainer.state))
+            window = []
+            loss = held_out_loss(model, samples, run, tcfg)
+            losses.append([step, round(loss, 6)])
+            trainer.log_event("held_out", loss=loss)
+            if loss < best_loss:
+                best_loss, best_step, best_state, since_best = loss, step, copy.deepcopy(model.state_dict()), 0
+            else:
+                since_best += 1
+            tell("adapt", step, config.max_steps, f"held-out loss {loss:.4f} (best {best_loss:.4f})")
+            if since_best >= config.patience:
+                break
+    steps = trainer.state.step
+    candidates = {"base": base_loss}
+    if best_state is not None:
+        model.load_state_dict(best_state)
+        candidates["adapted"] = best_loss
+        if config.bn_recalibration_samples > 0:
+            recal = copy.deepcopy(model)
+            n = config.bn_recalibration_samples
+            recalibrate_bn(recal, train_set, range(trainer.state.samples, trainer.state.samples + n), base.device, run)
+            candidates["adapted_bn"] = held_out_loss(recal, samples, run, tcfg)
+            if candidates["adapted_bn"] < best_loss:
+                model, best_loss = recal, candidates["adapted_bn"]
+    choice = min(candidates, key=candidates.get)
+    gain = 1.0 - best_loss / base_loss if base_loss > 0 else 0.0
+    record.update(steps=steps, best_step=best_step, seconds=round(time.perf_counter() - t_start, 2),
+                  held_out={"views": [p.ref.name for p in held], "base": base_loss, "best": best_loss,
+                            "candidates": candidates, "losses": losses},
+                  train_views=len(train))
+    path = folder / WEIGHTS_NAME
+    if choice == "base" or gain < config.min_gain:
+        record.update(result="base", reason=f"the held-out loss did not fall by {config.min_gain:.1%} "
+                                            f"(best {gain:+.1%} after {steps} steps)")
+        path.unlink(missing_ok=True)
+        return record, path
+    save_weights(model.eval(), base.settings, path)
+    record["held_out"]["adapted"] = best_loss
+    record.update(result="adapted", reason=f"held-out loss {gain:.1%} lower ({choice}, step {best_step})",
+                  weights=str(path.name), weights_sha256=file_sha256(path))
+    return record, path
+
