@@ -43,6 +43,8 @@ RECORD_NAME = "adapt.json"
 WEIGHTS_NAME = "fastmvsnet_adapted.safetensors"
 RECORD_FORMAT = "fastmvs-adapt-v1"
 
+#: Seconds kept at the end of the budget for writing the weights and the record.
+SAVE_SECONDS = 1.0
 #: progress(stage, done, total, message), as reconstruct's.
 Progress = Callable[[str, int, int, str], None]
 
@@ -90,11 +92,17 @@ def check_config(config: AdaptConfig) -> None:
         raise AdaptError("adapt holdout must be in (0, 1), max_holdout, check_every and patience at least 1")
 
 
-def train_config(config: AdaptConfig, base) -> TrainConfig:
+def train_config(config: AdaptConfig, base, image_size: tuple[int, int], side_turns: bool = False) -> TrainConfig:
     """TrainConfig of an adaptation: TrainConfig's recipe with AdaptConfig's fields, end to end
     from the first step (no stage 1), a constant learning rate, no random turns (each view is
-    turned as the depth stage turns it), the base weights' input normalisation."""
-    return replace(TrainConfig(), width=config.width, height=config.height, num_views=config.num_views,
+    turned as the depth stage turns it), the base weights' input normalisation. The crop is made
+    no larger than the images (W, H) (multiples of 64; with ``side_turns``, views turned by a
+    quarter, both sides within the shorter one), so samples are never upsampled."""
+    W, H = image_size
+    if side_turns:
+        W = H = min(W, H)
+    width, height = (max(64, min(c, s // 64 * 64)) for c, s in ((config.width, W), (config.height, H)))
+    return replace(TrainConfig(), width=width, height=height, num_views=config.num_views,
                    num_depth=config.num_depth, lr=config.lr, lr_decay=1.0, stage1_epochs=0.0, epochs=10 ** 6,
                    max_steps=config.max_steps, rotate_fraction=0.0, seed=config.seed,
                    input_norm=base.settings.input_norm, bn_recalibration_samples=config.bn_recalibration_samples,
@@ -232,12 +240,12 @@ def _train(scene, plans, train, held, base, folder: Path, config: AdaptConfig, r
     from fastmvs_cli.train.trainer import LOG_NAME, Trainer, recalibrate_bn, summarise
     from fastmvs_cli.weights import file_sha256, save_weights
 
-    tcfg = train_config(config, base)
+    train_views = plans_view_set(scene, plans, config.num_depth, scene.model_path.name, train, True)
+    held_views = plans_view_set(scene, plans, config.num_depth, scene.model_path.name, held, True)
+    tcfg = train_config(config, base, train_views.image_size, any(q % 2 for q in train_views.quarters))
     budget = 60.0 * config.minutes
-    train_set = MVSTrainDataset([plans_view_set(scene, plans, tcfg.num_depth, scene.model_path.name, train, True)],
-                                tcfg)
-    held_set = MVSTrainDataset([plans_view_set(scene, plans, tcfg.num_depth, scene.model_path.name, held, True)],
-                               tcfg, augment=False)
+    train_set = MVSTrainDataset([train_views], tcfg)
+    held_set = MVSTrainDataset([held_views], tcfg, augment=False)
     model = copy.deepcopy(base.model).float()
     (folder / LOG_NAME).unlink(missing_ok=True)  # one adaptation per log
     trainer = Trainer(model, train_set, tcfg, folder, base.device)
@@ -246,41 +254,46 @@ def _train(scene, plans, train, held, base, folder: Path, config: AdaptConfig, r
     samples = list(_batches(held_set, base.device))
     t = time.perf_counter()
     base_loss = held_out_loss(model, samples, run, tcfg)
-    per_forward = (time.perf_counter() - t) / max(1, len(samples))
-    # kept in reserve: the BatchNorm candidate (its samples forward, then one check) and saving
-    reserve = per_forward * (config.bn_recalibration_samples + 2 * len(samples)) + 2.0
+    check_s = time.perf_counter() - t
+    per_forward = check_s / max(1, len(samples))
+
+    def left() -> float:
+        return budget - (time.perf_counter() - t_start)
+
     best_loss, best_step, best_state, losses = base_loss, 0, None, [[0, round(base_loss, 6)]]
-    since_best, window = 0, []
+    since_best, window, step_s = 0, [], 0.0
     tell("adapt", 0, config.max_steps, f"held-out loss {base_loss:.4f}")
-    while trainer.state.step < config.max_steps:
-        if time.perf_counter() - t_start + reserve + per_forward * 3 > budget:
+    while trainer.state.step < config.max_steps and since_best < config.patience:
+        if left() < step_s + check_s + SAVE_SECONDS:  # one more step and the check after it
             break
         res = trainer.train_step()
         trainer.state.wall_s += res.seconds
         window.append(res)
+        step_s = trainer.state.wall_s / trainer.state.step
         step = trainer.state.step
-        if step % config.check_every == 0 or step == config.max_steps:
-            trainer.log_line(summarise(window, trainer.state))
-            window = []
-            loss = held_out_loss(model, samples, run, tcfg)
-            losses.append([step, round(loss, 6)])
-            trainer.log_event("held_out", loss=loss)
-            if loss < best_loss:
-                best_loss, best_step, best_state, since_best = loss, step, copy.deepcopy(model.state_dict()), 0
-            else:
-                since_best += 1
-            tell("adapt", step, config.max_steps, f"held-out loss {loss:.4f} (best {best_loss:.4f})")
-            if since_best >= config.patience:
-                break
+        last = step == config.max_steps or left() < 2 * step_s + check_s + SAVE_SECONDS
+        if step % config.check_every and not last:
+            continue
+        trainer.log_line(summarise(window, trainer.state))
+        window = []
+        loss = held_out_loss(model, samples, run, tcfg)
+        losses.append([step, round(loss, 6)])
+        trainer.log_event("held_out", loss=loss)
+        if loss < best_loss:
+            best_loss, best_step, best_state, since_best = loss, step, copy.deepcopy(model.state_dict()), 0
+        else:
+            since_best += 1
+        tell("adapt", step, config.max_steps, f"held-out loss {loss:.4f} (best {best_loss:.4f})")
     steps = trainer.state.step
     candidates = {"base": base_loss}
     if best_state is not None:
         model.load_state_dict(best_state)
         candidates["adapted"] = best_loss
-        if config.bn_recalibration_samples > 0:
+        n_bn = config.bn_recalibration_samples
+        if n_bn > 0 and left() >= per_forward * (n_bn + len(samples)) + SAVE_SECONDS:
             recal = copy.deepcopy(model)
-            n = config.bn_recalibration_samples
-            recalibrate_bn(recal, train_set, range(trainer.state.samples, trainer.state.samples + n), base.device, run)
+            recalibrate_bn(recal, train_set, range(trainer.state.samples, trainer.state.samples + n_bn), base.device,
+                           run)
             candidates["adapted_bn"] = held_out_loss(recal, samples, run, tcfg)
             if candidates["adapted_bn"] < best_loss:
                 model, best_loss = recal, candidates["adapted_bn"]

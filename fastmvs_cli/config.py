@@ -446,7 +446,8 @@ class AdaptConfig:
     lr: float = 2e-5
     """RMSprop learning rate (fine-tuning: 1/25 of training's)."""
     width: int = 320
-    """Training crop width (multiple of 64): the images are resized to cover the crop, then cropped."""
+    """Training crop width (multiple of 64): the images are resized to cover the crop, then cropped
+    (a crop larger than the images is shrunk to them, never upsampled)."""
     height: int = 256
     """Training crop height (multiple of 64)."""
     num_depth: int = 48
@@ -466,8 +467,8 @@ class AdaptConfig:
     """The adapted weights are used only when their held-out loss is at least this share below the
     base weights'; otherwise the base weights are kept (and the run says so)."""
     bn_recalibration_samples: int = 32
-    """BatchNorm running statistics re-estimated on this many training samples of the scene (one more
-    candidate, kept only when its held-out loss is lower; 0: never)."""
+    """BatchNorm running statistics re-estimated on this many training samples of the scene, when the
+    budget leaves time for it: one more candidate, kept only when its held-out loss is lower; 0: never."""
     seed: int = 0
     """Seed of the samples' order, sources and crops."""
 

@@ -33,7 +33,7 @@ LOCK_NAME = ".lock"
 _TMP_FILE = re.compile(r"^\..+\.[a-z0-9_]{8}(\.[A-Za-z0-9]+)?$")
 _TMP_DIR = re.compile(r"^\.(undistorted-|.+\.)[a-z0-9_]{8}$")
 #: Workspace sub-folders whose files are written atomically.
-_WRITTEN = ("", "depth")
+_WRITTEN = ("", "depth", "adapt")
 #: errno values of a failed write that are the user's to fix (full disk, read-only, permissions).
 WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM)
 _held: set[str] = set()  # workspaces this process holds (a nested lock of the same run is a no-op)

@@ -1,0 +1,161 @@
+"""Scene adaptation (``reconstruct --adapt``, fastmvs_cli.adapt) on a small synthetic project the
+tests render: it lowers the held-out photometric loss and the depth error against the exact
+ground truth, records its base weights in every made_with.json, a rerun reuses it, and a budget of
+0 changes nothing."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import fastmvs_cli as fm
+from fastmvs_cli import depth_io
+from fastmvs_cli.adapt import ADAPT_DIR, RECORD_NAME, WEIGHTS_NAME
+from fastmvs_cli.config import AdaptConfig, FuseConfig, SceneConfig, ViewConfig
+from fastmvs_cli.synthetic import make_scene
+from fastmvs_cli.weights import file_sha256, weights_id
+from shared_data import any_weights
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+SCENE = SceneConfig(max_size=160)
+VIEWS = ViewConfig(num_depth=32, num_src=2)
+FUSE = FuseConfig(views=1)  # 6 small views, 2 sources each
+#: A few steps on small crops, checked every 5 (the defaults are sized for real projects); a larger
+#: learning rate than the default, so that 20 steps move the weights measurably.
+ADAPT = AdaptConfig(max_steps=20, check_every=5, width=128, height=128, num_depth=32, lr=1e-4,
+                    bn_recalibration_samples=8, holdout=0.2)
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory):
+    return make_scene(tmp_path_factory.mktemp("adapt") / "p1", kind="object", num_views=6, size=(160, 128), seed=1)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return fm.load_model(any_weights(), device="cpu", precision="float32")
+
+
+def _reconstruct(project, ws: Path, model, adapt=False):
+    return fm.reconstruct(project.path, ws, model=model, scene_config=SCENE, view_config=VIEWS, fuse_config=FUSE,
+                          adapt=adapt)
+
+
+@pytest.fixture(scope="module")
+def runs(project, model, tmp_path_factory):
+    """The project reconstructed with the base weights and with --adapt (ADAPT)."""
+    out = tmp_path_factory.mktemp("runs")
+    return _reconstruct(project, out / "base", model), _reconstruct(project, out / "adapted", model, ADAPT)
+
+
+def _depth_error(project, ws: Path) -> float:
+    """Mean relative depth error of the workspace's depth maps against the exact ground truth
+    (pixels whose true depth lies in the view's depth range)."""
+    rel = []
+    for name in project.names:
+        stem = depth_io.stem_of(name)
+        depth = depth_io.read_pfm(ws / "depth" / f"{stem}.pfm")
+        cam = depth_io.read_cam_txt(ws / "depth" / f"{stem}_cam.txt")
+        h, w = depth.shape
+        gt = project.depth(name)[1::2, 1::2][:h, :w]  # half resolution: the maps' pixel centres
+        ok = (gt > cam.depth_min) & (gt < cam.depth_max)
+        rel.append(np.abs(depth[ok] - gt[ok]) / gt[ok])
+    return float(np.mean(np.concatenate(rel)))
+
+
+def test_adaptation_lowers_the_held_out_loss_and_the_depth_error(runs, project):
+    base, adapted = runs
+    rec = json.loads((adapted.workspace / ADAPT_DIR / RECORD_NAME).read_text())
+    held = rec["held_out"]
+    assert rec["result"] == "adapted" and adapted.adapt["result"] == "adapted", rec.get("reason")
+    assert held["adapted"] < (1 - ADAPT.min_gain) * held["base"], held
+    assert 0 < rec["best_step"] <= rec["steps"] <= ADAPT.max_steps
+    assert held["views"] and not set(held["views"]) - set(project.names)
+    e_base, e_adapted = _depth_error(project, base.workspace), _depth_error(project, adapted.workspace)
+    # measured: 1.92 -> 1.33 % (seed 1); on seed 2 3.74 -> 3.44 %
+    assert e_adapted < 0.95 * e_base, f"mean relative depth error {e_base:.4f} -> {e_adapted:.4f}"
+
+
+def test_every_depth_map_names_the_adapted_and_the_base_weights(runs):
+    _, adapted = runs
+    ws = adapted.workspace
+    rec = json.loads((ws / ADAPT_DIR / RECORD_NAME).read_text())
+    base_file = Path(any_weights())
+    assert rec["base"]["name"] == base_file.name and rec["base"]["sha256"] == file_sha256(base_file)
+    assert rec["settings"]["max_steps"] == ADAPT.max_steps
+    tuned = ws / ADAPT_DIR / WEIGHTS_NAME
+    assert rec["weights_sha256"] == file_sha256(tuned)
+    made = [json.loads(p.read_text()) for p in sorted((ws / "depth").glob("*.made_with.json"))]
+    assert len(made) == adapted.views == 6
+    assert all(m["weights"] == weights_id(tuned) and m["adapted_from"] == weights_id(base_file) for m in made)
+    settings = json.loads((ws / "settings.json").read_text())
+    assert settings["adapt"]["max_steps"] == ADAPT.max_steps
+    # the adapted weights load like any others (the official checkpoint's would keep its settings)
+    assert fm.load_model(tuned, device="cpu").settings == fm.load_model(base_file, device="cpu").settings
+
+
+def test_rerun_reuses_the_adapted_weights(runs, project, model):
+    _, adapted = runs
+    ws = adapted.workspace
+    folder = ws / ADAPT_DIR
+    before = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in folder.iterdir() if p.is_file()}
+    again = _reconstruct(project, ws, model, ADAPT)
+    assert again.adapt["reused"] and again.adapt["result"] == "adapted"
+    assert again.computed == 0 and again.skipped == 6          # the depth maps were made with these weights
+    assert again.seconds["adapt"] < 0.25 * adapted.seconds["adapt"]
+    assert {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in folder.iterdir() if p.is_file()} == before
+    # other settings are another adaptation: not reused
+    other = fm.adapt_model(fm.load_scene(project.path, workspace=ws, config=SCENE), model, ws, VIEWS,
+                           replace(ADAPT, max_steps=5))
+    assert not other.reused and other.record["settings"]["max_steps"] == 5
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "fastmvs_cli", *args], capture_output=True, text=True, timeout=600)
+
+
+def _options(ws: Path) -> list[str]:
+    """The depth command's options for the small project (reconstruct adds --views 1)."""
+    return ["--output", str(ws), "--max-size", "160", "--num-depth", "32", "--num-src", "2", "--device", "cpu",
+            "--weights", str(any_weights())]
+
+
+def test_budget_zero_changes_nothing(project, tmp_path):
+    """`fastmvs reconstruct --adapt --adapt-minutes 0` on a finished workspace finds every view done
+    (the same weights in every made_with.json), writes no adapt/ folder and the same cloud."""
+    ws = tmp_path / "ws"
+    first = _cli("reconstruct", str(project.path), *_options(ws), "--views", "1")
+    assert first.returncode == 0, first.stderr
+    ply = (ws / "fused.ply").read_bytes()
+    made = {p.name: p.read_bytes() for p in (ws / "depth").glob("*.made_with.json")}
+    again = _cli("reconstruct", str(project.path), *_options(ws), "--views", "1", "--adapt", "--adapt-minutes", "0")
+    assert again.returncode == 0, again.stderr
+    assert "6 already done" in again.stdout, again.stdout
+    assert not (ws / ADAPT_DIR).exists()
+    assert (ws / "fused.ply").read_bytes() == ply
+    assert {p.name: p.read_bytes() for p in (ws / "depth").glob("*.made_with.json")} == made
+
+
+def test_depth_adapt_records_its_decision(project, tmp_path):
+    """`fastmvs depth --adapt` with a short budget: it adapts or keeps the base weights (either is
+    safe), says which, and records the base weights; a bad budget is one line, exit 2."""
+    ws = tmp_path / "ws"
+    res = _cli("depth", str(project.path), "--view", project.names[0], *_options(ws), "--adapt",
+               "--adapt-minutes", "0.3")
+    assert res.returncode == 0, res.stderr
+    rec = json.loads((ws / ADAPT_DIR / RECORD_NAME).read_text())
+    assert rec["base"]["sha256"] == file_sha256(Path(any_weights())) and rec["result"] in ("adapted", "base")
+    assert "adapt: " in res.stdout and ("adapted" in res.stdout or "base weights kept" in res.stdout), res.stdout
+    made = json.loads(next((ws / "depth").glob("*.made_with.json")).read_text())
+    assert ("adapted_from" in made) == (rec["result"] == "adapted")
+    bad = _cli("depth", str(project.path), "--view", project.names[0], "--output", str(tmp_path / "bad"),
+               "--adapt", "--adapt-minutes", "-1")
+    assert bad.returncode == 2 and "--adapt-minutes" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "bad").exists()
