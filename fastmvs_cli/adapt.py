@@ -103,10 +103,10 @@ def train_config(config: AdaptConfig, base, image_size: tuple[int, int], side_tu
         W = H = min(W, H)
     width, height = (max(64, min(c, s // 64 * 64)) for c, s in ((config.width, W), (config.height, H)))
     return replace(TrainConfig(), width=width, height=height, num_views=config.num_views,
-                   num_depth=config.num_depth, lr=config.lr, lr_decay=1.0, stage1_epochs=0.0, epochs=10 ** 6,
+                   num_depth=config.num_depth, lr=config.lr, lr_decay=1.0, stage1_epochs=0.0,
                    max_steps=config.max_steps, rotate_fraction=0.0, seed=config.seed,
                    input_norm=base.settings.input_norm, bn_recalibration_samples=config.bn_recalibration_samples,
-                   log_every=config.check_every, checkpoint_minutes=float("inf"))
+                   log_every=config.check_every)
 
 
 def split_plans(plans: list, config: AdaptConfig) -> tuple[list, list]:
@@ -196,7 +196,13 @@ def adapt_estimator(scene, plans: list, base, workspace: Path, config: AdaptConf
         record.update(result="skipped", reason="fewer than two views with enough sources")
         _write_record(folder, record)
         return AdaptResult(base, adapted=False, record=record, seconds=time.perf_counter() - t_start)
-    record, path = _train(scene, plans, train, held, base, folder, config, record, t_start, tell)
+    threads = torch.get_num_threads()
+    if config.cpu_threads > 0 and base.device.type == "cpu":
+        torch.set_num_threads(config.cpu_threads)
+    try:
+        record, path = _train(scene, plans, train, held, base, folder, config, record, t_start, tell)
+    finally:
+        torch.set_num_threads(threads)
     _write_record(folder, record)
     adapted = record["result"] == "adapted"
     est = _adapted_estimator(base, path) if adapted else base

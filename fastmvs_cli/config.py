@@ -471,6 +471,9 @@ class AdaptConfig:
     budget leaves time for it: one more candidate, kept only when its held-out loss is lower; 0: never."""
     seed: int = 0
     """Seed of the samples' order, sources and crops."""
+    cpu_threads: int = 1
+    """torch CPU threads while adapting on the CPU (0: leave torch's setting). One, as fusion: on the
+    2 shared cores here a lund_door step took 2.1 s with one thread and 19.6 s with two."""
 
 
 @dataclass(frozen=True)
