@@ -21,3 +21,7 @@ class WeightsError(FastMVSError):
 
 class DepthFileError(FastMVSError):
     """A depth map, confidence map or camera file is missing or corrupt."""
+
+
+class FusionError(FastMVSError):
+    """Fusion cannot run with the given inputs or settings."""

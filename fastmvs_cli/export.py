@@ -40,7 +40,7 @@ import torch
 from fastmvs_cli import geometry
 from fastmvs_cli.config import FuseConfig, ViewConfig, to_dict
 from fastmvs_cli.depth_io import stem_of
-from fastmvs_cli.fusion import (FuseInput, FusionError, _load_colour, _load_maps, _MapCache, check_config,
+from fastmvs_cli.fusion import (FuseInput, FusionError, load_colour, load_maps, MapCache, check_config,
                                 cpu_threads, depth_normals, resolve_device,
                                 workspace_inputs)
 
@@ -69,7 +69,7 @@ def tracks_from_depth(items: Sequence[FuseInput], config: FuseConfig = FuseConfi
     ``rel_depth`` (nearest pixel)."""
     dev = resolve_device(device)
     by_stem = {it.stem: it for it in items}
-    cache = _MapCache(by_stem, config.prob, dev, max([config.cache_maps] + [len(it.neighbours) + 1 for it in items]))
+    cache = MapCache(by_stem, config.prob, dev, max([config.cache_maps] + [len(it.neighbours) + 1 for it in items]))
     xyz_all: list[np.ndarray] = []
     obs: dict[str, tuple[list, list]] = {it.stem: ([], []) for it in items}
     n_pts = 0
@@ -175,7 +175,7 @@ def export_colmap_workspace(items: Sequence[FuseInput], out_dir: Path, config: F
         views = []
         with torch.no_grad(), cpu_threads(config.cpu_threads, dev):
             for it in items:
-                maps = _load_maps(it, config.prob, dev)  # one view at a time
+                maps = load_maps(it, config.prob, dev)  # one view at a time
                 _, _, h, w = maps.depth.shape
                 name = names[it.stem]
                 depth = maps.depth[0, 0]
@@ -193,7 +193,7 @@ def export_colmap_workspace(items: Sequence[FuseInput], out_dir: Path, config: F
                     obj.write(str(path))
                 img_path = tmp / "images" / name
                 img_path.parent.mkdir(parents=True, exist_ok=True)
-                bgr = np.ascontiguousarray(_load_colour(it.image, h, w, it.stem)[..., ::-1])
+                bgr = np.ascontiguousarray(load_colour(it.image, h, w, it.stem)[..., ::-1])
                 if not cv2.imwrite(str(img_path), bgr):
                     raise FusionError(f"{img_path}: could not write the image (unknown extension?)")
                 views.append({"stem": it.stem, "name": name, "K": maps.K[0].double().cpu().numpy(),

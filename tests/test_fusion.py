@@ -649,3 +649,27 @@ def test_a_cloud_under_one_percent_of_the_survivors_warns_naming_filter_and_view
     with caplog.at_level(logging.WARNING, logger="fastmvs"):
         warn_if_sparse(fuse_views(items, FuseConfig(), DEVICE), FuseConfig())  # the default keeps most: silent
     assert caplog.text == ""
+
+
+@pytest.mark.parametrize("config", [FuseConfig(), FuseConfig(eta=0.5, views=2)], ids=["default", "paper"])
+def test_c_kernel_fuses_as_the_torch_code(config, monkeypatch):
+    """The CPU kernel (network/kernels.c: fuse_reference) and the torch code give the same points,
+    normals and colours, in the same order, on noisy maps where both filters reject pixels."""
+    from fastmvs_cli.fusion import filters
+    from fastmvs_cli.network import kernels
+
+    if kernels.library() is None:
+        pytest.skip("no C compiler here: the fused kernels are not built (the torch code is used)")
+    items = analytic_inputs(noise={i: 0.004 for i in range(6)}, seed=3, neighbours=2)
+    fast = fuse_views(items, config, "cpu")
+    monkeypatch.setattr(filters, "_use_kernel", lambda device: False)
+    ref = fuse_views(items, config, "cpu")
+    assert 0.2 * ref.totals()["photometric"] < ref.num_points < 0.98 * ref.totals()["photometric"]
+    ka = fast.view_index.astype(np.int64) << 32 | fast.pixel_index
+    kb = ref.view_index.astype(np.int64) << 32 | ref.pixel_index
+    common, ia, ib = np.intersect1d(ka, kb, return_indices=True)
+    assert len(ka) - len(common) + len(kb) - len(common) <= 1e-4 * len(kb)  # tests decided by rounding
+    assert np.abs(fast.xyz[ia] - ref.xyz[ib]).max() < 1e-4
+    assert np.abs(fast.normals[ia] - ref.normals[ib]).max() < 1e-4
+    assert (fast.rgb[ia] == ref.rgb[ib]).all()
+    assert (np.diff(ia) > 0).all()  # the same order

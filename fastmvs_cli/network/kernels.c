@@ -1,4 +1,5 @@
-/* Fused CPU kernels for the two gather-heavy stages of Fast-MVSNet at inference.
+/* Fused CPU kernels for the two gather-heavy stages of Fast-MVSNet at inference, and for fusion
+ * (at the end of this file).
  *
  * Why hand-written: in eager PyTorch each stage is ~40 separate tensor operations (projection,
  * tap indices and weights, embedding_bag gathers, running sums), each writing a full intermediate
@@ -230,4 +231,148 @@ void gauss_newton(const float *depth, const float *rays, const float *f_ref, con
                   float *refined, int threads) {
     if (C == 48) gauss_newton_body(depth, rays, f_ref, tables, M, b, K, h, w, 48, S, eps, refined, threads);
     else gauss_newton_body(depth, rays, f_ref, tables, M, b, K, h, w, C, S, eps, refined, threads);
+}
+
+/* ---------------------------------------------------------------------------------------------
+ * Fusion of one reference view (fusion/filters.py's geometric filter, normals and PLY records in one pass).
+ *
+ * Why hand-written: the torch code makes ~25 full-size temporaries per neighbour (projection,
+ * grid_sample, the tests, running sums) and another ~40 for the normals; fusion is memory-bound,
+ * and this loop reads each survivor's neighbours' taps once. The torch code in fusion/filters.py stays the
+ * reference (CUDA, no compiler, FASTMVS_KERNELS=0); tests check both give the same points.
+ *
+ * depth [h, w]: the reference's filtered depth (0 = not a photometric survivor); kinv [9]: its
+ * inverse intrinsics (pixel centres at +0.5); per neighbour n: inv[n] [hs[n], ws[n]] its inverse
+ * filtered depth (0 = invalid), proj[n] [12] = K_n R_nr (9) and K_n t_nr (3) so that q = proj * x
+ * gives (u z, v z, z) in neighbour pixels, centre[n] [3] its camera centre in the reference frame.
+ * Neighbour depth at (u, v): bilinear in inverse depth over the four taps at (u - 0.5, v - 0.5),
+ * used only when the in-image valid taps hold >= 1 - 1e-4 of the weight (as grid_sample on
+ * (inv * valid, valid) with zero padding). Rules as fusion.filters._fuse_reference (paper != 0: eta).
+ * world [12]: world_from_ref R (9), t (3). rgb [h, w, 3]. Writes the kept points in raster order:
+ * rec [M, 27] (x y z nx ny nz float32 LE, r g b uint8: the PLY vertex), pix [M]; returns M. */
+#define FUSE_REC 27
+
+INLINE void fuse_point_normal(const float *depth, int h, int w, const float *kinv, int i, int j,
+                              const float *x, float *n) {
+    /* one-sided differences along u (dim 1) and v (dim 0): the side with a valid neighbour and the
+     * smaller depth change (ties: forward), as fusion.depth_normals */
+    float d0 = depth[(int64_t)i * w + j];
+    float du[3] = {0, 0, 0}, dv[3] = {0, 0, 0};
+    int ok_u = 0, ok_v = 0;
+    for (int axis = 0; axis < 2; axis++) {
+        float best_dz = INFINITY; int best = 0;
+        for (int side = 0; side < 2; side++) {          /* 0: forward (k+1), 1: backward (k-1) */
+            int ii = i + (axis == 1 ? (side ? -1 : 1) : 0), jj = j + (axis == 0 ? (side ? -1 : 1) : 0);
+            if (ii < 0 || ii >= h || jj < 0 || jj >= w) continue;
+            float d1 = depth[(int64_t)ii * w + jj];
+            if (!(d1 > 0.0f)) continue;
+            float dz = fabsf(d1 - d0);
+            if (side == 0 ? dz <= best_dz : dz < best_dz) { best_dz = dz; best = side ? -1 : 1; }
+        }
+        if (best == 0) continue;
+        int ii = i + (axis == 1 ? best : 0), jj = j + (axis == 0 ? best : 0);
+        float uu = jj + 0.5f, vv = ii + 0.5f, d1 = depth[(int64_t)ii * w + jj];
+        float y[3] = {(kinv[0] * uu + kinv[1] * vv + kinv[2]) * d1, (kinv[3] * uu + kinv[4] * vv + kinv[5]) * d1,
+                      (kinv[6] * uu + kinv[7] * vv + kinv[8]) * d1};
+        float *dd = axis == 0 ? du : dv;
+        for (int c = 0; c < 3; c++) dd[c] = best > 0 ? y[c] - x[c] : x[c] - y[c];
+        if (axis == 0) ok_u = 1; else ok_v = 1;
+    }
+    float c0 = du[1] * dv[2] - du[2] * dv[1], c1 = du[2] * dv[0] - du[0] * dv[2], c2 = du[0] * dv[1] - du[1] * dv[0];
+    float sq = c0 * c0 + c1 * c1 + c2 * c2;
+    if (ok_u && ok_v && sq > 0.0f) {
+        float r = 1.0f / sqrtf(sq);
+        n[0] = c0 * r; n[1] = c1 * r; n[2] = c2 * r;
+    } else {
+        float xs = x[0] * x[0] + x[1] * x[1] + x[2] * x[2];
+        float r = -1.0f / sqrtf(xs > 1e-30f ? xs : 1e-30f);
+        n[0] = x[0] * r; n[1] = x[1] * r; n[2] = x[2] * r;
+    }
+    if (n[0] * x[0] + n[1] * x[1] + n[2] * x[2] > 0.0f) { n[0] = -n[0]; n[1] = -n[1]; n[2] = -n[2]; }
+}
+
+int64_t fuse_reference(const float *depth, int h, int w, const float *kinv, int S, const float *const *inv,
+                       const int *hs, const int *ws, const float *proj, const float *centre, int paper,
+                       float rel_depth, float eta, float f_ref, int views, const float *world,
+                       const uint8_t *rgb, uint8_t *rec, int64_t *pix) {
+    int64_t m = 0;
+    float cnorm[64];
+    for (int s = 0; s < S && s < 64; s++) {
+        const float *c = centre + 3 * s;
+        cnorm[s] = sqrtf(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]);
+    }
+    for (int i = 0; i < h; i++) {
+        for (int j = 0; j < w; j++) {
+            int64_t p = (int64_t)i * w + j;
+            float d = depth[p];
+            if (!(d > 0.0f)) continue;
+            float uu = j + 0.5f, vv = i + 0.5f;
+            float x[3] = {(kinv[0] * uu + kinv[1] * vv + kinv[2]) * d, (kinv[3] * uu + kinv[4] * vv + kinv[5]) * d,
+                          (kinv[6] * uu + kinv[7] * vv + kinv[8]) * d};
+            float inv_ref = 1.0f / d;
+            int count = 0, seen = 0;
+            float s_sum = 0.0f, c_sum[3] = {0.0f, 0.0f, 0.0f};
+            for (int s = 0; s < S && s < 64; s++) {
+                const float *P = proj + 12 * s;
+                float qx = P[0] * x[0] + P[1] * x[1] + P[2] * x[2] + P[9];
+                float qy = P[3] * x[0] + P[4] * x[1] + P[5] * x[2] + P[10];
+                float z = P[6] * x[0] + P[7] * x[1] + P[8] * x[2] + P[11];
+                if (!(z > 0.0f)) continue;                          /* behind: neither seen nor consistent */
+                float zc = z > 1e-12f ? z : 1e-12f;
+                float u = qx / zc, v = qy / zc;
+                const int hn = hs[s], wn = ws[s];
+                int in_frame = u >= 0.0f && u <= (float)wn && v >= 0.0f && v <= (float)hn;
+                float inv_j = 0.0f, wsum = 0.0f;
+                float fx = u - 0.5f, fy = v - 0.5f;
+                if (fx > -1.0f && fx < (float)wn && fy > -1.0f && fy < (float)hn) {
+                    float xf = floorf(fx), yf = floorf(fy);
+                    int x0 = (int)xf, y0 = (int)yf;
+                    float ax = fx - xf, ay = fy - yf;
+                    const float wt[4] = {(1.0f - ay) * (1.0f - ax), (1.0f - ay) * ax, ay * (1.0f - ax), ay * ax};
+                    const float *map = inv[s];
+                    for (int t = 0; t < 4; t++) {
+                        int xx = x0 + (t & 1), yy = y0 + (t >> 1);
+                        if (xx < 0 || xx >= wn || yy < 0 || yy >= hn) continue;
+                        float a = map[(int64_t)yy * wn + xx];
+                        if (a > 0.0f) { inv_j += wt[t] * a; wsum += wt[t]; }
+                    }
+                }
+                int sampled = wsum > 1.0f - 1e-4f && inv_j > 0.0f;
+                float prod = inv_j * z;
+                float sj = 1.0f / (prod > 1e-30f ? prod : 1e-30f);      /* D_j(p') / z_j */
+                const float *c = centre + 3 * s;
+                int cons;
+                if (paper) {
+                    float z_ref = c[2] + sj * (d - c[2]);
+                    cons = sampled && z_ref > 0.0f && (f_ref * cnorm[s]) * fabsf(inv_ref - 1.0f / z_ref) < eta;
+                } else {
+                    cons = sampled && fabsf(sj - 1.0f) < rel_depth;
+                    int hidden = sampled && sj < 1.0f - rel_depth;
+                    seen += in_frame && !hidden;
+                }
+                if (cons) {
+                    count++;
+                    s_sum += sj;
+                    float k = 1.0f - sj;
+                    c_sum[0] += c[0] * k; c_sum[1] += c[1] * k; c_sum[2] += c[2] * k;
+                }
+            }
+            int need = paper ? views : (seen < views ? seen : views);
+            if (!paper && need < 1) need = 1;
+            if (count < need) continue;
+            float r = 1.0f / (1.0f + (float)count), g = 1.0f + s_sum;
+            float pr[3] = {(x[0] * g + c_sum[0]) * r, (x[1] * g + c_sum[1]) * r, (x[2] * g + c_sum[2]) * r};
+            float n[3], out[6];
+            fuse_point_normal(depth, h, w, kinv, i, j, x, n);
+            for (int k = 0; k < 3; k++) {
+                out[k] = world[3 * k] * pr[0] + world[3 * k + 1] * pr[1] + world[3 * k + 2] * pr[2] + world[9 + k];
+                out[3 + k] = world[3 * k] * n[0] + world[3 * k + 1] * n[1] + world[3 * k + 2] * n[2];
+            }
+            uint8_t *o = rec + m * FUSE_REC;
+            memcpy(o, out, 24);
+            o[24] = rgb[3 * p]; o[25] = rgb[3 * p + 1]; o[26] = rgb[3 * p + 2];
+            pix[m++] = p;
+        }
+    }
+    return m;
 }

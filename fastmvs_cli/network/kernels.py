@@ -1,4 +1,5 @@
-"""The fused CPU kernels of kernels.c: built once per machine with the system C compiler, loaded
+"""The fused CPU kernels of kernels.c (the network's cost volume and Gauss-Newton step, and
+fusion's per-view filter): built once per machine with the system C compiler, loaded
 with ctypes, used at inference on CPU when available (else the pure-torch code runs).
 
 The shared library is cached in ``$FASTMVS_CACHE`` (default ``~/.cache/fastmvs``) under a name
@@ -82,6 +83,8 @@ def library() -> ctypes.CDLL | None:
             lib.gauss_newton.restype = None
             lib.gn_feature_map.argtypes = [p, p] + [i] * 4 + [p, i]
             lib.gn_feature_map.restype = None
+            lib.fuse_reference.argtypes = [p, i, i, p, i, p, p, p, p, p, i, f, f, f, i, p, p, p, p]
+            lib.fuse_reference.restype = ctypes.c_int64
             _LIB = lib
         except (RuntimeError, OSError) as e:
             log.warning("fused CPU kernels unavailable (%s); using the slower torch code", e)
@@ -156,6 +159,36 @@ def gn_feature_map(conv1: torch.Tensor, conv2: torch.Tensor, out: torch.Tensor, 
         raise ValueError("gn_feature_map: shapes do not match")
     a, b = conv1.contiguous(), conv2.contiguous()
     library().gn_feature_map(_ptr(a), _ptr(b), h, w, c1, c2, _ptr(out), max(1, threads))
+
+
+def fuse_reference(depth, kinv, inv_maps, proj, centre, paper: bool, rel_depth: float, eta: float,
+                   f_ref: float, views: int, world, rgb, rec, pix) -> int:
+    """One reference view's fusion (fusion.filters._fuse_reference's rules, normals and PLY records) in one
+    pass. numpy arrays, all C-contiguous: depth [h, w] float32 (0 = not a survivor), kinv [3, 3]
+    float32, inv_maps: S arrays [h_n, w_n] float32 (inverse depth, 0 = invalid), proj [S, 12] and
+    centre [S, 3] float32, world [12] float32, rgb [h, w, 3] uint8 -> fills rec (>= survivors
+    records of 27 bytes) and pix [>= survivors] int64; returns the number of points. See kernels.c."""
+    import numpy as np
+
+    h, w = depth.shape
+    n = len(inv_maps)
+    if n > 64:
+        raise ValueError("fuse_reference: at most 64 neighbours")
+    for a, dt in ((depth, np.float32), (kinv, np.float32), (proj, np.float32), (centre, np.float32),
+                  (world, np.float32), (rgb, np.uint8), (pix, np.int64), *((m, np.float32) for m in inv_maps)):
+        if a.dtype != dt or not a.flags.c_contiguous:
+            raise ValueError("fuse_reference: arguments must be C-contiguous arrays of the stated dtypes")
+    if rgb.shape != (h, w, 3) or proj.shape != (n, 12) or centre.shape != (n, 3):
+        raise ValueError("fuse_reference: shapes do not match")
+    ptrs = (ctypes.c_void_p * max(n, 1))(*[m.ctypes.data for m in inv_maps])
+    hs = (ctypes.c_int * max(n, 1))(*[m.shape[0] for m in inv_maps])
+    ws = (ctypes.c_int * max(n, 1))(*[m.shape[1] for m in inv_maps])
+    v = ctypes.c_void_p
+    return int(library().fuse_reference(
+        v(depth.ctypes.data), h, w, v(kinv.ctypes.data), n, ctypes.cast(ptrs, v), ctypes.cast(hs, v),
+        ctypes.cast(ws, v), v(proj.ctypes.data), v(centre.ctypes.data), int(paper), float(rel_depth),
+        float(eta), float(f_ref), int(views), v(world.ctypes.data), v(rgb.ctypes.data), v(rec.ctypes.data),
+        v(pix.ctypes.data)))
 
 
 def main() -> None:
