@@ -113,15 +113,15 @@ def depth_stage(spec: Scene, weights: Path, label: str, out: Path):
     from fastmvs_cli.reconstruct import compute_depth_maps
     from fastmvs_cli.scene import load_scene
     from fastmvs_cli.views import plan_views
-    from fastmvs_cli.weights import load_model
+    from fastmvs_cli.estimator import load_estimator
 
     ws = out / label / spec.name
     scene = load_scene(project_dir(spec, out), workspace=ws, config=SceneConfig())
     plans = plan_views(scene, ViewConfig())
     device = resolve_device("auto")
-    model, _ = load_model(weights, device, precision=NetworkConfig().precision)
+    model = load_estimator(weights, device, NetworkConfig().precision)
     t = time.perf_counter()
-    run = compute_depth_maps(scene, plans, model, ws, device)
+    run = compute_depth_maps(scene, plans, model, ws)
     if run.computed:
         log.warning("%s / %s: %d depth maps in %.1f s", label, spec.name, len(run.computed), time.perf_counter() - t)
     return scene, plans, ws

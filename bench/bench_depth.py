@@ -61,7 +61,7 @@ def main() -> None:
         from fastmvs_cli.scene import load_scene
         from fastmvs_cli.views import plan_view
         from fastmvs_cli.network import kernels
-        from fastmvs_cli.weights import load_model
+        from fastmvs_cli.estimator import load_estimator
 
         dev = resolve_device(args.device)
         scene = load_scene(DTU, workspace=Path(ws), config=SceneConfig())
@@ -69,14 +69,14 @@ def main() -> None:
         from fastmvs_cli.depth import image_tensor
         from fastmvs_cli.devices import precision_name
 
-        model, _ = load_model(args.weights, dev, precision=args.precision)
-        model.record_times = True
+        model = load_estimator(args.weights, dev, args.precision)
+        model.run.record_times = True
         stages, totals, forwards = [], [], []
         if dev.type == "cuda":
             torch.cuda.reset_peak_memory_stats(dev)
         for _ in range(args.repeat):
             t0 = time.perf_counter()
-            maps = infer_view(model, scene, plan, dev)
+            maps = infer_view(model, scene, plan)
             totals.append(time.perf_counter() - t0)
         # the network alone: decoded images in memory, model(...) timed (stage seconds from it)
         pairs = [image_tensor(scene, v, plan.ref.camera.size) for v in plan.views]
@@ -89,7 +89,7 @@ def main() -> None:
                 if dev.type == "cuda":
                     torch.cuda.synchronize(dev)
                 t0 = time.perf_counter()
-                model(images, K, T, dv)
+                model.forward(images, K, T, dv)
                 if dev.type == "cuda":
                     torch.cuda.synchronize(dev)
             forwards.append(time.perf_counter() - t0)

@@ -24,6 +24,8 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 sys.path.insert(0, str(REPO))
 
+from fastmvs_cli.devices import resolve_precision  # noqa: E402
+from fastmvs_cli.network import NetworkRun  # noqa: E402
 from fastmvs_cli.weights import load_model  # noqa: E402
 
 STAGES = ("features", "cost_volume", "regularizer", "propagation", "gauss_newton")
@@ -54,8 +56,8 @@ def main() -> None:
               torch.from_numpy(g["extrinsics"])[None],
               (float(g["depth_start"]) + torch.arange(d, dtype=torch.float32) * float(g["depth_interval"]))[None])
     inputs = tuple(t.to(dev) for t in inputs)
-    model, settings = load_model(args.weights, dev, precision=args.precision)
-    model.record_times = True
+    model, settings = load_model(args.weights, dev)
+    run = NetworkRun(precision=resolve_precision(args.precision, dev, settings.source), record_times=True)
     _, v, _, h, w = inputs[0].shape
     print(f"{args.golden.name}: {w}x{h}, {v} views, D={d}; weights {args.weights.name} ({settings.source}); "
           f"device {dev}, threads {torch.get_num_threads()}; RSS before forward {rss_mb():.0f} MB")
@@ -67,12 +69,12 @@ def main() -> None:
                 torch.cuda.reset_peak_memory_stats(dev)
                 torch.cuda.synchronize(dev)
             t0, c0 = time.perf_counter(), time.process_time()
-            out = model(*inputs)
+            out = model(*inputs, run=run)
             if dev.type == "cuda":
                 torch.cuda.synchronize(dev)
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-            runs.append((wall, dict(model.stage_times)))
-            stages = "  ".join(f"{k} {model.stage_times.get(k, 0):.3f}" for k in STAGES)
+            runs.append((wall, dict(run.stage_times)))
+            stages = "  ".join(f"{k} {run.stage_times.get(k, 0):.3f}" for k in STAGES)
             print(f"run {i + 1}: forward {wall:.3f} s (process CPU {cpu:.2f} s) | {stages}")
     best = min(runs, key=lambda r: r[0])
     print(f"min forward: {best[0]:.3f} s; per stage (min over runs): "

@@ -30,7 +30,7 @@ from fastmvs_cli.reconstruct import compute_depth_maps
 from fastmvs_cli.scene import load_scene
 from fastmvs_cli.synthetic import make_scene
 from fastmvs_cli.views import plan_views
-from fastmvs_cli.weights import load_model
+from fastmvs_cli.estimator import load_estimator
 
 
 def pinhole(K):
@@ -97,8 +97,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     w, h = (int(x) for x in args.size.lower().split("x"))
     modes = args.modes.split(",")
-    model, _ = load_model(args.weights, "cpu")
-    dev = torch.device("cpu")
+    model = load_estimator(args.weights, "cpu", "float32")
     totals = {m: {} for m in modes}
     with tempfile.TemporaryDirectory() as tmp:
         for seed in (int(s) for s in args.seeds.split(",")):
@@ -110,7 +109,7 @@ def main() -> None:
                 plans = plan_views(scene, ViewConfig(num_depth=args.num_depth))
                 turned = sum(p.quarters % 2 for p in plans)
                 t = time.perf_counter()
-                compute_depth_maps(scene, plans, model, ws, dev, ReconstructConfig(overwrite=True))
+                compute_depth_maps(scene, plans, model, ws, ReconstructConfig(overwrite=True))
                 r = score(syn, scene, ws, args.band)
                 r["seconds"] = time.perf_counter() - t
                 for k, x in r.items():

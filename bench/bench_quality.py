@@ -115,10 +115,12 @@ class WeightsEntry:
         return f"{base}-{self.sha[:10]}"
 
     def load(self, device: torch.device):
+        """The DepthEstimator of these weights (loaded once, float32)."""
         if self.model is None:
-            from fastmvs_cli.weights import load_model
+            from fastmvs_cli.api import load_model
 
-            self.model, self.settings = load_model(self.path, device)
+            self.model = load_model(self.path, device, "float32")
+            self.settings = self.model.settings
         return self.model
 
 
@@ -208,10 +210,8 @@ def cloud_scores(section: dict, thresholds: list[float]) -> dict:
 
 def run_scene(spec: SceneSpec, w: WeightsEntry, out: Path, device: torch.device, force: bool) -> dict:
     """Depth (resumable), fusion where asked, and eval of one (weights, scene). -> result dict (cached)."""
-    from fastmvs_cli.depth import FeatureCache, outputs_valid, run_depth
+    from fastmvs_cli import api
     from fastmvs_cli.eval.run import run_eval, write_report
-    from fastmvs_cli.scene import load_scene
-    from fastmvs_cli.views import plan_views
 
     if spec.kind == "synthetic":
         project = synthetic_project(spec, out / "scenes")
@@ -236,28 +236,23 @@ def run_scene(spec: SceneSpec, w: WeightsEntry, out: Path, device: torch.device,
 
     load0 = _loadavg()
     t_all = time.perf_counter()
-    scene = load_scene(project, workspace=folder / "workspace", config=scene_cfg)
-    plans = plan_views(scene, view_cfg)
-    depth_dir = Path(scene.workspace) / "depth"
-    todo = [p for p in plans if not outputs_valid(depth_dir, p.ref.name)]
+    scene = api.load_scene(project, workspace=folder / "workspace", config=scene_cfg)
     t = time.perf_counter()
-    if todo:
-        model = w.load(device)
-        cache = FeatureCache(model, scene, device)
-        for k, plan in enumerate(todo):
-            run_depth(scene, plan, model, scene.workspace, device, overwrite=True, cache=cache)
-            print(f"\r  {w.label} {spec.name}: depth {k + 1}/{len(todo)}", end="", flush=True)
-        print(flush=True)
+
+    def tell(stage, done, total, message):
+        print(f"\r  {w.label} {spec.name}: depth {done}/{total}", end="", flush=True)
+    run = api.compute_depth_maps(scene, w.load(device), view_config=view_cfg, progress=tell)
+    todo = run.computed
+    print(flush=True)
     secs_depth = time.perf_counter() - t
     seconds = {"depth": secs_depth, "depth_per_view": secs_depth / len(todo) if todo else None,
                "views_computed": len(todo)}
     if spec.fuse:
-        from fastmvs_cli.fusion import run_fuse
-
         fused = Path(scene.workspace) / "fused.ply"
         t = time.perf_counter()
         if todo or not fused.is_file():
-            run_fuse(scene, fuse_cfg, scene.workspace, device=device, view_config=view_cfg)
+            api.fuse(scene.workspace, project, config=fuse_cfg, view_config=view_cfg, scene_config=scene_cfg,
+                     device=device)
         seconds["fuse"] = time.perf_counter() - t
     else:
         (Path(scene.workspace) / "fused.ply").unlink(missing_ok=True)  # so eval scores depth maps only
@@ -272,7 +267,7 @@ def run_scene(spec: SceneSpec, w: WeightsEntry, out: Path, device: torch.device,
     seconds["total"] = time.perf_counter() - t_all
     size = scene.views[0].camera
     res = {"key": key, "scene": spec.name, "weights": str(w.path), "label": w.label, "project": str(project),
-           "views": len(plans), "network_size": [size.width, size.height], "num_depth": spec.num_depth,
+           "views": len(run.computed) + run.skipped, "network_size": [size.width, size.height], "num_depth": spec.num_depth,
            "seconds": seconds, "loadavg_start": load0, "loadavg_end": _loadavg(), "torch_threads": torch.get_num_threads()}
     for name, rep in reports.items():
         th = rep["thresholds"]

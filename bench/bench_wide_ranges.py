@@ -40,7 +40,7 @@ from fastmvs_cli.eval.metrics import sparse_pairs  # noqa: E402
 from fastmvs_cli.geometry import scale_intrinsics  # noqa: E402
 from fastmvs_cli.scene import load_scene  # noqa: E402
 from fastmvs_cli.views import narrowed_range, plan_views  # noqa: E402
-from fastmvs_cli.weights import load_model  # noqa: E402
+from fastmvs_cli.estimator import load_estimator  # noqa: E402
 
 SHARED = REPO.parent / "shared"
 WEIGHTS = {"default": DEFAULT_WEIGHTS, "official": SHARED / "reference" / "fastmvsnet_official" / "pretrained.pth"}
@@ -107,8 +107,8 @@ def run_scene(name: str, wname: str, methods, views_mode: str, ratio: float, out
                                           depth_interval=(far * p.depth.depth_max - p.depth.depth_min) / 47))
                  for p in plans]
     index = {int(pid): i for i, pid in enumerate(scene.point_ids)}
-    model, _ = load_model(str(WEIGHTS[wname]), torch.device("cpu"))
-    fc = FeatureCache(model, scene, torch.device("cpu"))
+    model = load_estimator(str(WEIGHTS[wname]), "cpu", "float32")
+    fc = FeatureCache(model, scene)
     for plan in plans:
         r = plan.depth
         rat = r.depth_max / r.depth_min
@@ -118,10 +118,10 @@ def run_scene(name: str, wname: str, methods, views_mode: str, ratio: float, out
                 continue
             t0 = time.perf_counter()
             p = method_plan(plan, m)
-            o = infer_view(model, scene, p, torch.device("cpu"), fc)
+            o = infer_view(model, scene, p, fc)
             narrow = narrowed_range(p.depth, o["refined_depth"], o["confidence"])
             if narrow is not None:
-                o = infer_view(model, scene, replace(p, depth=narrow), torch.device("cpu"), fc)
+                o = infer_view(model, scene, replace(p, depth=narrow), fc)
             vres[m] = score(scene, p, o, index, gt_dir, (r.depth_min, r.depth_max), name == "dtu_scan65")
             if narrow is not None:
                 vres[m]["narrow"] = [narrow.depth_min, narrow.depth_max]

@@ -44,6 +44,7 @@ import torch
 
 from fastmvs_cli.config import SceneConfig, ViewConfig
 from fastmvs_cli.depth import FeatureCache, infer_view
+from fastmvs_cli.estimator import DepthEstimator
 from fastmvs_cli.depth_io import read_pfm, stem_of
 from fastmvs_cli.eval.metrics import sparse_pairs
 from fastmvs_cli.geometry import scale_intrinsics
@@ -89,11 +90,11 @@ def eval_dtu(model, device, every: int = 1, workspace: Path | None = None, widen
     plans = widened(plan_views(scene, ViewConfig(num_src=4, num_depth=48))[::every], widen)
     inside = set(np.loadtxt(project / "points3D_ids_inside_all_masks.txt", dtype=np.int64).ravel().tolist())
     index = {int(pid): i for i, pid in enumerate(scene.point_ids)}
-    cache = FeatureCache(model, scene, device)
+    cache = FeatureCache(model, scene)
     errs, errs_mask = [], []
     t0 = time.perf_counter()
     for plan in plans:
-        out = infer_view(model, scene, plan, device, cache)
+        out = infer_view(model, scene, plan, cache)
         ref = plan.ref
         ids = np.unique(ref.point3D_ids)
         ids = ids[[int(i) in index for i in ids]]
@@ -156,10 +157,10 @@ def eval_synthetic(model, device, root: Path, every: int = 1, validation: bool =
         with tempfile.TemporaryDirectory(prefix="fastmvs_eval_syn_") as ws:
             scene = load_scene(path, workspace=Path(ws), config=SceneConfig(max_size=640, pad="crop"))
             plans = widened(plan_views(scene, ViewConfig(num_src=4, num_depth=48))[::every], widen)
-            cache = FeatureCache(model, scene, device)
+            cache = FeatureCache(model, scene)
             scene_rel = []
             for plan in plans:
-                scene_rel.append(rel_to_gt(path, plan, infer_view(model, scene, plan, device, cache)["refined_depth"]))
+                scene_rel.append(rel_to_gt(path, plan, infer_view(model, scene, plan, cache)["refined_depth"]))
         sr = np.concatenate(scene_rel)
         per_scene[f"{seed}_{kind}"] = {"median_rel": float(np.median(sr)), "within_1pct": float(np.mean(sr <= 0.01))}
         rels.append(sr)
@@ -187,7 +188,7 @@ def eval_rolled(model, device, root: Path) -> dict:
             make_scene(path, **ROLL_RING, **opts)
         with tempfile.TemporaryDirectory(prefix="fastmvs_eval_roll_") as ws:
             scene = load_scene(path, workspace=Path(ws), config=SceneConfig(max_size=640, pad="crop"))
-            rel = [rel_to_gt(path, plan, infer_view(model, scene, plan, device)["refined_depth"])
+            rel = [rel_to_gt(path, plan, infer_view(model, scene, plan)["refined_depth"])
                    for plan in plan_views(scene, replace(ViewConfig(num_src=2, num_depth=48), upright=upright))]
         rel = np.concatenate(rel)
         out[name] = {"median_rel": float(np.median(rel)), "within_1pct": float(np.mean(rel <= 0.01))}
@@ -225,10 +226,11 @@ def main() -> None:
             sys.path.insert(0, str(Path(__file__).resolve().parent))
             from show_depth import load_any
 
-            model = load_any(Path(w)).to(args.device)
-            settings = model.settings
+            net = load_any(Path(w)).to(args.device)
+            settings = net.settings
         else:
-            model, settings = load_model(w, args.device)
+            net, settings = load_model(w, args.device)
+        model = DepthEstimator(net, settings, torch.device(args.device))
         r = {"settings": settings.__dict__}
         if not args.no_dtu:
             if not (SHARED / "data" / "dtu_scan65").is_dir():

@@ -17,6 +17,7 @@ import torch
 
 from fastmvs_cli.config import ModelSettings, SceneConfig, ViewConfig
 from fastmvs_cli.depth import infer_view
+from fastmvs_cli.estimator import DepthEstimator
 from fastmvs_cli.depth_io import read_pfm, stem_of
 from fastmvs_cli.network import FastMVSNet
 from fastmvs_cli.scene import load_scene
@@ -48,7 +49,7 @@ def main() -> None:
     model = load_any(args.weights)
     scene = load_scene(args.project, workspace=Path(tempfile.mkdtemp()), config=SceneConfig(max_size=args.size))
     plan = plan_view(scene, args.view, ViewConfig(num_src=4, num_depth=48))
-    out = infer_view(model, scene, plan, torch.device("cpu"))
+    out = infer_view(DepthEstimator(model, model.settings, torch.device("cpu")), scene, plan)
     d = out["refined_depth"]
     h, w = d.shape
     r = plan.depth

@@ -81,11 +81,9 @@ def recorded_scene_config(project: Path, images: Optional[Path], output: Optiona
                           upscale: Optional[bool], pad: Optional[str]) -> SceneConfig:
     """SceneConfig for reading a workspace's depth maps: the options given, else the workspace's record."""
     from fastmvs_cli.scene import workspace_of
-    from fastmvs_cli.workspace import recorded_settings
+    from fastmvs_cli.workspace import recorded_scene_config as recorded
 
-    rec = recorded_settings(workspace_of(project, images, output)).get("scene", {})
-    given = {"max_size": max_size, "upscale": upscale, "pad": pad}
-    return replace_some(SceneConfig(), **{k: v if v is not None else rec.get(k) for k, v in given.items()})
+    return recorded(workspace_of(project, images, output), max_size, upscale, pad)
 
 
 def view_config(num_src: int, num_depth: int, depth_min: Optional[float], depth_max: Optional[float],
@@ -319,13 +317,10 @@ PRECISION_OPT = typer.Option(NetworkConfig.precision, "--precision",
 
 
 def load_network(weights: Optional[Path], device_name: str, precision: str = NetworkConfig.precision):
-    """(model, settings, device) for the CLI's --weights/--device/--precision options."""
-    from fastmvs_cli.depth import resolve_device
-    from fastmvs_cli.weights import load_model
+    """The DepthEstimator of the CLI's --weights/--device/--precision options (api.load_model)."""
+    from fastmvs_cli.api import load_model
 
-    device = resolve_device(device_name)
-    model, settings = load_model(weights, device, precision=precision)
-    return model, settings, device
+    return load_model(weights, device_name, precision)
 
 
 @app.command()
@@ -354,12 +349,13 @@ def depth(
     """Depth and confidence of one reference view into DIR/depth/ (<stem>.pfm, .conf.pfm, _cam.txt, .png)."""
     import time
 
-    from fastmvs_cli.depth import load_scene_within_memory, run_depth
+    from fastmvs_cli.api import compute_depth_maps
+    from fastmvs_cli.config import ReconstructConfig
+    from fastmvs_cli.depth import load_scene_within_memory
     from fastmvs_cli.devices import precision_name
     from fastmvs_cli.scene import check_config as check_scene
     from fastmvs_cli.scene import verify_images, workspace_of
     from fastmvs_cli.views import check_config as check_views
-    from fastmvs_cli.views import plan_view
     from fastmvs_cli.workspace import session as workspace_session
 
     t0 = time.perf_counter()
@@ -368,20 +364,21 @@ def depth(
     check_scene(scfg)
     check_views(vcfg)                                   # every option and the weights before any work
     ws = workspace_of(project, images, output)
-    model, settings, dev = load_network(weights, device, precision)
+    model = load_network(weights, device, precision)
     with workspace_session(ws):
-        scene, scfg = load_scene_within_memory(project, images, ws, scfg, vcfg, dev)  # may lower --max-size
+        scene, scfg = load_scene_within_memory(project, images, ws, scfg, vcfg, model.device)  # may lower --max-size
         if scene.undistorted:
             err_console.print(f"[yellow]note:[/] non-pinhole cameras: using the images undistorted by pycolmap in "
                               f"{scene.workspace / 'undistorted'}", highlight=False, soft_wrap=True)
         verify_images(scene)                            # every image, not only this view's
-        plan = plan_view(scene, view, vcfg, sources=view_keys(sources))
-        res = run_depth(scene, plan, model, scene.workspace, dev, save_stages=save_stages)
+        run = compute_depth_maps(scene, model, scene.workspace, vcfg, views=[view], sources=view_keys(sources),
+                                 config=replace_some(ReconstructConfig(), overwrite=True, save_stages=save_stages))
+    plan, res = run.computed[0], run.results[0]
     r = plan.depth
     console.print(f"view {plan.ref.name} (id {plan.ref.image_id}), sources "
                   f"{', '.join(v.name for v, _ in plan.sources)}; depth {r.depth_min:.4g}..{r.depth_max:.4g} "
                   f"in {r.num_depth} planes; {res.seconds['network']:.2f} s network, "
-                  f"{time.perf_counter() - t0:.2f} s total on {dev} "
+                  f"{time.perf_counter() - t0:.2f} s total on {model.device} "
                   f"({precision_name(model.precision)})", highlight=False)
     console.print(f"wrote {res.paths['depth']} (+ .conf.pfm, _cam.txt, .png)", highlight=False)
 
@@ -460,17 +457,19 @@ def reconstruct(
     """Everything: depth for every registered image (resumable), fusion into DIR/fused.ply, and a summary."""
     from rich.table import Table
 
+    from fastmvs_cli.api import reconstruct as run_reconstruct
     from fastmvs_cli.config import NetworkConfig, ReconstructConfig
-    from fastmvs_cli.reconstruct import run_reconstruct
 
     bars, tell = _progress_bars()
     with bars:
         res = run_reconstruct(
-            project, images, output, scene_config(max_size, upscale, pad),
-            view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright, depth_sampling, second_pass),
-            replace_some(NetworkConfig(), device=device, precision=precision, weights=str(weights) if weights else None),
-            fuse_config(eta, views, prob, check_views, rel_depth),
-            replace_some(ReconstructConfig(), overwrite=overwrite, save_stages=save_stages), progress=tell)
+            project, output, images=images, scene_config=scene_config(max_size, upscale, pad),
+            view_config=view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright, depth_sampling,
+                                    second_pass),
+            network=replace_some(NetworkConfig(), device=device, precision=precision,
+                                 weights=str(weights) if weights else None),
+            fuse_config=fuse_config(eta, views, prob, check_views, rel_depth),
+            config=replace_some(ReconstructConfig(), overwrite=overwrite, save_stages=save_stages), progress=tell)
     table = Table(title=f"fastmvs reconstruct: {res.workspace}", title_justify="left")
     table.add_column("stage")
     table.add_column("seconds", justify="right")
@@ -561,6 +560,7 @@ def eval_cmd(
     cfg = replace_some(EvalConfig(), thresholds=_thresholds(thresholds), min_confidence=min_conf)
     with console.status("evaluating"):
         report = run_eval(project, workspace=output, gt=gt, mask_dir=mask_dir, config=cfg, images=images,
+                          scene_config=recorded_scene_config(project, images, output, None, None, None),
                           use_masks=not no_masks)
     table = Table(title=f"fastmvs eval: {report['workspace']}", title_justify="left")
     table.add_column("compared")

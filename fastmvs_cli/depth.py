@@ -53,7 +53,7 @@ def depth_paths(out_dir: Path, view_name: str) -> dict[str, Path]:
     }
 
 
-def made_with(plan, model, pad: str = "edge") -> dict:
+def made_with(plan, estimator, pad: str = "edge") -> dict:
     """Everything besides the images that decides a view's depth map: weights, precision, network
     image size and padding (``SceneConfig.pad``), sources, turn and depth hypotheses. Written
     beside the maps (``<stem>.made_with.json``) so that a rerun redoes a view made with other
@@ -62,7 +62,7 @@ def made_with(plan, model, pad: str = "edge") -> dict:
 
     r = plan.depth
     cam = plan.ref.camera
-    return {"weights": model.weights_id, "precision": precision_name(model.precision),
+    return {"weights": estimator.weights_id, "precision": precision_name(estimator.precision),
             "size": [int(cam.width), int(cam.height)], "pad": pad, "sources": [v.name for v, _ in plan.sources],
             "quarters": int(plan.quarters), "source_quarters": plan.view_quarters[1:],
             "depth": [float(r.depth_min), float(r.depth_interval), int(r.num_depth), float(r.depth_max)],
@@ -215,8 +215,8 @@ class FeatureCache:
     batch, so the cache is not used.
     """
 
-    def __init__(self, model, scene, device: torch.device, capacity: int = 12):
-        self.model, self.scene, self.device, self.capacity = model, scene, device, capacity
+    def __init__(self, estimator, scene, capacity: int = 12):
+        self.estimator, self.scene, self.capacity = estimator, scene, capacity
         self._items: dict[tuple, tuple] = {}  # (image id, size, quarters, multiple, pad) -> item
         self._future: list[int] = []      # image ids of the coming requests, in order
         self._pos = 0
@@ -234,8 +234,8 @@ class FeatureCache:
             K, _ = turn_cameras(K, view.cam_from_world, size, quarters)
             img = turn_image(img, quarters)
         img, K, _ = network_input(img, K, self.scene.config)
-        img = torch.from_numpy(img)[None].to(self.device)
-        return img, self.model.extract_features(img[:, None]), K
+        img = torch.from_numpy(img)[None].to(self.estimator.device)
+        return img, self.estimator.extract_features(img[:, None]), K
 
     def _victim(self):
         """Key to drop: needed furthest ahead (or never again) per expect(), else the oldest."""
@@ -252,7 +252,7 @@ class FeatureCache:
 
     @property
     def usable(self) -> bool:
-        return self.model.settings.bn_mode == "eval"
+        return self.estimator.caches_features
 
     def get(self, view, size: tuple[int, int], quarters: int = 0):
         """(image [1, 3, Hp, Wp], FeatureSet of 1 view, K [3, 3]) for a view at network size ``size``,
@@ -274,15 +274,17 @@ class FeatureCache:
 
 
 @torch.inference_mode()
-def infer_view(model, scene, plan, device: torch.device, cache: FeatureCache | None = None) -> dict[str, np.ndarray]:
-    """Run the network on one plan. -> maps [h, w] float32: refined_depth, confidence (both at half
-    the view's network size, the padding cropped off), coarse_depth, propagated_depth (1/8, 1/4,
-    rounded up); plus 'seconds' per stage in model.stage_times."""
+def infer_view(estimator, scene, plan, cache: FeatureCache | None = None) -> dict[str, np.ndarray]:
+    """Run the network (a :class:`fastmvs_cli.estimator.DepthEstimator`) on one plan. -> maps [h, w]
+    float32: refined_depth, confidence (both at half the view's network size, the padding cropped
+    off), coarse_depth, propagated_depth (1/8, 1/4, rounded up); the seconds per stage are left in
+    estimator.stage_times."""
     from fastmvs_cli.network.fastmvsnet import FeatureSet
 
     if not plan.sources:
         raise ViewError(f"view {plan.ref.name} has no source views; pass --sources or pick another view")
     views = plan.views
+    device = estimator.device
     size = plan.ref.camera.size
     turns = plan.view_quarters  # each view turned (fastmvs_cli.orientation); outputs turned back below
     q = turns[0]
@@ -292,17 +294,19 @@ def infer_view(model, scene, plan, device: torch.device, cache: FeatureCache | N
     t0 = time.perf_counter()
     if cache is not None and cache.usable:
         items = [cache.get(v, size, t) for v, t in zip(views, turns)]
-        model.stage_times = {"features": time.perf_counter() - t0}
+        t_features = time.perf_counter() - t0
         K = torch.from_numpy(np.stack([k for _, _, k in items])).float()[None].to(device)  # [1, V, 3, 3]
-        features = FeatureSet.cat([f for _, f, _ in items], model.scratch)
-        out = model.forward_from_features(items[0][0], features, K, T, dv)
+        features = FeatureSet.cat([f for _, f, _ in items], estimator.run.scratch)
+        out = estimator.forward_from_features(items[0][0], features, K, T, dv)
+        estimator.run.stage_times = {"features": t_features, **estimator.run.stage_times}
     else:
         pairs = [image_tensor(scene, v, size) for v in views]
         padded = [network_input(turn_image(p[0].numpy(), t), turn_cameras(p[1], v.cam_from_world, size, t)[0],
                                 scene.config) for p, v, t in zip(pairs, views, turns)]
         images = np.stack([p[0] for p in padded])  # [V, 3, Hp, Wp]
         K = np.stack([p[1] for p in padded])  # [V, 3, 3] at Hp x Wp
-        out = model(torch.from_numpy(images)[None].to(device), torch.from_numpy(K).float()[None].to(device), T, dv)
+        out = estimator.forward(torch.from_numpy(images)[None].to(device), torch.from_numpy(K).float()[None].to(device),
+                                T, dv)
     # the views' turned sizes agree (sources turn by 0 or 2 quarters more than the reference)
     turned = size if q % 2 == 0 else (size[1], size[0])
     pads = input_padding(turned, scene.config.multiple)
@@ -312,7 +316,7 @@ def infer_view(model, scene, plan, device: torch.device, cache: FeatureCache | N
             for k in keys if k in out}
 
 
-def infer_two_pass(model, scene, plan, device: torch.device, cache: FeatureCache | None = None):
+def infer_two_pass(estimator, scene, plan, cache: FeatureCache | None = None):
     """infer_view, then, for a view with a second pass (``plan.depth.second_pass``), infer_view again
     over the range narrowed to its confident first-pass depths (views.narrowed_range).
     -> (maps, the plan of the last pass: its range goes into the cam.txt)."""
@@ -320,27 +324,27 @@ def infer_two_pass(model, scene, plan, device: torch.device, cache: FeatureCache
 
     from fastmvs_cli.views import narrowed_range
 
-    maps = infer_view(model, scene, plan, device, cache)
+    maps = infer_view(estimator, scene, plan, cache)
     narrow = narrowed_range(plan.depth, maps["refined_depth"], maps["confidence"])
     if narrow is not None:
         plan = replace(plan, depth=narrow)
-        maps = infer_view(model, scene, plan, device, cache)
+        maps = infer_view(estimator, scene, plan, cache)
     return maps, plan
 
 
-def run_depth(scene, plan, model, workspace: Path, device: torch.device, save_stages: bool = False,
-              overwrite: bool = True, cache: FeatureCache | None = None) -> DepthResult:
+def run_depth(scene, plan, estimator, workspace: Path, save_stages: bool = False, overwrite: bool = True,
+              cache: FeatureCache | None = None) -> DepthResult:
     """Depth and confidence of one reference view into ``workspace/depth/`` (skipped when valid
     outputs made with the same settings exist and not ``overwrite``)."""
     out_dir = Path(workspace) / "depth"
-    settings = made_with(plan, model, scene.config.pad)
+    settings = made_with(plan, estimator, scene.config.pad)
     if not overwrite and outputs_valid(out_dir, plan.ref.name, settings):
         return DepthResult(plan.ref.name, depth_paths(out_dir, plan.ref.name), skipped=True)
     t0 = time.perf_counter()
-    maps, plan = infer_two_pass(model, scene, plan, device, cache)
+    maps, plan = infer_two_pass(estimator, scene, plan, cache)
     t1 = time.perf_counter()
     paths = write_view_outputs(out_dir, plan, maps, save_stages, settings)
-    seconds = dict(model.stage_times)
+    seconds = dict(estimator.stage_times)
     seconds.update(network=t1 - t0, write=time.perf_counter() - t1)
     log.info("depth %s: %.2f s", plan.ref.name, t1 - t0)
     return DepthResult(plan.ref.name, paths, seconds)

@@ -10,7 +10,6 @@ maps are computed once per run and kept in a bounded cache (:class:`fastmvs_cli.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import time
@@ -19,11 +18,10 @@ from pathlib import Path
 from typing import Callable
 
 from fastmvs_cli import depth_io
-from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig, to_dict
+from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig
 from fastmvs_cli.depth import (FeatureCache, load_scene_within_memory, made_with, made_with_matches, outputs_valid,
                                resolve_device, run_depth)
 from fastmvs_cli.devices import precision_name
-from fastmvs_cli.network.fastmvsnet import Scratch
 from fastmvs_cli.workspace import SETTINGS_NAME
 
 log = logging.getLogger("fastmvs")
@@ -100,28 +98,28 @@ class DepthRun:
     skipped: int
     redone: int
     cache: object = None  # the FeatureCache used (None when nothing was computed)
+    results: list = field(default_factory=list)  # a depth.DepthResult per computed plan, in that order
 
 
-def compute_depth_maps(scene, plans: list, model, workspace: Path, device, config: ReconstructConfig = ReconstructConfig(),
+def compute_depth_maps(scene, plans: list, estimator, workspace: Path, config: ReconstructConfig = ReconstructConfig(),
                        progress: Progress | None = None) -> DepthRun:
-    """Depth and confidence maps of every plan into ``WORKSPACE/depth/``; views whose files are valid
-    and were made with the same settings are skipped (unless ``config.overwrite``)."""
+    """Depth and confidence maps of every plan into ``WORKSPACE/depth/`` with ``estimator`` (a
+    :class:`fastmvs_cli.estimator.DepthEstimator`); views whose files are valid and were made with
+    the same settings are skipped (unless ``config.overwrite``)."""
     tell = progress or (lambda *a: None)
     out_dir = Path(workspace) / "depth"
     todo, skipped, redone = [], 0, 0     # redone: valid files, but made with other settings
     for p in plans:
         if not config.overwrite and outputs_valid(out_dir, p.ref.name):
-            if made_with_matches(out_dir, p.ref.name, made_with(p, model, scene.config.pad)):
+            if made_with_matches(out_dir, p.ref.name, made_with(p, estimator, scene.config.pad)):
                 skipped += 1
                 continue
             redone += 1
         todo.append(p)
     cache = None
     if todo:
-        if device.type == "cpu":         # the same buffers for every view (no page-fault churn)
-            model.scratch = Scratch()
-            model.tuning = dataclasses.replace(model.tuning, trim_memory=False)
-        cache = FeatureCache(model, scene, device, config.feature_cache)
+        estimator.reuse_buffers()
+        cache = FeatureCache(estimator, scene, config.feature_cache)
         todo = feature_cache_order(todo, config.feature_cache)
         cache.expect(todo)
     if redone:
@@ -130,10 +128,12 @@ def compute_depth_maps(scene, plans: list, model, workspace: Path, device, confi
     done_msg = [f"{skipped} views already done"] if skipped else []
     done_msg += [f"{redone} made with other settings: redone"] if redone else []
     tell("depth", 0, len(todo), ", ".join(done_msg))
+    results = []
     for k, plan in enumerate(todo):
-        run_depth(scene, plan, model, workspace, device, save_stages=config.save_stages, overwrite=True, cache=cache)
+        results.append(run_depth(scene, plan, estimator, workspace, save_stages=config.save_stages, overwrite=True,
+                                 cache=cache))
         tell("depth", k + 1, len(todo), plan.ref.name)
-    return DepthRun(todo, skipped, redone, cache)
+    return DepthRun(todo, skipped, redone, cache, results)
 
 
 def check_options(scene_config: SceneConfig, view_config: ViewConfig, network: NetworkConfig,
@@ -155,38 +155,45 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
                     scene_config: SceneConfig = SceneConfig(), view_config: ViewConfig = ViewConfig(),
                     network: NetworkConfig = NetworkConfig(), fuse_config: FuseConfig = FuseConfig(),
                     config: ReconstructConfig = ReconstructConfig(),
-                    progress: Progress | None = None) -> ReconstructResult:
+                    progress: Progress | None = None, estimator=None) -> ReconstructResult:
     """Run every stage on a COLMAP project; returns counts and seconds per stage.
 
+    estimator: a loaded :class:`fastmvs_cli.estimator.DepthEstimator` to use (and reuse across
+    projects) instead of loading ``network``'s weights; ``network`` is then not read.
     Before any work: every option, the project, the workspace (a writable folder, locked for this
     run: a second run on it is refused) and every image file (complete, of its camera's size) are
     checked, and the temporary files of a killed earlier run are removed. settings.json is
     written with the results, so it always describes the fused.ply beside it."""
     from fastmvs_cli import workspace as wspace
+    from fastmvs_cli.estimator import load_estimator
     from fastmvs_cli.scene import workspace_of
-    from fastmvs_cli.weights import load_model
 
-    device = check_options(scene_config, view_config, network, fuse_config)
+    if estimator is not None:
+        network = NetworkConfig(device=str(estimator.device), precision=precision_name(estimator.precision),
+                                weights=estimator.weights_file and str(estimator.weights_file))
+    check_options(scene_config, view_config, network, fuse_config)
     ws = workspace_of(project, images, workspace)
     t = time.perf_counter()
     # The model is loaded even when every view may be done: which weights and precision made a
     # depth map is part of its made_with file, and a view made otherwise is redone.
-    model, _ = load_model(network.weights, device, precision=network.precision)
+    if estimator is None:
+        estimator = load_estimator(network.weights, network.device, network.precision)
     t_model = time.perf_counter() - t
     with wspace.session(ws):
         return _reconstruct(project, images, ws, scene_config, view_config, network, fuse_config, config,
-                            progress, model, device, t_model)
+                            progress, estimator, t_model)
 
 
 def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_config: SceneConfig,
                  view_config: ViewConfig, network: NetworkConfig, fuse_config: FuseConfig, config: ReconstructConfig,
-                 progress: Progress | None, model, device, model_seconds: float) -> ReconstructResult:
+                 progress: Progress | None, estimator, model_seconds: float) -> ReconstructResult:
     from fastmvs_cli.errors import ViewError
     from fastmvs_cli.fusion import check_neighbour_counts, plan_neighbours, run_fuse
     from fastmvs_cli.scene import verify_images
     from fastmvs_cli.views import need_two_views, plan_views
 
     tell = progress or (lambda *a: None)
+    device = estimator.device
     seconds: dict[str, float] = {}
     t = time.perf_counter()
     tell("scene", 0, 1, "reading the project")
@@ -208,10 +215,10 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
 
     if fuse_config.check_views is None:  # the sources are the neighbours fusion checks
         check_neighbour_counts(fuse_config, {p.ref.name: p.sources for p in plans}, "sources (--num-src)")
-    where = f"{device}, {precision_name(model.precision)}"
+    where = f"{device}, {precision_name(estimator.precision)}"
     seconds["load_weights"] = model_seconds
     t = time.perf_counter()
-    depth_run = compute_depth_maps(scene, plans, model, ws, device, config, tell)
+    depth_run = compute_depth_maps(scene, plans, estimator, ws, config, tell)
     seconds["depth"] = time.perf_counter() - t
     todo, cache, skipped = depth_run.computed, depth_run.cache, depth_run.skipped
     per_view = seconds["depth"] / len(todo) if todo else 0.0
@@ -237,16 +244,18 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
                             len(scene.views), skipped_views,
                             {p.ref.name: p.depth.origin for p in plans if p.depth.origin in ("neighbours", "sources")},
                             turn_counts(plans))
-    _write_settings(ws, scene_config, view_config, network, fuse_config, config)  # with the results
+    _write_settings(ws, project, images, scene_config, view_config, network, fuse_config, config)  # with the results
     _write_summary(ws, res)
     return res
 
 
-def _write_settings(ws: Path, *configs) -> None:
-    """The resolved settings of this run, beside the outputs (so a result says how it was made)."""
-    names = ("scene", "views", "network", "fuse", "reconstruct")
-    data = {n: to_dict(c) for n, c in zip(names, configs)}
-    _write_json(ws / SETTINGS_NAME, data)
+def _write_settings(ws: Path, project: Path, images: Path | None, *configs) -> None:
+    """The resolved settings of this run, beside the outputs (so a result says how it was made, and
+    fuse, export and eval can read the workspace without the options repeated):
+    workspace.SETTINGS_SECTIONS."""
+    from fastmvs_cli.workspace import settings_record
+
+    _write_json(ws / SETTINGS_NAME, settings_record(project, images, *configs))
 
 
 def _write_summary(ws: Path, res: ReconstructResult) -> None:

@@ -26,9 +26,8 @@ from pathlib import Path
 import torch
 
 from fastmvs_cli import config
-from fastmvs_cli.config import FASTMVSNET_ARCH, OFFICIAL_SETTINGS, ModelSettings, NetworkTuning
+from fastmvs_cli.config import FASTMVSNET_ARCH, OFFICIAL_SETTINGS, ModelSettings
 from fastmvs_cli.depth_io import atomic_file
-from fastmvs_cli.devices import resolve_precision
 from fastmvs_cli.errors import WeightsError
 from fastmvs_cli.network import FastMVSNet
 
@@ -160,19 +159,9 @@ def weights_id(path: Path) -> str:
     return f"{Path(path).name}:{file_sha256(path)[:16]}"
 
 
-def load_model(path: str | Path | None, device: str | torch.device = "cpu",
-               tuning: NetworkTuning = NetworkTuning(),
-               precision: str = "float32") -> tuple[FastMVSNet, ModelSettings]:
-    """Build FastMVSNet from a weights file -> (model in eval mode on ``device``, its settings).
-
-    path: the official checkpoint (any name not ending in .safetensors/.json), our
-    ``<name>.safetensors`` (+ ``<name>.json``), or None for the project's default weights
-    (config.DEFAULT_WEIGHTS). precision: --precision (devices.resolve_precision, which needs the
-    weights' source for 'auto'); a bad value fails before the file is read. Raises WeightsError
-    (one line) when the file is missing, corrupt, holds pickled code, or does not fit the architecture.
-    """
-    device = torch.device(device)
-    resolve_precision(precision, device)
+def weights_path(path: str | Path | None) -> Path:
+    """--weights -> the file to read: None is the project's default weights (config.DEFAULT_WEIGHTS),
+    ``<name>.json`` its ``<name>.safetensors``. WeightsError (one line) when the file is missing."""
     if path is None:
         path = config.DEFAULT_WEIGHTS
         if not path.is_file():
@@ -183,11 +172,26 @@ def load_model(path: str | Path | None, device: str | torch.device = "cpu",
         path = path.with_suffix(".safetensors")
     if not path.is_file():
         raise WeightsError(f"{path}: weights file not found; check --weights")
+    return path
+
+
+def load_model(path: str | Path | None, device: str | torch.device = "cpu") -> tuple[FastMVSNet, ModelSettings]:
+    """Build FastMVSNet from a weights file -> (model in eval mode on ``device``, its settings).
+
+    path: the official checkpoint (any name not ending in .safetensors/.json), our
+    ``<name>.safetensors`` (+ ``<name>.json``), or None for the project's default weights
+    (:func:`weights_path`). The module holds only its layers and settings: how it runs (precision,
+    buffers) is the caller's NetworkRun, e.g. :func:`fastmvs_cli.estimator.load_estimator`'s.
+    Raises WeightsError (one line) when the file is missing, corrupt, holds pickled code, or does
+    not fit the architecture.
+    """
+    device = torch.device(device)
+    path = weights_path(path)
     if path.suffix == ".safetensors":
         state, settings = _read_ours(path)
     else:
         state, settings = _read_official(path), OFFICIAL_SETTINGS
-    model = FastMVSNet(settings, tuning)
+    model = FastMVSNet(settings)
     expected = model.state_dict()
     if set(state) != set(expected):
         raise _fit_error(path, set(expected), set(state))
@@ -197,8 +201,6 @@ def load_model(path: str | Path | None, device: str | torch.device = "cpu",
                                f"{tuple(expected[k].shape)}; these weights are for another network")
     model.load_state_dict(state, strict=True)
     log.info("loaded %s weights from %s (%d tensors)", settings.source, path, len(state))
-    model.precision = resolve_precision(precision, device, settings.source)
-    model.weights_id = weights_id(path)
     return model.to(device).eval(), settings
 
 

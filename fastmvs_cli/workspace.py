@@ -197,11 +197,27 @@ def _remove_if_empty(ws: Path) -> None:
 
 
 SETTINGS_NAME = "settings.json"
+#: The sections of ``WORKSPACE/settings.json``, the one record of how a workspace's results were
+#: made: ``inputs`` (the project and image folder, absolute), then the resolved config dataclass of
+#: each stage as a dict (config.to_dict): scene (SceneConfig), views (ViewConfig), network
+#: (NetworkConfig), fuse (FuseConfig), reconstruct (ReconstructConfig). reconstruct writes it with
+#: its results; fuse, export and eval read it (:func:`recorded_scene_config`) so that the options
+#: the depth maps were made with need not be repeated.
+SETTINGS_SECTIONS = ("inputs", "scene", "views", "network", "fuse", "reconstruct")
+
+
+def settings_record(project: Path, images: Path | None, *configs) -> dict:
+    """The settings.json record of a run: ``inputs`` from ``project`` and ``images``, then one
+    section per config, in the order of SETTINGS_SECTIONS[1:]."""
+    from fastmvs_cli.config import to_dict
+
+    inputs = {"project": str(Path(project).absolute()), "images": images and str(Path(images).absolute())}
+    return {"inputs": inputs, **{n: to_dict(c) for n, c in zip(SETTINGS_SECTIONS[1:], configs)}}
 
 
 def recorded_settings(workspace: Path) -> dict:
-    """The settings a finished run wrote beside its results (``WORKSPACE/settings.json``: scene,
-    views, network, fuse, reconstruct sections), or {} when there is none or it cannot be read."""
+    """The settings a finished run wrote beside its results (``WORKSPACE/settings.json``, sections
+    SETTINGS_SECTIONS), or {} when there is none or it cannot be read."""
     import json
 
     try:
@@ -209,3 +225,25 @@ def recorded_settings(workspace: Path) -> dict:
     except (OSError, ValueError):
         return {}
     return data if isinstance(data, dict) else {}
+
+
+def recorded_scene_config(workspace: Path, max_size: int | None = None, upscale: bool | None = None,
+                          pad: str | None = None):
+    """SceneConfig for reading a workspace's depth maps: each option given (not None), else the
+    value the workspace's settings.json records, else the default."""
+    from fastmvs_cli.config import SceneConfig, replace_some
+
+    rec = recorded_settings(workspace).get("scene", {})
+    given = {"max_size": max_size, "upscale": upscale, "pad": pad}
+    return replace_some(SceneConfig(), **{k: v if v is not None else rec.get(k) for k, v in given.items()})
+
+
+def recorded_project(workspace: Path) -> tuple[Path, Path | None] | None:
+    """(project, images) the workspace's results were made from, as settings.json records them;
+    None when it records none or the project is no longer there."""
+    inputs = recorded_settings(workspace).get("inputs") or {}
+    project = inputs.get("project")
+    if not isinstance(project, str) or not Path(project).exists():
+        return None
+    images = inputs.get("images")
+    return Path(project), Path(images) if isinstance(images, str) else None

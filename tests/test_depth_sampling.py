@@ -98,15 +98,15 @@ def test_made_with_records_the_sampling_and_second_pass(synthetic_scene, tmp_pat
     from fastmvs_cli import depth_io
     from fastmvs_cli.depth import made_with, outputs_valid, run_depth
     from fastmvs_cli.scene import load_scene
-    from fastmvs_cli.weights import load_model
+    from fastmvs_cli.estimator import load_estimator
 
     scene = load_scene(synthetic_scene.path, workspace=tmp_path, config=SceneConfig(max_size=320))
-    model, _ = load_model(any_weights(), "cpu")
+    model = load_estimator(any_weights(), "cpu", "float32")
     name = synthetic_scene.names[2]
     linear = plan_view(scene, name, ViewConfig(num_depth=48, num_src=3))
     inverse = plan_view(scene, name, ViewConfig(num_depth=48, num_src=3, depth_sampling="inverse"))
     assert inverse.depth.sampling == "inverse" and "sampling" not in made_with(linear, model)
-    res = run_depth(scene, inverse, model, tmp_path, torch.device("cpu"))
+    res = run_depth(scene, inverse, model, tmp_path)
     made = json.loads(res.paths["made_with"].read_text())
     assert made["sampling"] == "inverse"
     assert outputs_valid(tmp_path / "depth", name, made_with(inverse, model))
@@ -114,7 +114,7 @@ def test_made_with_records_the_sampling_and_second_pass(synthetic_scene, tmp_pat
 
     lo, hi = linear.depth.depth_min, 3 * linear.depth.depth_max  # far background: a wide range
     two = plan_view(scene, name, ViewConfig(num_depth=48, num_src=3, depth_min=lo, depth_max=hi, second_pass_ratio=2.0))
-    res = run_depth(scene, two, model, tmp_path, torch.device("cpu"))
+    res = run_depth(scene, two, model, tmp_path)
     made = json.loads(res.paths["made_with"].read_text())
     assert made["second_pass"] == list(ViewConfig().second_pass_percentiles) + [0.1, 0.3]
     cam = depth_io.read_cam_txt(res.paths["cam"])

@@ -13,7 +13,7 @@ import torch
 from fastmvs_cli.config import ModelSettings, NetworkTuning
 from fastmvs_cli.errors import ViewError
 from fastmvs_cli.geometry import pad_hwc, sample, sample_hwc
-from fastmvs_cli.network import FastMVSNet, FeatureSet
+from fastmvs_cli.network import FastMVSNet, FeatureSet, NetworkRun
 from fastmvs_cli.network.cost_volume import variance_cost_volume
 from fastmvs_cli.network.gauss_newton import gauss_newton_step, jacobian_taps
 from fastmvs_cli.network.parallel import map_chunks
@@ -320,12 +320,10 @@ def test_input_checks():
 def test_half_precision_on_cuda(golden_run):
     g, model, out = golden_run
     model = model.cuda()
-    model.precision = torch.float16
     try:
         with torch.inference_mode():
-            half = model(*(t.cuda() for t in golden_inputs(g)))
+            half = model(*(t.cuda() for t in golden_inputs(g)), run=NetworkRun(precision=torch.float16))
     finally:
-        model.precision = torch.float32
         model.cpu()
     diff = np.abs(half["refined_depth"][0, 0].float().cpu().numpy() - g["refined_depth"])
     assert np.median(diff) < 0.05 and (diff < 1.0).mean() > 0.98
@@ -334,11 +332,9 @@ def test_half_precision_on_cuda(golden_run):
 def test_tuning_does_not_change_results():
     model = _random_model()
     images, K, cams, dv = _tiny_inputs(seed=7)
-    other = FastMVSNet(model.settings, NetworkTuning(cost_chunk_points=100, gn_chunk_points=200))
-    other.load_state_dict(model.state_dict())
-    other.eval()
+    small_chunks = NetworkRun(tuning=NetworkTuning(cost_chunk_points=100, gn_chunk_points=200))
     with torch.inference_mode():
-        a, b = model(images, K, cams, dv), other(images, K, cams, dv)
+        a, b = model(images, K, cams, dv), model(images, K, cams, dv, run=small_chunks)
     assert torch.allclose(a["refined_depth"], b["refined_depth"], atol=1e-4)
     assert torch.allclose(a["prob_volume"], b["prob_volume"], atol=1e-6)
 
@@ -432,12 +428,8 @@ def test_bfloat16_keeps_accuracy_on_golden(golden_run):
     under a millimetre almost everywhere (measured on all 49 DTU views: median error vs the
     triangulated points 0.4216 vs 0.4209 mm in float32)."""
     g, model, out = golden_run
-    model.precision = torch.bfloat16
-    try:
-        with torch.inference_mode():
-            bf = model(*golden_inputs(g))
-    finally:
-        model.precision = torch.float32
+    with torch.inference_mode():
+        bf = model(*golden_inputs(g), run=NetworkRun(precision=torch.bfloat16))
     diff = np.abs(bf["refined_depth"][0, 0].float().numpy() - g["refined_depth"])
     assert np.median(diff) < 0.05 and (diff < 1.0).mean() > 0.97
 
@@ -450,11 +442,8 @@ def test_scratch_buffers_change_no_result():
     other_images, _, _, _ = _tiny_inputs(seed=6)
     with torch.inference_mode():
         plain = model(images, K, cams, dv)
-        model.scratch = Scratch()
-        try:
-            model(other_images, K, cams, dv)          # fills the buffers with another view's data
-            again = model(images, K, cams, dv)
-        finally:
-            model.scratch = None
+        run = NetworkRun(scratch=Scratch())
+        model(other_images, K, cams, dv, run=run)     # fills the buffers with another view's data
+        again = model(images, K, cams, dv, run=run)
     for k in ("prob_volume", "refined_depth", "confidence"):
         assert torch.equal(plain[k], again[k]), k

@@ -16,7 +16,7 @@ from fastmvs_cli.orientation import scene_up, source_quarters, upright_quarters
 from fastmvs_cli.scene import load_scene
 from fastmvs_cli.synthetic import make_scene
 from fastmvs_cli.views import plan_views
-from fastmvs_cli.weights import load_model
+from fastmvs_cli.estimator import load_estimator
 
 VIEWS = ViewConfig(num_src=2, num_depth=48)
 KW = dict(num_views=8, size=(320, 256), texture_size=128, seed=5, view_step_deg=30.0)  # a 210-degree arc
@@ -115,17 +115,17 @@ def test_turned_inference_returns_depth_in_the_views_own_orientation(rolled, tmp
     """Rolled 90 degrees: with and without turning, the refined depth is scored against the GT of
     the unturned view; both must be close to it (a depth map left turned would be far off), and the
     feature-cache path must give the same maps as the plain one."""
-    model, _ = load_model(None, "cpu")
+    model = load_estimator(None, "cpu", "float32")
     syn = rolled[90]
     scene = _scene(syn, tmp_path)
     errs = {}
     for up in (False, True):
         plans = plan_views(scene, replace(VIEWS, upright=up))[:2]
-        cache = FeatureCache(model, scene, torch.device("cpu"))
+        cache = FeatureCache(model, scene)
         rel = []
         for plan in plans:
-            pred = infer_view(model, scene, plan, torch.device("cpu"))["refined_depth"]
-            cached = infer_view(model, scene, plan, torch.device("cpu"), cache)["refined_depth"]
+            pred = infer_view(model, scene, plan)["refined_depth"]
+            cached = infer_view(model, scene, plan, cache)["refined_depth"]
             np.testing.assert_allclose(cached, pred, rtol=1e-4, atol=1e-4)
             gt = syn.depth(plan.ref.name)
             h, w = pred.shape
@@ -179,7 +179,7 @@ def test_sources_taken_upside_down_are_matched_the_same_way_up(tmp_path):
     on its own, and the depth is far better than with sources left turned like their reference."""
     syn = make_scene(tmp_path / "flip", half_turn_every=2, **KW)
     scene = _scene(syn, tmp_path)
-    model, _ = load_model(None, "cpu")
+    model = load_estimator(None, "cpu", "float32")
     plans = plan_views(scene, VIEWS)
     up = scene_up(np.stack([v.cam_from_world for v in scene.views]))
     assert up is not None
@@ -194,7 +194,7 @@ def test_sources_taken_upside_down_are_matched_the_same_way_up(tmp_path):
         for plan in mixed[1:4]:
             if turns == "ref":
                 plan = replace(plan, source_turns=(plan.quarters,) * len(plan.sources))
-            pred = infer_view(model, scene, plan, torch.device("cpu"))["refined_depth"]
+            pred = infer_view(model, scene, plan)["refined_depth"]
             h, w = pred.shape
             gt = syn.depth(plan.ref.name)[1::2, 1::2][:h, :w]
             ok = (gt > plan.depth.depth_min) & (gt < plan.depth.depth_max)

@@ -187,17 +187,22 @@ def test_pickled_code_is_refused_without_running(tmp_path, legacy):
         assert marker.exists()
 
 
-def test_load_model_sets_the_precision_per_source(tmp_path):
+def test_load_estimator_sets_the_precision_per_source(tmp_path):
     """--precision auto: float32 for the official checkpoint (golden parity), bfloat16 for ours on a
-    CPU with bfloat16 units; a bad value fails before any file is read."""
+    CPU with bfloat16 units; a bad value fails before any file is read. The precision is the
+    estimator's (its NetworkRun), not an attribute of the network module."""
     from fastmvs_cli.devices import cpu_has_bf16_units
+    from fastmvs_cli.estimator import load_estimator
+    from fastmvs_cli.weights import weights_id
 
     ours = tmp_path / "w.safetensors"
     save_weights(FastMVSNet(ModelSettings()), ModelSettings(), ours)
-    model, _ = load_model(ours, "cpu", precision="auto")
-    assert model.precision == (torch.bfloat16 if cpu_has_bf16_units() else torch.float32)
-    assert load_model(ours, "cpu")[0].precision == torch.float32           # the default: float32
-    official, settings = load_model(need(OFFICIAL), "cpu", precision="auto")
-    assert settings.source == "official" and official.precision == torch.float32
+    est = load_estimator(ours, "cpu", precision="auto")
+    assert est.precision == (torch.bfloat16 if cpu_has_bf16_units() else torch.float32)
+    assert est.weights_id == weights_id(ours) and est.weights_file == ours
+    assert not hasattr(est.model, "precision") and not hasattr(est.model, "scratch")
+    assert load_estimator(ours, "cpu", precision="float32").precision == torch.float32
+    official = load_estimator(need(OFFICIAL), "cpu", precision="auto")
+    assert official.settings.source == "official" and official.precision == torch.float32
     with pytest.raises(FastMVSError, match="--precision 'fp8'"):
-        load_model(tmp_path / "missing.safetensors", "cpu", precision="fp8")
+        load_estimator(tmp_path / "missing.safetensors", "cpu", precision="fp8")

@@ -66,14 +66,14 @@ def network_run(odd):
     """Our default weights on two views of the scene (the first one turned for the portrait scene)."""
     from fastmvs_cli.depth import FeatureCache, run_depth
     from fastmvs_cli.views import plan_view
-    from fastmvs_cli.weights import load_model
+    from fastmvs_cli.estimator import load_estimator
 
     name, syn, scene, ws = odd
-    model, _ = load_model(None, "cpu")
-    cache = FeatureCache(model, scene, torch.device("cpu"))
+    model = load_estimator(None, "cpu", "float32")
+    cache = FeatureCache(model, scene)
     plans = [plan_view(scene, scene.views[k], VIEWS) for k in (2, 5)]
     for p in plans:
-        run_depth(scene, p, model, ws, torch.device("cpu"), cache=cache)
+        run_depth(scene, p, model, ws, cache=cache)
     return plans
 
 
@@ -263,10 +263,11 @@ def test_feature_cache_keys_the_padding(odd):
 
     name, syn, scene, ws = odd
     calls = []
-    model = NS(settings=NS(bn_mode="eval"), extract_features=lambda img: calls.append(img.shape) or "f")
+    model = NS(device=torch.device("cpu"), caches_features=True,
+               extract_features=lambda img: calls.append(img.shape) or "f")
     reflect = load_scene(syn.path, workspace=ws, config=SceneConfig(max_size=MAX_SIZE, pad="reflect"))
     v = scene.views[0]
-    a = FeatureCache(model, scene, torch.device("cpu"))
+    a = FeatureCache(model, scene)
     img, _, K = a.get(v, v.camera.size, 1)
     assert img.shape[-2] % 64 == 0 and img.shape[-1] % 64 == 0
     a.get(v, v.camera.size, 1)
@@ -295,15 +296,9 @@ def test_outputs_are_cropped_back_in_place(odd):
         return {k: torch.nn.functional.avg_pool2d(ref, f) for k, f in
                 (("refined_depth", 2), ("confidence", 2), ("propagated_depth", 4), ("coarse_depth", 8))}
 
-    class Stand:
-        settings = NS(bn_mode="eval")
-
-        def __call__(self, *args):
-            return net(*args)
-
     for k in (2, 5):
         plan = plan_view(scene, scene.views[k], VIEWS)
-        maps = infer_view(Stand(), scene, plan, torch.device("cpu"))
+        maps = infer_view(NS(device=torch.device("cpu"), forward=net), scene, plan)
         img = scene.load_image(plan.ref)[..., 0].astype(np.float64)  # [Hc, Wc] even sides
         Hc, Wc = img.shape
         assert seen[-1][0] % 64 == 0 and seen[-1][1] % 64 == 0

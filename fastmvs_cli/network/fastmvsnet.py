@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn as nn
@@ -105,39 +105,48 @@ class Scratch:
         return t
 
 
+@dataclass
+class NetworkRun:
+    """How the network is executed in one run (inference or training): everything a forward pass
+    needs besides the layers and the weights' settings, so the module itself holds no run state.
+    The results do not depend on ``tuning`` or ``scratch``."""
+
+    precision: torch.dtype = torch.float32
+    """dtype of the feature nets, the regulariser and the propagation net (autocast; bfloat16 on CPU
+    or CUDA, float16 on CUDA; devices.resolve_precision); the cost volume, softmax and GN stay float32."""
+    tuning: NetworkTuning = NetworkTuning()
+    """Chunk sizes, the Gauss-Newton epsilon and memory trimming (config.NetworkTuning)."""
+    scratch: Scratch | None = None
+    """Reusable buffers for the cost volume, the Gauss-Newton tables and concatenated cached features
+    (one per run over many views); None: fresh memory each forward (lower peak)."""
+    record_times: bool = False
+    """On CUDA, synchronise around each stage so that ``stage_times`` is exact."""
+    stage_times: dict[str, float] = field(default_factory=dict)
+    """Seconds per stage of the last forward: features (forward only), cost_volume, regularizer,
+    propagation, gauss_newton (written by the network)."""
+
+
 class FastMVSNet(nn.Module):
     """The network. Parameter names follow the official checkpoint (without ``module.``), except
-    that the checkpoint's ``upnet`` is ``propagation`` here (see fastmvs_cli/weights.py)."""
+    that the checkpoint's ``upnet`` is ``propagation`` here (see fastmvs_cli/weights.py). It holds
+    its layers and ``settings`` (input normalisation and BatchNorm mode, part of the weights);
+    how a pass runs (precision, buffers, chunk sizes, timings) comes with each call as a NetworkRun."""
 
-    def __init__(self, settings: ModelSettings = ModelSettings(), tuning: NetworkTuning = NetworkTuning()):
+    def __init__(self, settings: ModelSettings = ModelSettings(), bn_eps: float = NetworkTuning.bn_eps):
         super().__init__()
-        eps = tuning.bn_eps
-        self.coarse_img_conv = FeatureNet(eps)
-        self.coarse_vol_conv = CostRegularizer(32, eps)
-        self.propagation = PropagationNet(eps)
-        self.flow_img_conv = FeatureNet(eps)
-        self.tuning = tuning
-        self.precision = torch.float32
-        """dtype of the feature nets, the regulariser and the propagation net (autocast; bfloat16 on
-        CPU or CUDA, float16 on CUDA), at inference and in training (TrainConfig.precision); the cost
-        volume, softmax and GN stay float32."""
-        self.weights_id: str | None = None
-        """Which weights file is loaded (weights.weights_id; set by weights.load_model)."""
+        self.coarse_img_conv = FeatureNet(bn_eps)
+        self.coarse_vol_conv = CostRegularizer(32, bn_eps)
+        self.propagation = PropagationNet(bn_eps)
+        self.flow_img_conv = FeatureNet(bn_eps)
         self.settings = settings
         self.apply_settings(settings)
-        self.stage_times: dict[str, float] = {}
-        """Seconds per stage of the last forward: features (forward only), cost_volume, regularizer,
-        propagation, gauss_newton; on CUDA exact only when record_times is set (it synchronises)."""
-        self.record_times = False
-        self.scratch: Scratch | None = None
-        """Reusable buffers for the cost volume, the Gauss-Newton tables and concatenated cached
-        features at inference (reconstruct sets one); None: fresh memory each forward (lower peak)."""
 
+    @staticmethod
     @contextlib.contextmanager
-    def _stage(self, name: str, device: torch.device):
-        if device.type == "cpu" and self.tuning.trim_memory:
+    def _stage(name: str, device: torch.device, run: NetworkRun):
+        if device.type == "cpu" and run.tuning.trim_memory:
             release_free_memory()
-        sync = device.type == "cuda" and self.record_times
+        sync = device.type == "cuda" and run.record_times
         if sync:
             torch.cuda.synchronize(device)
         t0 = time.perf_counter()
@@ -146,7 +155,7 @@ class FastMVSNet(nn.Module):
         finally:
             if sync:
                 torch.cuda.synchronize(device)
-            self.stage_times[name] = self.stage_times.get(name, 0.0) + time.perf_counter() - t0
+            run.stage_times[name] = run.stage_times.get(name, 0.0) + time.perf_counter() - t0
 
     # -- settings ----------------------------------------------------------------------------------
     def apply_settings(self, settings: ModelSettings) -> None:
@@ -171,22 +180,24 @@ class FastMVSNet(nn.Module):
         std = images.var(dim=(-2, -1), keepdim=True, unbiased=False).sqrt()
         return (images - mean) / (std + 1e-8)
 
-    def _autocast(self, device: torch.device):
-        if self.precision == torch.float32:
+    @staticmethod
+    def _autocast(device: torch.device, precision: torch.dtype):
+        if precision == torch.float32:
             return contextlib.nullcontext()
-        if self.precision == torch.float16 and device.type != "cuda":
+        if precision == torch.float16 and device.type != "cuda":
             raise ValueError("float16 needs CUDA; use bfloat16 on a CPU")
-        return torch.autocast(device.type, dtype=self.precision)
+        return torch.autocast(device.type, dtype=precision)
 
     # -- stages ------------------------------------------------------------------------------------
-    def extract_features(self, images: torch.Tensor) -> FeatureSet:
-        """images: [B, V, 3, H, W] raw BGR 0-255 -> FeatureSet of every view.
+    def extract_features(self, images: torch.Tensor, run: NetworkRun | None = None) -> FeatureSet:
+        """images: [B, V, 3, H, W] raw BGR 0-255 -> FeatureSet of every view (``run``: its precision).
 
         With running BatchNorm statistics the images go through one at a time (lower peak memory,
         same result); with batch statistics (bn_mode 'train', or training) all B*V images form one
         batch, as in the reference. At inference on CPU the (image, net) jobs are shared out among
         worker threads (network/parallel.py).
         """
+        precision = (run or NetworkRun()).precision
         b, v, _, h, w = images.shape
         n = b * v
         flat = images.reshape(n, 3, h, w)
@@ -200,7 +211,7 @@ class FastMVSNet(nn.Module):
 
         def job(item):
             net_name, (i0, i1) = item
-            with self._autocast(images.device):
+            with self._autocast(images.device, precision):
                 x = self.normalize(flat[i0:i1]).contiguous(memory_format=torch.channels_last)
                 if net_name == "coarse":
                     bufs["coarse"][i0:i1] = self.coarse_img_conv(x, need_conv1=False)[1].permute(0, 2, 3, 1)
@@ -217,9 +228,11 @@ class FastMVSNet(nn.Module):
         return FeatureSet(unflat(bufs["coarse"]), unflat(bufs["gn_conv1"]), unflat(bufs["gn_conv2"]))
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
-                depth_values: torch.Tensor) -> dict[str, torch.Tensor]:
+                depth_values: torch.Tensor, run: NetworkRun | None = None) -> dict[str, torch.Tensor]:
         """images: [B, V, 3, H, W] raw BGR 0-255 floats, reference first; K: [B, V, 3, 3] at input
         resolution; cam_from_world: [B, V, 4, 4]; depth_values: [B, D] increasing (evenly spaced, or not: inverse depth).
+        run: how to execute it (NetworkRun; None: float32, default tuning, fresh memory); its
+        stage_times receive this pass's seconds per stage.
 
         Returns (B leading everywhere): prob_volume [B, D, H/8, W/8], coarse_depth and
         coarse_prob_lowres [B, 1, H/8, W/8], coarse_prob and coarse_depth_up [B, 1, H/4, W/4],
@@ -227,19 +240,23 @@ class FastMVSNet(nn.Module):
         refined_depth and confidence [B, 1, H/2, W/2].
         """
         check_inputs(images, K, cam_from_world, depth_values)
-        self.stage_times = {}
-        with self._stage("features", images.device):
-            features = self.extract_features(images)
-        t_features = self.stage_times["features"]
-        out = self.forward_from_features(images[:, 0], features, K, cam_from_world, depth_values)
-        self.stage_times = {"features": t_features, **self.stage_times}
+        run = run or NetworkRun()
+        run.stage_times = {}
+        with self._stage("features", images.device, run):
+            features = self.extract_features(images, run)
+        t_features = run.stage_times["features"]
+        out = self.forward_from_features(images[:, 0], features, K, cam_from_world, depth_values, run)
+        run.stage_times = {"features": t_features, **run.stage_times}
         return out
 
     def forward_from_features(self, ref_images: torch.Tensor, features: FeatureSet, K: torch.Tensor,
-                              cam_from_world: torch.Tensor, depth_values: torch.Tensor) -> dict[str, torch.Tensor]:
+                              cam_from_world: torch.Tensor, depth_values: torch.Tensor,
+                              run: NetworkRun | None = None) -> dict[str, torch.Tensor]:
         """Like forward, from precomputed features. ref_images: [B, 3, H, W] raw (for the propagation
         net); features: FeatureSet with V views, reference first; other arguments as in forward."""
-        self.stage_times = {}
+        run = run or NetworkRun()
+        run.stage_times = {}
+        tuning, scratch, precision = run.tuning, run.scratch, run.precision
         b, _, h, w = ref_images.shape
         v = features.num_views
         if K.shape[:2] != (b, v) or cam_from_world.shape[:2] != (b, v):
@@ -255,13 +272,13 @@ class FastMVSNet(nn.Module):
         dev = ref_images.device
 
         # 2. sparse cost volume, 3. regularisation and soft argmax (1/8 grid)
-        with self._stage("cost_volume", dev):
+        with self._stage("cost_volume", dev, run):
             cost = variance_cost_volume(features.coarse[:, 0], features.coarse[:, 1:], scale_intrinsics(K, 0.25),
-                                        cam_from_world, depth_values, self.tuning.cost_chunk_points,
-                                        buffer=self.scratch and (lambda shape, dtype: self.scratch("cost", shape, dtype)))
-        with self._stage("regularizer", dev), self._autocast(dev):
-            if self.precision != torch.float32 and not self.training:
-                cost = cost.to(self.precision)   # once, not once per first-layer convolution
+                                        cam_from_world, depth_values, tuning.cost_chunk_points,
+                                        buffer=scratch and (lambda shape, dtype: scratch("cost", shape, dtype)))
+        with self._stage("regularizer", dev, run), self._autocast(dev, precision):
+            if precision != torch.float32 and not self.training:
+                cost = cost.to(precision)   # once, not once per first-layer convolution
             reg = self.coarse_vol_conv(cost)
             del cost
             prob = torch.softmax(-reg.float().squeeze(1), dim=1)      # [B, D, h8, w8]
@@ -274,8 +291,8 @@ class FastMVSNet(nn.Module):
         out["coarse_depth_up"] = depth_up
 
         # 4. learned propagation (1/4)
-        with self._stage("propagation", dev):
-            with self._autocast(dev):
+        with self._stage("propagation", dev, run):
+            with self._autocast(dev, precision):
                 x = self.normalize(ref_images).contiguous(memory_format=torch.channels_last)
                 logits = self.propagation(x).float()
             weights = torch.softmax(logits, dim=1)
@@ -284,25 +301,26 @@ class FastMVSNet(nn.Module):
         out["propagated_depth"] = propagated
 
         # 5. Gauss-Newton refinement (1/2)
-        with self._stage("gauss_newton", dev):
+        with self._stage("gauss_newton", dev, run):
             depth_half = F.interpolate(propagated, scale_factor=2, mode="nearest")
             if kernels.usable(depth_half, features.gn_conv1, features.gn_conv2, K, cam_from_world,
                               channels=features.gn_conv1.shape[2] + features.gn_conv2.shape[2]):
                 out["refined_depth"] = gauss_newton_fused(
                     depth_half, features.gn_conv1, features.gn_conv2, scale_intrinsics(K, 0.5), cam_from_world,
-                    self.tuning.gn_eps, buffer=self.scratch and (lambda shape, dtype: self.scratch("gn", shape, dtype)))
+                    tuning.gn_eps, buffer=scratch and (lambda shape, dtype: scratch("gn", shape, dtype)))
             else:
-                out["refined_depth"] = self._gauss_newton_torch(depth_half, features, K, cam_from_world)
+                out["refined_depth"] = self._gauss_newton_torch(depth_half, features, K, cam_from_world, tuning)
         out["confidence"] = F.interpolate(out["coarse_prob"], scale_factor=2, mode="bilinear", align_corners=False)
         return out
 
-    def _gauss_newton_torch(self, depth_half, features: FeatureSet, K, cam_from_world) -> torch.Tensor:
+    @staticmethod
+    def _gauss_newton_torch(depth_half, features: FeatureSet, K, cam_from_world, tuning: NetworkTuning) -> torch.Tensor:
         """Stage 5 with the pure-torch gauss_newton_step (training, CUDA, no C compiler)."""
         ref_feat = gn_feature_map(features.gn_conv1[:, 0], features.gn_conv2[:, 0])
         src = [(lambda i=i: gn_table(features.gn_conv1[:, i], features.gn_conv2[:, i]))
                for i in range(1, features.num_views)]
         return gauss_newton_step(depth_half, ref_feat, src, scale_intrinsics(K, 0.5),
-                                 cam_from_world, self.tuning.gn_chunk_points, self.tuning.gn_eps)
+                                 cam_from_world, tuning.gn_chunk_points, tuning.gn_eps)
 
 
 def check_inputs(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,

@@ -33,6 +33,7 @@ from torch.utils.data import DataLoader
 from fastmvs_cli.config import ModelSettings, TrainConfig, to_dict
 from fastmvs_cli.depth_io import atomic_file
 from fastmvs_cli.devices import resolve_precision
+from fastmvs_cli.network.fastmvsnet import NetworkRun
 from fastmvs_cli.train.dataset import StreamSampler
 from fastmvs_cli.train.loss import fastmvs_loss
 
@@ -128,7 +129,7 @@ class Trainer:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.device = torch.device(device)
         self.model.to(self.device)
-        self.model.precision = resolve_precision(config.precision, self.device)
+        self.run = NetworkRun(precision=resolve_precision(config.precision, self.device))  # autocast dtype
         self.optimizer = torch.optim.RMSprop(param_groups(model, config.weight_decay), lr=config.lr,
                                              alpha=config.rmsprop_alpha)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self.lr_factor)
@@ -188,7 +189,7 @@ class Trainer:
         finite = True
         for _ in range(cfg.accumulate):
             batch = _to(self._next_batch(), self.device)
-            out = self.model(batch["images"], batch["K"], batch["cam_from_world"], batch["depth_values"])
+            out = self.model(batch["images"], batch["K"], batch["cam_from_world"], batch["depth_values"], run=self.run)
             loss, parts = batch_loss(out, batch, cfg, stage)
             if not torch.isfinite(loss):
                 finite = False
@@ -318,7 +319,8 @@ class Trainer:
         model = copy.deepcopy(self.model)
         n = self.config.bn_recalibration_samples
         if n > 0:
-            recalibrate_bn(model, self.dataset, range(self.state.samples, self.state.samples + n), self.device)
+            recalibrate_bn(model, self.dataset, range(self.state.samples, self.state.samples + n), self.device,
+                           self.run)
         return model.eval()
 
     def export(self, path: Path | None = None, model: nn.Module | None = None) -> Path:
@@ -333,9 +335,10 @@ class Trainer:
 
 
 @torch.no_grad()
-def recalibrate_bn(model: nn.Module, dataset, indices, device: torch.device) -> None:
+def recalibrate_bn(model: nn.Module, dataset, indices, device: torch.device, run: NetworkRun | None = None) -> None:
     """Re-estimate every BatchNorm's running mean/var as the plain average over the batches of
-    ``dataset[indices]`` (training-mode forward, one sample at a time, no gradients).
+    ``dataset[indices]`` (training-mode forward, one sample at a time, no gradients; ``run``: the
+    training's NetworkRun, its precision).
 
     Training leaves momentum averages dominated by the last few samples; test time uses the
     running statistics (bn_mode 'eval'), so an average over many samples is steadier.
@@ -349,7 +352,7 @@ def recalibrate_bn(model: nn.Module, dataset, indices, device: torch.device) -> 
     try:
         for k in indices:
             b = _to({key: v[None] for key, v in dataset[k].items()}, device)
-            model(b["images"], b["K"], b["cam_from_world"], b["depth_values"])
+            model(b["images"], b["K"], b["cam_from_world"], b["depth_values"], run=run)
     finally:
         for m, mom in zip(bns, saved):
             m.momentum = mom

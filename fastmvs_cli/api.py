@@ -1,0 +1,193 @@
+"""The public Python API: the CLI's commands as functions (``import fastmvs_cli as fm``).
+
+    scene = fm.load_scene("project/")                    # a COLMAP project, network-ready views
+    model = fm.load_model()                              # a DepthEstimator (weights, device, precision)
+    est = fm.estimate_depth(scene, "000010.jpg", model)  # arrays only: est.depth, est.confidence, est.camera
+    fm.compute_depth_maps(scene, model)                  # every view into WORKSPACE/depth/ (resumable)
+    cloud = fm.fuse(scene.workspace)                     # -> points; WORKSPACE/fused.ply unless ply=False
+    fm.reconstruct("other/", model=model)                # the whole job, reusing the loaded model
+
+Each function checks its options before any work and raises a one-line
+:class:`fastmvs_cli.errors.FastMVSError` naming the file or option and the fix. Functions that
+write take the workspace lock (:func:`fastmvs_cli.workspace.session`) and write atomically; the
+workspace records its settings (``settings.json``), which :func:`fuse` reads.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig
+
+__all__ = ["load_scene", "load_model", "estimate_depth", "compute_depth_maps", "fuse", "reconstruct",
+           "DepthEstimate", "FusedPoints"]
+
+
+def load_scene(project: str | Path, images: str | Path | None = None, workspace: str | Path | None = None,
+               config: SceneConfig = SceneConfig()):
+    """A COLMAP project (a folder with sparse/ and images/, or a model folder with ``images``) as a
+    :class:`fastmvs_cli.scene.Scene`: its registered views resized for the network (undistorted
+    into the workspace when the cameras are not pinhole). workspace: default PROJECT/fastmvs."""
+    from fastmvs_cli import scene as scenes
+
+    scenes.check_config(config)
+    return scenes.load_scene(Path(project), images=images and Path(images), workspace=workspace and Path(workspace),
+                             config=config)
+
+
+def load_model(weights: str | Path | None = NetworkConfig.weights, device: Any = NetworkConfig.device,
+               precision: str = NetworkConfig.precision):
+    """A :class:`fastmvs_cli.estimator.DepthEstimator`: the network with its weights (None: the
+    project's own, or the official ``pretrained.pth``, or ours as ``.safetensors``), on ``device``
+    ('auto', 'cpu', 'cuda[:k]'), at ``precision`` ('auto', 'float32', 'bfloat16', 'float16').
+    Load it once and pass it to every call below."""
+    from fastmvs_cli.estimator import load_estimator
+
+    return load_estimator(weights, device, precision)
+
+
+@dataclass
+class DepthEstimate:
+    """One view's depth, in memory (nothing written).
+
+    depth: [h, w] float32 refined depth (z along the optical axis, model units), at half the view's
+    network size; confidence: [h, w] float32 in [0, 1]; camera: the maps' DepthCamera
+    (cam_from_world 4x4, K at [h, w], the depth range); plan: the ViewPlan (sources, hypotheses) of
+    the last pass; stages: coarse_depth [h/4, w/4] and propagated_depth [h/2, w/2] (rounded up)."""
+
+    depth: np.ndarray
+    confidence: np.ndarray
+    camera: Any
+    plan: Any
+    stages: dict[str, np.ndarray] = field(default_factory=dict)
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def estimate_depth(scene, view: str | int, model, view_config: ViewConfig = ViewConfig(),
+                   sources: Sequence[str | int] | None = None) -> DepthEstimate:
+    """Depth and confidence of one reference ``view`` (image name or id) of ``scene`` with ``model``
+    (a DepthEstimator from :func:`load_model`); writes nothing. sources: image names or ids to use
+    (default: the best-scored ``view_config.num_src``)."""
+    import time
+
+    from fastmvs_cli.depth import depth_camera, infer_two_pass
+    from fastmvs_cli.views import check_config, plan_view
+
+    check_config(view_config)
+    plan = plan_view(scene, view, view_config, sources=list(sources) if sources else None)
+    t0 = time.perf_counter()
+    maps, plan = infer_two_pass(model, scene, plan)
+    seconds = {**model.stage_times, "network": time.perf_counter() - t0}
+    depth = maps.pop("refined_depth")
+    return DepthEstimate(depth, maps.pop("confidence"), depth_camera(plan, depth.shape), plan, maps, seconds)
+
+
+def compute_depth_maps(scene, model, workspace: str | Path | None = None, view_config: ViewConfig = ViewConfig(),
+                       views: Sequence[str | int] | None = None, sources: Sequence[str | int] | None = None,
+                       config: ReconstructConfig = ReconstructConfig(), progress=None):
+    """Depth maps of ``scene``'s views into ``WORKSPACE/depth/`` (default ``scene.workspace``): every
+    registered view with sources, or the ``views`` named (image names or ids; ``sources`` then
+    chooses their sources). Resumable: views whose files were made with the same settings are
+    skipped unless ``config.overwrite``. progress(stage, done, total, message) is called per view.
+    -> :class:`fastmvs_cli.reconstruct.DepthRun` (the plans computed, counts, per-view results)."""
+    from fastmvs_cli import workspace as wspace
+    from fastmvs_cli.errors import ViewError
+    from fastmvs_cli.reconstruct import compute_depth_maps as compute
+    from fastmvs_cli.views import check_config, plan_view, plan_views
+
+    check_config(view_config)
+    keys = list(sources) if sources else None
+    if views is not None:
+        plans = [plan_view(scene, v, view_config, sources=keys) for v in views]
+    else:
+        plans = plan_views(scene, view_config)
+    if not plans:
+        raise ViewError(f"{scene.model_path}: no registered image shares sparse points with another, so no view "
+                        "has source views; check the COLMAP model (its points and their tracks)")
+    ws = Path(workspace) if workspace is not None else Path(scene.workspace)
+    with wspace.session(ws):
+        return compute(scene, plans, model, ws, config, progress)
+
+
+@dataclass
+class FusedPoints:
+    """The fused cloud: xyz [N, 3] float64 world points, rgb [N, 3] uint8; ply: the file written
+    (None with ``ply=False``); totals: pixels kept by each filter; stats: per reference view."""
+
+    xyz: np.ndarray
+    rgb: np.ndarray
+    ply: Path | None
+    totals: dict[str, int]
+    stats: list = field(default_factory=list)
+    seconds: float = 0.0
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+
+def fuse(workspace: str | Path, project: str | Path | None = None, images: str | Path | None = None,
+         config: FuseConfig = FuseConfig(), view_config: ViewConfig = ViewConfig(),
+         scene_config: SceneConfig | None = None, ply: bool = True, device: Any = "auto", progress=None) -> FusedPoints:
+    """Fuse the depth maps of ``WORKSPACE/depth/`` into one cloud (fusion.run_fuse: photometric and
+    geometric filters; each view checked against the sources its depth map was made with).
+
+    project, images, scene_config: default what the workspace's settings.json records (a workspace
+    of ``fastmvs depth`` has no record: then the project is the workspace's parent folder and the
+    scene options the defaults). ply: also write ``WORKSPACE/fused.ply`` and ``fused.json``.
+    progress(stats) is called after each view (fusion.ViewStats)."""
+    from fastmvs_cli import fusion
+    from fastmvs_cli import workspace as wspace
+    from fastmvs_cli.depth_io import read_cam_txt
+    from fastmvs_cli.errors import ProjectError
+    from fastmvs_cli.scene import load_scene as read_scene
+    from fastmvs_cli.scene import verify_images
+
+    fusion.check_config(config)
+    ws = Path(workspace)
+    if project is None:
+        recorded = wspace.recorded_project(ws)
+        if recorded is None and not (ws.parent / "sparse").exists():
+            raise ProjectError(f"{ws}: no settings.json names its project; pass project= (the COLMAP project "
+                               "the depth maps were made from)")
+        project, images = recorded or (ws.parent, images)
+    scfg = scene_config if scene_config is not None else wspace.recorded_scene_config(ws)
+    if ply:
+        with wspace.session(ws):
+            scene = read_scene(Path(project), images=images and Path(images), workspace=ws, config=scfg)
+            verify_images(scene)
+            res = fusion.run_fuse(scene, config, ws, device=device, view_config=view_config, progress=progress)
+        from fastmvs_cli.render import read_cloud
+
+        xyz, rgb = read_cloud(res.path)
+        return FusedPoints(xyz, rgb, res.path, res.totals, res.cloud_stats, res.seconds)
+    scene = read_scene(Path(project), images=images and Path(images), workspace=ws, config=scfg, write=False)
+    verify_images(scene)
+    _, _, _, items = fusion.workspace_inputs(scene, config, ws, view_config, None)
+    present = {it.stem for it in items if Path(it.depth).is_file()}  # as run_fuse: the views with depth maps
+    for it, v in zip(items, scene.views):
+        it.neighbours = [n for n in it.neighbours if n in present]
+        if it.stem in present:
+            fusion.check_depth_camera(read_cam_txt(it.camera), v, it.camera)
+    cloud = fusion.fuse_views([it for it in items if it.stem in present], config, device, progress=progress)
+    return FusedPoints(cloud.xyz, cloud.rgb, None, cloud.totals(), cloud.stats, cloud.seconds)
+
+
+def reconstruct(project: str | Path, output: str | Path | None = None, *, model=None,
+                images: str | Path | None = None, scene_config: SceneConfig = SceneConfig(),
+                view_config: ViewConfig = ViewConfig(), fuse_config: FuseConfig = FuseConfig(),
+                config: ReconstructConfig = ReconstructConfig(), network: NetworkConfig = NetworkConfig(),
+                progress=None):
+    """The whole job on a COLMAP project: depth for every registered view (resumable), fusion into
+    ``OUTPUT/fused.ply`` (OUTPUT: default PROJECT/fastmvs), settings.json and reconstruct.json.
+
+    model: a DepthEstimator from :func:`load_model`, reused as is (load it once for many
+    projects); None loads ``network``'s weights, device and precision for this call.
+    -> :class:`fastmvs_cli.reconstruct.ReconstructResult` (counts, seconds per stage, the PLY)."""
+    from fastmvs_cli.reconstruct import run_reconstruct
+
+    return run_reconstruct(Path(project), images and Path(images), output and Path(output), scene_config,
+                           view_config, network, fuse_config, config, progress=progress, estimator=model)
