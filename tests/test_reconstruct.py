@@ -133,7 +133,7 @@ def test_cache_friendly_order_and_eviction_need_fewer_feature_computations():
 
     class Counting(FeatureCache):                    # the real cache; only the network is left out
         def __init__(self):
-            super().__init__(model=None, scene=None, device="cpu", capacity=cap)
+            super().__init__(estimator=None, scene=None, capacity=cap)
 
         def _compute(self, view, size, quarters=0):
             return None
