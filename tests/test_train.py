@@ -310,9 +310,9 @@ def test_train_precision_is_resolved_like_inference(scene_dir, tmp_path):
 
     ds = MVSTrainDataset([load_synthetic_scene(scene_dir)], SMALL)
     auto = Trainer(_model(), ds, SMALL, tmp_path / "a", "cpu")
-    assert auto.run.precision == (torch.bfloat16 if cpu_has_bf16_units() else torch.float32)
+    assert auto.network_run.precision == (torch.bfloat16 if cpu_has_bf16_units() else torch.float32)
     fp32 = Trainer(_model(), ds, dataclasses.replace(SMALL, precision="float32"), tmp_path / "b", "cpu")
-    assert fp32.run.precision == torch.float32
+    assert fp32.network_run.precision == torch.float32
     with pytest.raises(FastMVSError, match="float16 needs a CUDA"):
         Trainer(_model(), ds, dataclasses.replace(SMALL, precision="float16"), tmp_path / "c", "cpu")
 

@@ -129,7 +129,7 @@ class Trainer:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.device = torch.device(device)
         self.model.to(self.device)
-        self.run = NetworkRun(precision=resolve_precision(config.precision, self.device))  # autocast dtype
+        self.network_run = NetworkRun(precision=resolve_precision(config.precision, self.device))  # autocast dtype
         self.optimizer = torch.optim.RMSprop(param_groups(model, config.weight_decay), lr=config.lr,
                                              alpha=config.rmsprop_alpha)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self.lr_factor)
@@ -189,7 +189,8 @@ class Trainer:
         finite = True
         for _ in range(cfg.accumulate):
             batch = _to(self._next_batch(), self.device)
-            out = self.model(batch["images"], batch["K"], batch["cam_from_world"], batch["depth_values"], run=self.run)
+            out = self.model(batch["images"], batch["K"], batch["cam_from_world"], batch["depth_values"],
+                             run=self.network_run)
             loss, parts = batch_loss(out, batch, cfg, stage)
             if not torch.isfinite(loss):
                 finite = False
@@ -320,7 +321,7 @@ class Trainer:
         n = self.config.bn_recalibration_samples
         if n > 0:
             recalibrate_bn(model, self.dataset, range(self.state.samples, self.state.samples + n), self.device,
-                           self.run)
+                           self.network_run)
         return model.eval()
 
     def export(self, path: Path | None = None, model: nn.Module | None = None) -> Path:
