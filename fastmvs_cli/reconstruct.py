@@ -105,7 +105,8 @@ def compute_depth_maps(scene, plans: list, estimator, workspace: Path, config: R
                        progress: Progress | None = None) -> DepthRun:
     """Depth and confidence maps of every plan into ``WORKSPACE/depth/`` with ``estimator`` (a
     :class:`fastmvs_cli.estimator.DepthEstimator`); views whose files are valid and were made with
-    the same settings are skipped (unless ``config.overwrite``)."""
+    the same settings are skipped (unless ``config.overwrite``). With more than one view to compute,
+    the views share a FeatureCache and the estimator's reusable buffers (it keeps them for later calls)."""
     tell = progress or (lambda *a: None)
     out_dir = Path(workspace) / "depth"
     todo, skipped, redone = [], 0, 0     # redone: valid files, but made with other settings
@@ -117,7 +118,7 @@ def compute_depth_maps(scene, plans: list, estimator, workspace: Path, config: R
             redone += 1
         todo.append(p)
     cache = None
-    if todo:
+    if len(todo) > 1:  # shared between views; one view runs plainly (`fastmvs depth`: a lower peak, the same maps)
         estimator.reuse_buffers()
         cache = FeatureCache(estimator, scene, config.feature_cache)
         todo = feature_cache_order(todo, config.feature_cache)
