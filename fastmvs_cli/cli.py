@@ -316,13 +316,6 @@ PRECISION_OPT = typer.Option(NetworkConfig.precision, "--precision",
                              "checkpoint and elsewhere).")
 
 
-def load_network(weights: Optional[Path], device_name: str, precision: str = NetworkConfig.precision):
-    """The DepthEstimator of the CLI's --weights/--device/--precision options (api.load_model)."""
-    from fastmvs_cli.api import load_model
-
-    return load_model(weights, device_name, precision)
-
-
 @app.command()
 def depth(
     project: Path = PROJECT_ARG,
@@ -349,7 +342,7 @@ def depth(
     """Depth and confidence of one reference view into DIR/depth/ (<stem>.pfm, .conf.pfm, _cam.txt, .png)."""
     import time
 
-    from fastmvs_cli.api import compute_depth_maps
+    from fastmvs_cli.api import compute_depth_maps, load_model
     from fastmvs_cli.config import ReconstructConfig
     from fastmvs_cli.depth import load_scene_within_memory
     from fastmvs_cli.devices import precision_name
@@ -364,7 +357,7 @@ def depth(
     check_scene(scfg)
     check_views(vcfg)                                   # every option and the weights before any work
     ws = workspace_of(project, images, output)
-    model = load_network(weights, device, precision)
+    model = load_model(weights, device, precision)
     with workspace_session(ws):
         scene, scfg = load_scene_within_memory(project, images, ws, scfg, vcfg, model.device)  # may lower --max-size
         if scene.undistorted:
