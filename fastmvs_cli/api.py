@@ -115,8 +115,8 @@ def compute_depth_maps(scene, model, workspace: str | Path | None = None, view_c
 
 @dataclass
 class FusedPoints:
-    """The fused cloud: xyz [N, 3] float64 world points, rgb [N, 3] uint8; ply: the file written
-    (None with ``ply=False``); totals: pixels kept by each filter; stats: per reference view."""
+    """The fused cloud: xyz [N, 3] world points, rgb [N, 3] uint8; ply: the file written (None
+    with ``ply=False``); totals: pixels kept by each filter; stats: per reference view (ViewStats)."""
 
     xyz: np.ndarray
     rgb: np.ndarray
