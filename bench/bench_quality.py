@@ -240,10 +240,12 @@ def run_scene(spec: SceneSpec, w: WeightsEntry, out: Path, device: torch.device,
     t = time.perf_counter()
 
     def tell(stage, done, total, message):
-        print(f"\r  {w.label} {spec.name}: depth {done}/{total}", end="", flush=True)
+        if done:
+            print(f"\r  {w.label} {spec.name}: depth {done}/{total}", end="", flush=True)
     run = api.compute_depth_maps(scene, w.load(device), view_config=view_cfg, progress=tell)
     todo = run.computed
-    print(flush=True)
+    if todo:
+        print(flush=True)
     secs_depth = time.perf_counter() - t
     seconds = {"depth": secs_depth, "depth_per_view": secs_depth / len(todo) if todo else None,
                "views_computed": len(todo)}
