@@ -4,13 +4,13 @@
     model = fm.load_model()                              # a DepthEstimator (weights, device, precision)
     est = fm.estimate_depth(scene, "000010.jpg", model)  # arrays only: est.depth, est.confidence, est.camera
     fm.compute_depth_maps(scene, model)                  # every view into WORKSPACE/depth/ (resumable)
-    cloud = fm.fuse(scene.workspace)                     # -> points; WORKSPACE/fused.ply unless ply=False
+    cloud = fm.fuse(scene=scene)                         # -> points; WORKSPACE/fused.ply unless ply=False
     fm.reconstruct("other/", model=model)                # the whole job, reusing the loaded model
 
 Each function checks its options before any work and raises a one-line
 :class:`fastmvs_cli.errors.FastMVSError` naming the file or option and the fix. Functions that
 write take the workspace lock (:func:`fastmvs_cli.workspace.session`) and write atomically; the
-workspace records its settings (``settings.json``), which :func:`fuse` reads.
+workspace of :func:`reconstruct` records its settings (``settings.json``), which :func:`fuse` reads.
 """
 
 from __future__ import annotations
@@ -129,16 +129,22 @@ class FusedPoints:
         return len(self.xyz)
 
 
-def fuse(workspace: str | Path, project: str | Path | None = None, images: str | Path | None = None,
+def fuse(workspace: str | Path | None = None, project: str | Path | None = None, images: str | Path | None = None,
          config: FuseConfig = FuseConfig(), view_config: ViewConfig = ViewConfig(),
-         scene_config: SceneConfig | None = None, ply: bool = True, device: Any = "auto", progress=None) -> FusedPoints:
+         scene_config: SceneConfig | None = None, ply: bool = True, device: Any = "auto", progress=None,
+         scene=None) -> FusedPoints:
     """Fuse the depth maps of ``WORKSPACE/depth/`` into one cloud (fusion.run_fuse: photometric and
     geometric filters; each view checked against the sources its depth map was made with).
 
-    project, images, scene_config: default what the workspace's settings.json records (a workspace
-    of ``fastmvs depth`` has no record: then the project is the workspace's parent folder and the
-    scene options the defaults). ply: also write ``WORKSPACE/fused.ply`` and ``fused.json``.
-    progress(stats) is called after each view (fusion.ViewStats)."""
+    scene: the loaded Scene the depth maps were made from (e.g. the one given to
+    :func:`compute_depth_maps`); then project, images and scene_config are not read and the
+    workspace defaults to ``scene.workspace``. Without it, project, images and scene_config default
+    to what the workspace's settings.json records (``reconstruct`` writes it; without one the
+    project is the workspace's parent folder and the scene options the defaults).
+    ply: also write ``WORKSPACE/fused.ply`` and ``fused.json``; progress(stats) is called after each
+    view (fusion.ViewStats)."""
+    import contextlib
+
     from fastmvs_cli import fusion
     from fastmvs_cli import workspace as wspace
     from fastmvs_cli.depth_io import read_cam_txt
@@ -147,25 +153,27 @@ def fuse(workspace: str | Path, project: str | Path | None = None, images: str |
     from fastmvs_cli.scene import verify_images
 
     fusion.check_config(config)
-    ws = Path(workspace)
-    if project is None:
+    if workspace is None and scene is None:
+        raise ProjectError("fuse: pass the workspace (a folder with depth/) or the scene its depth maps were made from")
+    ws = Path(workspace) if workspace is not None else Path(scene.workspace)
+    if scene is None and project is None:
         recorded = wspace.recorded_project(ws)
         if recorded is None and not (ws.parent / "sparse").exists():
             raise ProjectError(f"{ws}: no settings.json names its project; pass project= (the COLMAP project "
-                               "the depth maps were made from)")
+                               "the depth maps were made from) or scene=")
         project, images = recorded or (ws.parent, images)
-    scfg = scene_config if scene_config is not None else wspace.recorded_scene_config(ws)
-    if ply:
-        with wspace.session(ws):
-            scene = read_scene(Path(project), images=images and Path(images), workspace=ws, config=scfg)
-            verify_images(scene)
+    with wspace.session(ws) if ply else contextlib.nullcontext():
+        if scene is None:
+            scfg = scene_config if scene_config is not None else wspace.recorded_scene_config(ws)
+            scene = read_scene(Path(project), images=images and Path(images), workspace=ws, config=scfg, write=ply)
+        verify_images(scene)
+        if ply:
             res = fusion.run_fuse(scene, config, ws, device=device, view_config=view_config, progress=progress)
+    if ply:
         from fastmvs_cli.render import read_cloud
 
         xyz, rgb = read_cloud(res.path)
         return FusedPoints(xyz, rgb, res.path, res.totals, res.cloud_stats, res.seconds)
-    scene = read_scene(Path(project), images=images and Path(images), workspace=ws, config=scfg, write=False)
-    verify_images(scene)
     _, _, _, items = fusion.workspace_inputs(scene, config, ws, view_config, None)
     present = {it.stem for it in items if Path(it.depth).is_file()}  # as run_fuse: the views with depth maps
     for it, v in zip(items, scene.views):

@@ -134,3 +134,16 @@ def test_fuse_without_a_record_names_the_fix(tmp_path):
     (tmp_path / "ws" / "depth").mkdir(parents=True)
     with pytest.raises(FastMVSError, match="pass project="):
         fm.fuse(tmp_path / "ws")
+
+
+def test_fuse_a_workspace_without_record_takes_the_scene(projects, model, tmp_path):
+    """compute_depth_maps alone writes no settings.json: fuse(scene=...) uses the scene the maps were
+    made from; the workspace alone (default scene options) is refused, naming the options."""
+    small = SceneConfig(max_size=128)                        # not the default: the record would matter
+    scene = fm.load_scene(projects[1].path, workspace=tmp_path / "ws", config=small)
+    run = fm.compute_depth_maps(scene, model, view_config=VIEWS)
+    assert len(run.computed) == 5 and not (tmp_path / "ws" / "settings.json").exists()
+    cloud = fm.fuse(scene=scene, config=FUSE, ply=False, device="cpu")
+    assert len(cloud) > 0.05 * cloud.totals["pixels"] and not (tmp_path / "ws" / "fused.ply").exists()
+    with pytest.raises(FastMVSError, match="--max-size"):
+        fm.fuse(tmp_path / "ws", project=projects[1].path, config=FUSE, ply=False, device="cpu")
