@@ -10,6 +10,8 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from fastmvs_cli.errors import ConfigError
+
 #: Name of the default workspace folder, created inside the project folder (never in images/).
 DEFAULT_WORKSPACE_NAME = "fastmvs"
 
@@ -467,11 +469,32 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return out
 
 
+def _check_names(cls: type, names, where: str) -> None:
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(names) - known)
+    if unknown:
+        raise ConfigError(f"{where}: {cls.__name__} has no field {', '.join(map(repr, unknown))}; "
+                          f"use one of {', '.join(sorted(known))}")
+
+
 def replace_some(cfg: Any, **overrides: Any) -> Any:
-    """Copy of ``cfg`` with the overrides that are not None applied (CLI options left unset)."""
-    names = {f.name for f in fields(cfg)}
-    kw = {k: v for k, v in overrides.items() if v is not None and k in names}
+    """Copy of ``cfg`` with the overrides that are not None applied (CLI options left unset).
+    ConfigError for a name that is not a field of ``cfg``."""
+    _check_names(type(cfg), overrides, "replace_some")
+    kw = {k: v for k, v in overrides.items() if v is not None}
     return type(cfg)(**{**asdict(cfg), **kw})
+
+
+def from_dict(cls: type, data: Any, where: str) -> Any:
+    """A config ``cls`` from a JSON section (as :func:`to_dict` wrote it; lists become tuples where
+    the field's default is a tuple), missing fields at their defaults. ConfigError naming ``where``
+    (the file) for a section that is not a dict or names a field ``cls`` does not have."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: the {cls.__name__} section is not a JSON object; delete the file or rerun")
+    _check_names(cls, data, where)
+    defaults = asdict(cls())
+    kw = {k: tuple(v) if isinstance(v, list) and isinstance(defaults[k], tuple) else v for k, v in data.items()}
+    return cls(**kw)
 
 
 __all__ = [
@@ -490,5 +513,6 @@ __all__ = [
     "TrainConfig",
     "to_dict",
     "replace_some",
+    "from_dict",
     "field",
 ]

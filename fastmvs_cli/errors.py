@@ -21,3 +21,7 @@ class WeightsError(FastMVSError):
 
 class DepthFileError(FastMVSError):
     """A depth map, confidence map or camera file is missing or corrupt."""
+
+
+class ConfigError(FastMVSError):
+    """Settings that name no field of their config (a typo, or a file from another program)."""

@@ -201,11 +201,20 @@ SETTINGS_NAME = "settings.json"
 
 def recorded_settings(workspace: Path) -> dict:
     """The settings a finished run wrote beside its results (``WORKSPACE/settings.json``: scene,
-    views, network, fuse, reconstruct sections), or {} when there is none or it cannot be read."""
+    views, network, fuse, reconstruct sections), or {} when there is none or it cannot be read.
+    The scene section, which later runs read back as their defaults, must name SceneConfig fields
+    only (ConfigError naming the file otherwise); the others are a record."""
     import json
 
+    from fastmvs_cli.config import SceneConfig, from_dict
+
+    path = Path(workspace) / SETTINGS_NAME
     try:
-        data = json.loads((Path(workspace) / SETTINGS_NAME).read_text())
+        data = json.loads(path.read_text())
     except (OSError, ValueError):
         return {}
-    return data if isinstance(data, dict) else {}
+    if not isinstance(data, dict):
+        return {}
+    if "scene" in data:
+        from_dict(SceneConfig, data["scene"], str(path))
+    return data

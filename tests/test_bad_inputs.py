@@ -286,6 +286,20 @@ def test_settings_json_is_written_with_the_results(finished, tmp_path, monkeypat
     assert before["views"]["num_depth"] == 16
 
 
+def test_settings_json_with_an_unknown_scene_field_is_refused_and_old_ones_still_read(finished, tmp_path):
+    """fuse reads its scene defaults back from settings.json: a field SceneConfig does not have is
+    named with the file; a file from an older version (a network field since retired) still reads."""
+    proj, ws = finished
+    copy = tmp_path / "ws"
+    shutil.copytree(ws, copy)
+    data = json.loads((copy / "settings.json").read_text())
+    (copy / "settings.json").write_text(json.dumps({**data, "scene": {**data["scene"], "max_sise": 64}}))
+    refused(fastmvs("fuse", proj, "--output", copy), str(copy / "settings.json"), "max_sise", "max_size")
+    (copy / "settings.json").write_text(json.dumps({**data, "network": {**data["network"], "half": False}}))
+    res = fastmvs("fuse", proj, "--output", copy)
+    assert res.returncode == 0, res.stderr
+
+
 class _Payload:
     def __reduce__(self):
         return (os.system, ("echo ran",))
