@@ -18,23 +18,20 @@ import argparse
 import json
 import os
 import resource
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from fastmvs_cli.config import FuseConfig, SceneConfig, ViewConfig  # noqa: E402
-from fastmvs_cli.depth_io import DepthCamera, stem_of, write_cam_txt, write_pfm  # noqa: E402
-from fastmvs_cli.export import colmap_fuse, run_export  # noqa: E402
-from fastmvs_cli.fusion import neighbour_stems, run_fuse  # noqa: E402
-from fastmvs_cli.geometry import pixel_grid, scale_intrinsics  # noqa: E402
-from fastmvs_cli.scene import load_scene  # noqa: E402
+from fastmvs_cli.config import FuseConfig, SceneConfig, ViewConfig
+from fastmvs_cli.depth_io import DepthCamera, stem_of, write_cam_txt, write_pfm
+from fastmvs_cli.export import colmap_fuse, run_export
+from fastmvs_cli.fusion import neighbour_stems, run_fuse
+from fastmvs_cli.geometry import pixel_grid, scale_intrinsics
+from fastmvs_cli.scene import load_scene
 
-import open3d  # noqa: E402,F401  (imported before any timing: its import is not fusion work)
+import open3d  # noqa: F401  (imported before any timing: its import is not fusion work)
 
 
 def synthetic_workspace(out: Path, views: int, size: tuple[int, int], noise: float, seed: int = 0):

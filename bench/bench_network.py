@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import resource
-import sys
 import time
 from pathlib import Path
 
@@ -22,9 +21,8 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
-sys.path.insert(0, str(REPO))
 
-from fastmvs_cli.weights import load_model  # noqa: E402
+from fastmvs_cli.weights import load_model
 
 STAGES = ("features", "cost_volume", "regularizer", "propagation", "gauss_newton")
 DEPTH_KEYS = ("coarse_depth", "coarse_depth_up", "propagated_depth", "refined_depth")

@@ -41,18 +41,17 @@ import logging
 import math
 import os
 import shutil
-import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
-import torch  # noqa: E402
+import torch
 
-from fastmvs_cli.config import DEFAULT_WEIGHTS, EvalConfig, FuseConfig, SceneConfig, ViewConfig, to_dict  # noqa: E402
-from fastmvs_cli.weights import file_sha256  # noqa: E402
+from fastmvs_cli.config import DEFAULT_WEIGHTS, EvalConfig, FuseConfig, SceneConfig, ViewConfig, to_dict
+from fastmvs_cli.json_io import write_json
+from fastmvs_cli.weights import file_sha256
 
 SHARED = REPO.parent / "shared"
 OFFICIAL = SHARED / "reference" / "fastmvsnet_official" / "pretrained.pth"
@@ -165,15 +164,6 @@ def _loadavg() -> list[float]:
         return []
 
 
-def _write_json(path: Path, data: dict) -> None:
-    from fastmvs_cli.eval.run import _json_ready
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(_json_ready(data), indent=1, allow_nan=False, default=str))
-    os.replace(tmp, path)
-
-
 def _pick(d: dict, t: float):
     """A dict keyed by thresholds (floats, or '%g' strings after JSON) at threshold t."""
     for k, v in d.items():
@@ -284,7 +274,7 @@ def run_scene(spec: SceneSpec, w: WeightsEntry, out: Path, device: torch.device,
         if "cloud_vs_gt" in rep:
             sec["cloud_vs_gt"] = cloud_scores(rep["cloud_vs_gt"], th)
         res[name] = sec
-    _write_json(result_path, res)
+    write_json(result_path, res)
     return json.loads(result_path.read_text())
 
 
@@ -435,7 +425,7 @@ def main() -> None:
     summary = {"weights": [{"label": w.label, "path": str(w.path), "sha256": w.sha} for w in weights],
                "full": args.full, "scenes": [asdict(s) for s in specs], "results": results}
     out_json = args.json or args.out / f"results{tag}.json"
-    _write_json(out_json, summary)
+    write_json(out_json, summary)
     print(f"wrote {out_json} and {table_md}")
 
 

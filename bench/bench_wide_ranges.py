@@ -22,25 +22,23 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
-from fastmvs_cli.config import DEFAULT_WEIGHTS, SceneConfig, ViewConfig  # noqa: E402
-from fastmvs_cli.depth import FeatureCache, infer_view  # noqa: E402
-from fastmvs_cli.depth_io import read_pfm, stem_of  # noqa: E402
-from fastmvs_cli.eval.metrics import sparse_pairs  # noqa: E402
-from fastmvs_cli.geometry import scale_intrinsics  # noqa: E402
-from fastmvs_cli.scene import load_scene  # noqa: E402
-from fastmvs_cli.views import narrowed_range, plan_views  # noqa: E402
-from fastmvs_cli.weights import load_model  # noqa: E402
+from fastmvs_cli.config import DEFAULT_WEIGHTS, SceneConfig, ViewConfig
+from fastmvs_cli.depth import FeatureCache, infer_view
+from fastmvs_cli.depth_io import read_pfm, stem_of
+from fastmvs_cli.eval.metrics import sparse_pairs
+from fastmvs_cli.geometry import scale_intrinsics
+from fastmvs_cli.scene import load_scene
+from fastmvs_cli.views import narrowed_range, plan_views
+from fastmvs_cli.weights import load_model
 
 SHARED = REPO.parent / "shared"
 WEIGHTS = {"default": DEFAULT_WEIGHTS, "official": SHARED / "reference" / "fastmvsnet_official" / "pretrained.pth"}

@@ -220,12 +220,9 @@ def main() -> None:
     results = {}
     for w in args.weights:
         if w.endswith(".pt"):  # a training checkpoint (running BatchNorm statistics as they are)
-            import sys
+            from fastmvs_cli.train.trainer import checkpoint_model
 
-            sys.path.insert(0, str(Path(__file__).resolve().parent))
-            from show_depth import load_any
-
-            model = load_any(Path(w)).to(args.device)
+            model = checkpoint_model(Path(w)).to(args.device)
             settings = model.settings
         else:
             model, settings = load_model(w, args.device)

@@ -18,19 +18,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from fastmvs_cli.config import FuseConfig, SceneConfig  # noqa: E402
-from fastmvs_cli.depth_io import read_cam_txt, read_pfm  # noqa: E402
-from fastmvs_cli.fusion import fuse_views, neighbour_stems, scene_inputs  # noqa: E402
-from fastmvs_cli.scene import load_scene  # noqa: E402
+from fastmvs_cli.config import FuseConfig, SceneConfig
+from fastmvs_cli.depth_io import read_cam_txt, read_pfm
+from fastmvs_cli.fusion import fuse_views, neighbour_stems, scene_inputs
+from fastmvs_cli.scene import load_scene
 
 
 def sparse_reference(scene, project: Path, min_track: int = 3) -> tuple[np.ndarray, np.ndarray]:

@@ -15,25 +15,18 @@ import cv2
 import numpy as np
 import torch
 
-from fastmvs_cli.config import ModelSettings, SceneConfig, ViewConfig
+from fastmvs_cli.config import SceneConfig, ViewConfig
 from fastmvs_cli.depth import infer_view
 from fastmvs_cli.depth_io import read_pfm, stem_of
-from fastmvs_cli.network import FastMVSNet
 from fastmvs_cli.scene import load_scene
+from fastmvs_cli.train.trainer import checkpoint_model
 from fastmvs_cli.views import plan_view
 from fastmvs_cli.weights import load_model
 
 
 def load_any(path: Path):
-    if path.suffix == ".pt":
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        import json
-
-        cfg = json.loads(ckpt["config"])
-        model = FastMVSNet(ModelSettings(input_norm=cfg["input_norm"], bn_mode="eval"))
-        model.load_state_dict(ckpt["model"])
-        return model.eval()
-    return load_model(path, "cpu")[0]
+    """Weights (ours or the official checkpoint) or a training checkpoint (.pt), on the CPU."""
+    return checkpoint_model(path) if path.suffix == ".pt" else load_model(path, "cpu")[0]
 
 
 def main() -> None:

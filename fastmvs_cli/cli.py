@@ -284,7 +284,8 @@ def info(
 ) -> None:
     """Show what the project becomes for the network: cameras, images, points; per view its sources and depth range."""
     from fastmvs_cli.errors import ViewError
-    from fastmvs_cli.info import render, run_info, write_json
+    from fastmvs_cli.info import render, run_info
+    from fastmvs_cli.json_io import write_json
 
     keys, src = view_keys(view), view_keys(sources)
     if src and (not keys or len(keys) != 1):

@@ -33,6 +33,7 @@ from fastmvs_cli import depth_io
 from fastmvs_cli.errors import DepthFileError, FastMVSError, ViewError
 from fastmvs_cli.devices import resolve_device  # noqa: F401  (re-exported for callers)
 from fastmvs_cli.geometry import crop_intrinsics, scale_intrinsics, turn_cameras, turn_image
+from fastmvs_cli.json_io import json_ready, write_json
 from fastmvs_cli.scene import input_padding, pad_array
 
 log = logging.getLogger("fastmvs")
@@ -83,7 +84,7 @@ def _sampling_settings(r) -> dict:
 def made_with_matches(out_dir: Path, view_name: str, settings: dict) -> bool:
     """True when this view's ``<stem>.made_with.json`` records exactly ``settings`` (made_with)."""
     try:
-        return json.loads(depth_paths(out_dir, view_name)["made_with"].read_text()) == json.loads(json.dumps(settings))
+        return json.loads(depth_paths(out_dir, view_name)["made_with"].read_text()) == json_ready(settings)
     except (OSError, ValueError):
         return False
 
@@ -147,8 +148,7 @@ def write_view_outputs(out_dir: Path, plan, outputs: dict[str, np.ndarray], save
                 p[key] = out_dir / f"{stem}{suffix}"
                 depth_io.write_pfm(p[key], outputs[key])
     if settings is not None:
-        with depth_io.atomic_file(p["made_with"]) as tmp:
-            tmp.write_text(json.dumps(settings, indent=1))
+        write_json(p["made_with"], settings)
     depth_io.write_cam_txt(p["cam"], cam)
     return p
 

@@ -24,7 +24,6 @@ a grid of pixels of each view, observed in each neighbour where the depths agree
 
 from __future__ import annotations
 
-import json
 import logging
 import shutil
 import tempfile
@@ -40,6 +39,7 @@ import torch
 from fastmvs_cli import geometry
 from fastmvs_cli.config import FuseConfig, ViewConfig, to_dict
 from fastmvs_cli.depth_io import stem_of
+from fastmvs_cli.json_io import write_json
 from fastmvs_cli.fusion import (FuseInput, FusionError, _load_colour, _load_maps, _MapCache, check_config,
                                 cpu_threads, depth_normals, resolve_device,
                                 workspace_inputs)
@@ -208,10 +208,10 @@ def export_colmap_workspace(items: Sequence[FuseInput], out_dir: Path, config: F
             srcs = [names[s] for s in it.neighbours if s in by_stem and s != it.stem]
             pm += [names[it.stem], ", ".join(srcs) if srcs else "__auto__, 20"]
         (stereo / "patch-match.cfg").write_text("\n".join(pm) + "\n")
-        (tmp / EXPORT_MARKER).write_text(json.dumps({
+        write_json(tmp / EXPORT_MARKER, {
             "config": to_dict(config), "views": len(items), "input_type": INPUT_TYPE,
             "pixel_centres": "COLMAP MVS (integer); cameras have cx - 0.5, cy - 0.5",
-            "sparse_points": int(tracks.xyz.shape[0]), "seconds": time.perf_counter() - t0}, indent=2))
+            "sparse_points": int(tracks.xyz.shape[0]), "seconds": time.perf_counter() - t0})
         if out_dir.exists():
             old = out_dir.with_name(f".{out_dir.name}.old")
             shutil.rmtree(old, ignore_errors=True)

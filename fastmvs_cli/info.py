@@ -20,13 +20,11 @@ will give (``undistort_pending``: the images are not written yet; ``path`` is wh
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from fastmvs_cli.config import SceneConfig, ViewConfig, to_dict
-from fastmvs_cli.depth_io import atomic_file
 from fastmvs_cli.scene import Scene, load_scene, verify_images
 from fastmvs_cli.views import ViewPlan, plan_view, plan_views
 
@@ -105,15 +103,6 @@ def run_info(project: Path, images: Path | None = None, workspace: Path | None =
     return scene, scene_report(scene, plans, view_config)
 
 
-def write_json(path: Path, report: dict) -> None:
-    """Write the report atomically (temporary name, then rename)."""
-    path = Path(path)
-    with atomic_file(path) as tmp:
-        with open(tmp, "w") as f:
-            json.dump(report, f, indent=1)
-            f.write("\n")
-
-
 def render(report: dict) -> list:
     """Rich renderables of the report: summary, cameras, and one row per view."""
     from rich.table import Table
@@ -169,4 +158,4 @@ def render(report: dict) -> list:
     return out
 
 
-__all__ = ["run_info", "scene_report", "plan_dict", "write_json", "render"]
+__all__ = ["run_info", "scene_report", "plan_dict", "render"]

@@ -11,18 +11,17 @@ maps are computed once per run and kept in a bounded cache (:class:`fastmvs_cli.
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from fastmvs_cli import depth_io
 from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig, to_dict
 from fastmvs_cli.depth import (FeatureCache, load_scene_within_memory, made_with, made_with_matches, outputs_valid,
                                resolve_device, run_depth)
 from fastmvs_cli.devices import precision_name
+from fastmvs_cli.json_io import write_json
 from fastmvs_cli.network.fastmvsnet import Scratch
 from fastmvs_cli.workspace import SETTINGS_NAME
 
@@ -246,14 +245,9 @@ def _write_settings(ws: Path, *configs) -> None:
     """The resolved settings of this run, beside the outputs (so a result says how it was made)."""
     names = ("scene", "views", "network", "fuse", "reconstruct")
     data = {n: to_dict(c) for n, c in zip(names, configs)}
-    _write_json(ws / SETTINGS_NAME, data)
+    write_json(ws / SETTINGS_NAME, data)
 
 
 def _write_summary(ws: Path, res: ReconstructResult) -> None:
     data = {k: (str(v) if isinstance(v, Path) else v) for k, v in res.__dict__.items()}
-    _write_json(ws / "reconstruct.json", data)
-
-
-def _write_json(path: Path, data: dict) -> None:
-    with depth_io.atomic_file(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=1, default=str))
+    write_json(ws / "reconstruct.json", data)

@@ -54,6 +54,7 @@ from fastmvs_cli.config import DEFAULT_WORKSPACE_NAME, SceneConfig
 from fastmvs_cli.errors import ProjectError, ViewError
 from fastmvs_cli.geometry import crop_intrinsics, scale_intrinsics
 from fastmvs_cli.images import check_image_files, image_size, imread
+from fastmvs_cli.json_io import write_json
 
 log = logging.getLogger("fastmvs")
 
@@ -537,7 +538,7 @@ def undistort(model: Path, images_dir: Path, workspace: Path, names: list[str]) 
             lost = sorted(set(names) - set(done))
             raise ProjectError(f"{model}: pycolmap did not write undistorted image(s) {', '.join(lost[:5])}; "
                                f"see {workspace / 'logs' / 'undistort.log'}")
-        (tmp / UNDISTORT_MARKER).write_text(json.dumps(fp, indent=1))
+        write_json(tmp / UNDISTORT_MARKER, fp)
         if out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)

@@ -28,6 +28,7 @@ import torch
 from fastmvs_cli import config
 from fastmvs_cli.config import FASTMVSNET_ARCH, OFFICIAL_SETTINGS, ModelSettings, NetworkTuning
 from fastmvs_cli.depth_io import atomic_file
+from fastmvs_cli.json_io import write_json
 from fastmvs_cli.devices import resolve_precision
 from fastmvs_cli.errors import WeightsError
 from fastmvs_cli.network import FastMVSNet
@@ -215,7 +216,5 @@ def save_weights(model: FastMVSNet, settings: ModelSettings, path: str | Path) -
     state = {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
     with atomic_file(path) as tmp:
         save_file(state, str(tmp), metadata={"arch": settings.arch})
-    text = json.dumps(asdict(settings), indent=1) + "\n"
-    with atomic_file(_settings_path(path)) as tmp:
-        tmp.write_text(text)
+    write_json(_settings_path(path), asdict(settings))
     return path

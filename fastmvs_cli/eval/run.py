@@ -23,7 +23,6 @@ ray into the original camera (pycolmap's projection, so distorted originals are 
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 from pathlib import Path
@@ -32,8 +31,9 @@ from typing import Any
 import numpy as np
 
 from fastmvs_cli.config import EvalConfig, SceneConfig, to_dict
-from fastmvs_cli.depth_io import atomic_file, read_cam_txt, read_pfm, stem_of
+from fastmvs_cli.depth_io import read_cam_txt, read_pfm, stem_of
 from fastmvs_cli.errors import FastMVSError
+from fastmvs_cli.json_io import write_json
 from fastmvs_cli.eval import cloud as cloud_mod
 from fastmvs_cli.eval.masks import MaskIndex, read_mask, read_point_ids, visual_hull
 from fastmvs_cli.eval.metrics import (
@@ -278,24 +278,9 @@ def _median_sparse_depth(scene, good_ids: np.ndarray, xyz_of: dict) -> float:
     return float(np.median(z))
 
 
-def _json_ready(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {(f"{k:g}" if isinstance(k, float) else str(k)): _json_ready(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_ready(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
-
-
 def write_report(report: dict[str, Any], path: Path) -> Path:
     """Write the report as JSON (NaN -> null, threshold keys as '%g' strings), atomically."""
-    path = Path(path)
-    with atomic_file(path) as tmp:
-        tmp.write_text(json.dumps(_json_ready(report), indent=1, allow_nan=False))
-    return path
+    return write_json(path, report)
 
 
 def _pct(x: float, digits: int = 1) -> str:

@@ -37,6 +37,7 @@ from fastmvs_cli.config import SyntheticConfig
 from fastmvs_cli.depth_io import atomic_file, read_pfm, stem_of, write_pfm
 from fastmvs_cli.errors import FastMVSError
 from fastmvs_cli.images import imread
+from fastmvs_cli.json_io import write_json
 from fastmvs_cli.synthetic.colmap_writer import SparsePoints, sample_points, write_model
 from fastmvs_cli.synthetic.render import Light, Renderer
 from fastmvs_cli.synthetic.scenes import KINDS, SceneLayout, build
@@ -304,8 +305,7 @@ def _write_json(scene: SyntheticScene, lights, exposures, layout: SceneLayout) -
         ],
     }
     path = scene.path / SCENE_JSON
-    with atomic_file(path) as tmp:
-        tmp.write_text(json.dumps(doc, indent=1))
+    write_json(path, doc)
 
 
 def load_scene(path: str | Path) -> SyntheticScene:

@@ -488,6 +488,18 @@ def run_train(config: TrainConfig, sources: TrainSources, out_dir: Path, resume:
     return trainer, path
 
 
+def checkpoint_model(path: Path) -> nn.Module:
+    """The network of a training checkpoint (``checkpoint.pt``) on the CPU in eval mode, its
+    BatchNorm running statistics as the last steps left them (``export`` recalibrates them)."""
+    from fastmvs_cli.network import FastMVSNet
+
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    cfg = json.loads(ckpt["config"])
+    model = FastMVSNet(ModelSettings(input_norm=cfg["input_norm"], bn_mode="eval"))
+    model.load_state_dict(ckpt["model"])
+    return model.eval()
+
+
 def _init_from(model: nn.Module, path: Path, config: TrainConfig) -> None:
     """Copy the weights of ``path`` (ours, safetensors) into ``model`` (fine-tuning start)."""
     from fastmvs_cli.train.dataset import TrainDataError
