@@ -34,7 +34,7 @@ from fastmvs_cli.errors import DepthFileError, FastMVSError, ViewError
 from fastmvs_cli.devices import resolve_device  # noqa: F401  (re-exported for callers)
 from fastmvs_cli.geometry import crop_intrinsics, scale_intrinsics, turn_cameras, turn_image
 from fastmvs_cli.json_io import json_ready, write_json
-from fastmvs_cli.scene import input_padding, pad_array
+from fastmvs_cli.sizing import input_padding, pad_array
 
 log = logging.getLogger("fastmvs")
 
@@ -407,7 +407,7 @@ def available_memory(device: torch.device | str = "cpu") -> tuple[int, str]:
 def network_input_sizes(scene, scene_config) -> list[tuple[int, int]]:
     """The distinct network inputs (Wp, Hp) the scene's views get under ``scene_config`` (resized
     by :func:`fastmvs_cli.scene.network_fit`, then padded to ``multiple``), largest first."""
-    from fastmvs_cli.scene import network_fit
+    from fastmvs_cli.sizing import network_fit
 
     out = set()
     for w, h in {(v.image_camera.width, v.image_camera.height) for v in scene.views}:

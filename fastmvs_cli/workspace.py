@@ -24,7 +24,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
-from fastmvs_cli.errors import FastMVSError
+from fastmvs_cli.errors import FastMVSError, ProjectError
 
 log = logging.getLogger("fastmvs")
 
@@ -66,8 +66,6 @@ def os_error(exc: OSError, path: Path | str | None = None) -> WorkspaceError:
 def prepare(workspace: Path) -> Path:
     """Make sure ``workspace`` is a folder this process can write (created if missing); writes and
     removes a probe file, so a read-only mount or a full disk is found before any work."""
-    from fastmvs_cli.scene import check_writable
-
     ws = Path(workspace)
     if ws.exists() and not ws.is_dir():
         raise WorkspaceError(f"--output {ws}: is a file, not a folder; pass a folder (or move the file away)")
@@ -194,6 +192,18 @@ def _remove_if_empty(ws: Path) -> None:
             ws.rmdir()
     except OSError:
         pass
+
+
+def check_writable(folder: Path) -> None:
+    """ProjectError unless ``folder`` can be created/written: its nearest existing ancestor must be
+    a folder with write permission bits (honoured even when running as root, so read-only data
+    folders stay untouched)."""
+    p = Path(folder).absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    mode = p.stat().st_mode
+    if not p.is_dir() or not (mode & 0o222) or not os.access(p, os.W_OK):
+        raise ProjectError(f"{p} is read-only, so the workspace {folder} cannot be written there; pass --output DIR")
 
 
 SETTINGS_NAME = "settings.json"
