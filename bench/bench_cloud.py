@@ -137,7 +137,9 @@ def fuse_cloud(scene, plans, ws: Path, config: FuseConfig):
 
 def colmap_cloud(scene, plans, ws: Path) -> tuple[np.ndarray, float]:
     """pycolmap.stereo_fusion (its defaults) on the maps exported as a COLMAP workspace -> (xyz, seconds)."""
-    from fastmvs_cli.export import colmap_fuse, run_export
+    from colmap_fusion import colmap_fuse
+
+    from fastmvs_cli.export import run_export
     from fastmvs_cli.fusion import plan_neighbours
 
     exp = run_export(scene, FuseConfig(), ws, device="cpu", neighbours=plan_neighbours(plans))

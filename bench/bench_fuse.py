@@ -23,13 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
-
 from fastmvs_cli.config import FuseConfig, SceneConfig, ViewConfig
 from fastmvs_cli.depth_io import DepthCamera, stem_of, write_cam_txt, write_pfm
-from fastmvs_cli.export import colmap_fuse, run_export
+from fastmvs_cli.export import run_export
 from fastmvs_cli.fusion import neighbour_stems, run_fuse
 from fastmvs_cli.geometry import pixel_grid, scale_intrinsics
 from fastmvs_cli.scene import load_scene
+
+from colmap_fusion import colmap_fuse
 
 import open3d  # noqa: F401  (imported before any timing: its import is not fusion work)
 

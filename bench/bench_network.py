@@ -19,11 +19,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
-
 from fastmvs_cli.weights import load_model
 
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
 STAGES = ("features", "cost_volume", "regularizer", "propagation", "gauss_newton")
 DEPTH_KEYS = ("coarse_depth", "coarse_depth_up", "propagated_depth", "refined_depth")
 PROB_KEYS = ("prob_volume", "coarse_prob_lowres", "coarse_prob", "prop_weights")

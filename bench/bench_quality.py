@@ -45,14 +45,13 @@ import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-
 import torch
 
 from fastmvs_cli.config import DEFAULT_WEIGHTS, EvalConfig, FuseConfig, SceneConfig, ViewConfig, to_dict
 from fastmvs_cli.json_io import write_json
 from fastmvs_cli.weights import file_sha256
 
+REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 OFFICIAL = SHARED / "reference" / "fastmvsnet_official" / "pretrained.pth"
 BENCH_VERSION = 2  # bump when the scores computed change meaning (invalidates cached result.json)

@@ -26,8 +26,6 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-
 import numpy as np
 import torch
 
@@ -40,6 +38,7 @@ from fastmvs_cli.scene import load_scene
 from fastmvs_cli.views import narrowed_range, plan_views
 from fastmvs_cli.weights import load_model
 
+REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 WEIGHTS = {"default": DEFAULT_WEIGHTS, "official": SHARED / "reference" / "fastmvsnet_official" / "pretrained.pth"}
 REAL = ("dtu_scan65", "lund_door", "templeSparseRing", "castle-P30", "entry-P10")

@@ -10,7 +10,7 @@ refined depth (320x224) is compared with the triangulated sparse points each vie
 (ground-truth poses, so the points are a fair depth reference): median |error| in mm, share
 within 1 / 2 mm, share off by more than 10 mm; also for the points inside every object mask.
 
-Synthetic: scenes of the held-out seeds fastmvs_cli.train.variety.EVAL_SEEDS (never trained on;
+Synthetic: scenes of the held-out seeds EVAL_SEEDS (never trained on;
 training seeds start at TRAIN_SEED_START), default make_scene options, 10 views at 640x512, D = 48,
 4 sources; the refined depth (320x256) against the exact GT depth where the GT lies inside the
 view's depth range: median relative error and shares within 0.5 / 1 / 2 %.
@@ -48,12 +48,21 @@ from fastmvs_cli.depth_io import read_pfm, stem_of
 from fastmvs_cli.eval.metrics import sparse_pairs
 from fastmvs_cli.geometry import scale_intrinsics
 from fastmvs_cli.scene import load_scene
-from fastmvs_cli.train.variety import EVAL_SEEDS, VALIDATION_SEEDS, scene_options
+from fastmvs_cli.train.variety import scene_options
 from fastmvs_cli.views import plan_views
 from fastmvs_cli.weights import load_model
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+#: Held-out synthetic seeds of the evaluation (below TRAIN_SEED_START: never trained on), and their kinds.
+EVAL_SEEDS = tuple(range(900, 906))
 EVAL_KINDS = ("object", "object", "object", "object", "facade", "room")
+#: Held-out synthetic seeds for choosing between training runs (never trained on, never reported as
+#: a test): rendered with the training variety of scene_options, so they are as hard as training.
+VALIDATION_SEEDS = tuple(range(800, 808)) + tuple(range(810, 818)) + tuple(range(820, 824))
+#: Validation seeds drawn with the second variety; the last four with the cameras on their side or
+#: upside down (training turns samples instead, TrainConfig.rotate_fraction).
+VALIDATION_V2 = range(810, 824)
+VALIDATION_ROLL = {820: 90.0, 821: 90.0, 822: 270.0, 823: 180.0}
 
 
 def _stats_abs(err: np.ndarray) -> dict:
@@ -126,7 +135,9 @@ def validation_scene(root: Path, seed: int) -> Path:
     """Scene ``seed`` of VALIDATION_SEEDS with the training variety (scene_options)."""
     from fastmvs_cli.synthetic import make_scene
 
-    opts = scene_options(seed)
+    opts = scene_options(seed, version=2 if seed in VALIDATION_V2 else 1)
+    if seed in VALIDATION_ROLL:
+        opts["roll_deg"] = VALIDATION_ROLL[seed]
     kind = opts.pop("kind")
     path = root / f"val_{seed}_{kind}"
     if not (path / "gt" / "scene.json").is_file():

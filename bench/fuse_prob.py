@@ -23,7 +23,6 @@ from pathlib import Path
 
 import numpy as np
 
-
 from fastmvs_cli.config import FuseConfig, SceneConfig
 from fastmvs_cli.depth_io import read_cam_txt, read_pfm
 from fastmvs_cli.fusion import fuse_views, neighbour_stems, scene_inputs

@@ -254,24 +254,5 @@ def run_export(scene, config: FuseConfig = FuseConfig(), workspace: Path | None 
                                    scene_tracks(scene, shapes), device)
 
 
-def colmap_fuse(workspace: Path, output: Path, options: dict | None = None, log_path: Path | None = None):
-    """Run ``pycolmap.stereo_fusion`` on an exported workspace (its log into ``log_path``).
-
-    Returns the fused pycolmap reconstruction's points as (xyz [N, 3], rgb [N, 3] uint8)."""
-    import pycolmap
-
-    from fastmvs_cli.scene import _native_output_to
-
-    opts = pycolmap.StereoFusionOptions(**(options or {}))
-    log_path = Path(log_path) if log_path else Path(workspace) / "stereo_fusion.log"
-    with _native_output_to(log_path):
-        rec = pycolmap.stereo_fusion(str(output), str(workspace), workspace_format="COLMAP",
-                                     input_type=INPUT_TYPE, options=opts, output_type="PLY")
-    pts = rec.points3D
-    xyz = np.array([p.xyz for p in pts.values()], np.float64).reshape(-1, 3)
-    rgb = np.array([p.color for p in pts.values()], np.uint8).reshape(-1, 3)
-    return xyz, rgb
-
-
 __all__ = ["SparseTracks", "tracks_from_depth", "export_colmap_workspace", "scene_tracks", "run_export",
-           "colmap_fuse", "EXPORT_MARKER"]
+           "EXPORT_MARKER", "INPUT_TYPE"]

@@ -437,7 +437,7 @@ def test_export_is_fused_by_pycolmap_near_our_cloud(tmp_path):
     import open3d as o3d
     import pycolmap
 
-    from fastmvs_cli.export import EXPORT_MARKER, colmap_fuse, run_export
+    from fastmvs_cli.export import EXPORT_MARKER, INPUT_TYPE, run_export
     from fastmvs_cli.fusion import run_fuse
 
     scene, ws = analytic_project(tmp_path / "proj")
@@ -455,7 +455,9 @@ def test_export_is_fused_by_pycolmap_near_our_cloud(tmp_path):
     cam = rec.cameras[rec.find_image_with_name(name).camera_id]
     assert (cam.width, cam.height) == (IMG_W // 2, IMG_H // 2)
     assert np.allclose(cam.params, [70, 70, IMG_W / 4 - 0.5, IMG_H / 4 - 0.5])  # COLMAP MVS pixel centres
-    xyz, rgb = colmap_fuse(out, out / "fused.ply", {"min_num_pixels": 3})
+    fused = pycolmap.stereo_fusion(str(out / "fused.ply"), str(out), workspace_format="COLMAP", input_type=INPUT_TYPE,
+                                   options=pycolmap.StereoFusionOptions(min_num_pixels=3), output_type="PLY")
+    xyz = np.array([p.xyz for p in fused.points3D.values()]).reshape(-1, 3)
     assert xyz.shape[0] > 100
     footprint = 5.0 / 70.0
     d_surf = surface_distance(xyz)

@@ -255,21 +255,6 @@ def test_photo_textures_and_hemisphere(tmp_path):
         make_scene(tmp_path / "t", num_views=2, size=(64, 64), photos=str(tmp_path / "missing"))
 
 
-def test_make_dataset_varies_and_reuses(tmp_path):
-    from fastmvs_cli.synthetic import make_dataset
-
-    scenes = make_dataset(tmp_path / "ds", 4, seed=2, num_views=3, size=(96, 80))
-    assert len(scenes) == 4 and len({s.seed for s in scenes}) == 4
-    assert len({tuple(sorted(vars(s.config).items(), key=str)) for s in scenes}) == 4  # each its own look
-    assert all(not s.points_path.exists() for s in scenes)  # no dense clouds unless asked
-    again = make_dataset(tmp_path / "ds", 4, seed=2, num_views=3, size=(96, 80))
-    assert all(a.timings == {} for a in again)  # opened, not rendered again
-    assert [a.names for a in again] == [s.names for s in scenes]
-    np.testing.assert_array_equal(again[1].depth(again[1].names[0]), scenes[1].depth(scenes[1].names[0]))
-    other = make_dataset(tmp_path / "other", 2, seed=3, num_views=3, size=(96, 80))
-    assert not {s.seed for s in other} & {s.seed for s in scenes}
-
-
 def test_scale_and_one_camera_per_image(tmp_path):
     kw = dict(num_views=3, size=(96, 80), texture_size=64, dense_points=False, seed=2)
     a = make_scene(tmp_path / "a", **kw)

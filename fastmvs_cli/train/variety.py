@@ -1,13 +1,13 @@
 """Which synthetic scenes to train on: a seed -> make_scene arguments, with the variety that matters.
 
-The first from-scratch experiment failed on large untextured, white and shiny surfaces (DTU
-scan65's skull dome), so scenes draw, per seed: the kind (mostly DTU-like objects on a table seen
-from rings of views with a ~30 degree field of view; also facades and rooms), a large share of flat
-white/grey and of glossy materials, weak textures in some scenes, strong per-view lighting and
-exposure changes, sensor noise, blur and JPEG artefacts.
+Scenes draw, per seed: the kind (mostly DTU-like objects on a table seen from rings of views with
+a ~30 degree field of view; also facades and rooms), a large share of flat white/grey and of
+glossy materials (large untextured, white and shiny surfaces are where depth fails), weak
+textures in some scenes, strong per-view lighting and exposure changes, sensor noise, blur and
+JPEG artefacts.
 
-Seeds: training scenes use ``TRAIN_SEED_START + i``; evaluation uses seeds below
-``TRAIN_SEED_START`` (bench/eval_weights.py uses ``EVAL_SEEDS``), so the two never overlap.
+Seeds: training scenes use ``TRAIN_SEED_START + i``; seeds below ``TRAIN_SEED_START`` are never
+trained on (the held-out sets of bench/eval_weights.py lie there).
 """
 
 from __future__ import annotations
@@ -18,28 +18,20 @@ import numpy as np
 
 #: First seed of the training scenes (training uses TRAIN_SEED_START, TRAIN_SEED_START + 1, ...).
 TRAIN_SEED_START = 100_000
-#: Held-out synthetic seeds of the evaluation (never trained on).
-EVAL_SEEDS = tuple(range(900, 906))
-#: Held-out synthetic seeds for choosing between training runs (never trained on, never reported as
-#: a test): rendered with the training variety of scene_options, so they are as hard as training.
-VALIDATION_SEEDS = tuple(range(800, 808)) + tuple(range(810, 818)) + tuple(range(820, 824))
-#: Seeds drawn with the second variety (see scene_options): training seeds from TRAIN_V2_START on,
-#: and the validation seeds 810-817 and 820-823 (the last four with cameras on their side or
-#: upside down; training turns samples instead, TrainConfig.rotate_fraction).
+#: Training seeds from here on draw the second variety (:func:`variety_version`).
 TRAIN_V2_START = 100_200
-VALIDATION_V2 = range(810, 824)
-VALIDATION_ROLL = {820: 90.0, 821: 90.0, 822: 270.0, 823: 180.0}
 
 
 def variety_version(seed: int) -> int:
-    """1: the first sessions' variety; 2: adds wide baselines, objects without a table in front of a
-    dark (or bright) background, fine relief and colonnades (templeSparseRing's failure: our weights
-    were trained on neighbours 6-14 degrees apart; the temple ring's are 22.5 degrees apart)."""
-    return 2 if seed >= TRAIN_V2_START or seed in VALIDATION_V2 else 1
+    """The variety a training seed draws: 1 (views 6-14 degrees apart, objects on a table), or 2
+    from TRAIN_V2_START on (on top of 1: view steps of 8-30 degrees, objects without a table in
+    front of a dark or bright background, fine relief and colonnades)."""
+    return 2 if seed >= TRAIN_V2_START else 1
 
 
-def scene_options(seed: int) -> dict:
-    """make_scene keyword arguments (kind and SyntheticConfig fields) for scene ``seed``."""
+def scene_options(seed: int, version: int | None = None) -> dict:
+    """make_scene keyword arguments (kind and SyntheticConfig fields) for scene ``seed``, drawn
+    with variety ``version`` (None: :func:`variety_version` of the seed)."""
     rng = np.random.default_rng([seed, 31337])
     kind = str(rng.choice(["object", "facade", "room"], p=[0.7, 0.15, 0.15]))
     o: dict = {"kind": kind}
@@ -65,10 +57,8 @@ def scene_options(seed: int) -> dict:
         o["jpeg_quality"] = int(rng.integers(80, 98))
     o["supersample"] = 2 if rng.random() < 0.3 else 1
     o["dense_points"] = False
-    if variety_version(seed) == 2:
+    if (variety_version(seed) if version is None else version) == 2:
         _second_variety(np.random.default_rng([seed, 4242]), o)
-    if seed in VALIDATION_ROLL:
-        o["roll_deg"] = VALIDATION_ROLL[seed]
     return o
 
 
