@@ -584,7 +584,7 @@ def eval_cmd(
 
 # --- train ---------------------------------------------------------------------------------------
 
-from fastmvs_cli.config import TrainConfig  # noqa: E402  (this section's defaults)
+from fastmvs_cli.train.config import TrainConfig  # noqa: E402  (this section's defaults)
 
 
 def _train_size(text: str) -> tuple[int, int]:

@@ -14,7 +14,7 @@ import numpy as np
 import pycolmap
 
 from fastmvs_cli import depth_io
-from fastmvs_cli.config import TrainConfig
+from fastmvs_cli.train.config import TrainConfig
 
 #: Small training settings for the tests (128 x 128 crops, short logs, no timed checkpoints).
 SMALL = TrainConfig(width=128, height=128, log_every=2, seed=3, checkpoint_minutes=60.0)

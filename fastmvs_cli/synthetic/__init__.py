@@ -2,7 +2,7 @@
 
 ``make_scene(out_dir, kind="object", num_views=10, size=(640, 512), seed=0, **options)`` renders one
 scene (see :mod:`fastmvs_cli.synthetic.engine` for the files it writes and
-:class:`fastmvs_cli.config.SyntheticConfig` for the options); ``load_scene(path)`` opens it again
+:class:`fastmvs_cli.synthetic.config.SyntheticConfig` for the options); ``load_scene(path)`` opens it again
 (the training scenes' variety is :mod:`fastmvs_cli.train.variety`).
 """
 

@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from fastmvs_cli.config import SyntheticConfig
+from fastmvs_cli.synthetic.config import SyntheticConfig
 from fastmvs_cli.depth_io import atomic_file, read_pfm, stem_of, write_pfm
 from fastmvs_cli.errors import FastMVSError
 from fastmvs_cli.images import imread

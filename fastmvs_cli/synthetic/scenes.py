@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fastmvs_cli.config import SyntheticConfig
+from fastmvs_cli.synthetic.config import SyntheticConfig
 from fastmvs_cli.errors import FastMVSError
 from fastmvs_cli.synthetic import meshes as M
 from fastmvs_cli.synthetic.cameras import hemisphere_positions, intrinsics, look_at, ring_positions

@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from fastmvs_cli.config import SyntheticConfig
+from fastmvs_cli.synthetic.config import SyntheticConfig
 
 
 _GAMMA_LUT = (np.linspace(0.0, 1.0, 4096) ** (1 / 2.2) * 255.0).astype(np.float32)

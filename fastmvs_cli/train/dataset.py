@@ -39,7 +39,8 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from fastmvs_cli import depth_io
-from fastmvs_cli.config import TrainConfig, ViewConfig
+from fastmvs_cli.config import ViewConfig
+from fastmvs_cli.train.config import TrainConfig
 from fastmvs_cli.errors import ProjectError
 from fastmvs_cli.images import imread
 from fastmvs_cli.geometry import camera_centre, crop_intrinsics, scale_intrinsics, turn_cameras, turn_image

@@ -23,7 +23,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from fastmvs_cli.config import SceneConfig, TrainConfig, ViewConfig
+from fastmvs_cli.config import SceneConfig, ViewConfig
+from fastmvs_cli.train.config import TrainConfig
 from fastmvs_cli.geometry import project, relative_pose, sample, scale_intrinsics, transform, unproject
 
 

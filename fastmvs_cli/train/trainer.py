@@ -30,9 +30,10 @@ import torch
 import torch.nn as nn
 from torch.utils.data import DataLoader
 
-from fastmvs_cli.config import ModelSettings, TrainConfig, to_dict
+from fastmvs_cli.config import ModelSettings, to_dict
 from fastmvs_cli.depth_io import atomic_file
 from fastmvs_cli.devices import resolve_precision
+from fastmvs_cli.train.config import TrainConfig
 from fastmvs_cli.train.dataset import StreamSampler
 from fastmvs_cli.train.loss import fastmvs_loss
 
