@@ -22,8 +22,8 @@ import numpy as np
 
 from fastmvs_cli.config import EvalConfig, SceneConfig
 from fastmvs_cli.depth_io import read_cam_txt, read_pfm, stem_of
+from fastmvs_cli.eval.inputs import colmap_camera, img_from_cam
 from fastmvs_cli.eval.metrics import sample_depth
-from fastmvs_cli.eval.run import _colmap_camera, _img_from_cam
 from fastmvs_cli.scene import load_scene
 
 DIST_BINS = (0, 3, 6, 10, 20, 40, np.inf)
@@ -43,8 +43,8 @@ def point_errors(scene, workspaces: dict[str, Path], dark: float) -> dict[str, n
         xyz = scene.points_xyz[[index[int(i)] for i in ids]]  # [N, 3] world
         T = view.cam_from_world
         xyz_cam = xyz @ T[:3, :3].T + T[:3, 3]  # [N, 3]
-        cam0 = _colmap_camera(scene.cameras[view.camera_id])
-        uv0 = _img_from_cam(cam0)(xyz_cam)  # [N, 2] original image pixels
+        cam0 = colmap_camera(scene.cameras[view.camera_id])
+        uv0 = img_from_cam(cam0)(xyz_cam)  # [N, 2] original image pixels
         img = cv2.imread(str(scene.images_dir / view.name), cv2.IMREAD_GRAYSCALE).astype(np.float32)
         dist = cv2.distanceTransform((img >= dark).astype(np.uint8), cv2.DIST_L2, 5)
         gx, gy = cv2.Sobel(img, cv2.CV_32F, 1, 0), cv2.Sobel(img, cv2.CV_32F, 0, 1)

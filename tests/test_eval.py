@@ -509,7 +509,7 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 @pytest.mark.shared
 def test_dtu_masks_match_images_and_their_hull_matches_the_listed_points(tmp_path):
     """scan65's masks (000.png <-> 000000.jpg, original frame) keep the listed object points and drop the rest."""
-    from fastmvs_cli.eval.run import _colmap_camera, _img_from_cam
+    from fastmvs_cli.eval.inputs import colmap_camera, img_from_cam
     from fastmvs_cli.scene import load_scene
 
     project = SHARED / "data" / "dtu_scan65"
@@ -519,8 +519,8 @@ def test_dtu_masks_match_images_and_their_hull_matches_the_listed_points(tmp_pat
     idx = MaskIndex(project / "masks")
     views = []
     for v in scene.views:
-        cam = _colmap_camera(scene.cameras[v.camera_id])
-        views.append((v.cam_from_world, _img_from_cam(cam), read_mask(idx.find(v.name), (cam.height, cam.width))))
+        cam = colmap_camera(scene.cameras[v.camera_id])
+        views.append((v.cam_from_world, img_from_cam(cam), read_mask(idx.find(v.name), (cam.height, cam.width))))
     listed = np.isin(scene.point_ids, read_point_ids(project / "points3D_ids_inside_all_masks.txt"))
     inside = visual_hull(scene.points_xyz, views, min_share=0.9)
     # measured: 5,132 of the 5,251 listed points inside, 10 of the 4,084 others
