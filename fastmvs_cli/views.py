@@ -147,6 +147,15 @@ def _observations(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     return key % len(scene.views), key // len(scene.views)
 
 
+def mvsnet_score(theta_deg: np.ndarray, config: ViewConfig = ViewConfig()) -> np.ndarray:
+    """MVSNet's weight of triangulation angles (degrees), a piecewise Gaussian around ``theta0``:
+    ``exp(-(theta - theta0)^2 / (2 sigma^2))``, sigma = sigma_low at or below theta0, else sigma_high.
+    theta_deg: [...] -> [...] float64."""
+    theta = np.asarray(theta_deg, dtype=np.float64)
+    sigma = np.where(theta <= config.theta0, config.sigma_low, config.sigma_high)
+    return np.exp(-((theta - config.theta0) ** 2) / (2.0 * sigma**2))
+
+
 def _score_sample(counts: np.ndarray, config: ViewConfig) -> np.ndarray:
     """Weight per point [N] for the MVSNet score: 1 (exact), 0 (left out) or 1/q for a point kept with
     probability q = min(1, c / pairs) (see ``ViewConfig.score_pair_budget``); deterministic."""
@@ -205,8 +214,7 @@ def view_scores(scene: Scene, config: ViewConfig = ViewConfig()) -> np.ndarray:
         d, m = ra - rb, ra + rb  # |d| = 2 sin(theta/2), |m| = 2 cos(theta/2) for unit rays
         # accurate for small angles too (arccos is not), cheaper than a cross product
         theta = np.degrees(2.0 * np.arctan2(np.sqrt(np.einsum("qk,qk->q", d, d)), np.sqrt(np.einsum("qk,qk->q", m, m))))
-        sigma = np.where(theta <= config.theta0, config.sigma_low, config.sigma_high)
-        w = np.exp(-((theta - config.theta0) ** 2) / (2.0 * sigma**2)) * weight[pi[a]]
+        w = mvsnet_score(theta, config) * weight[pi[a]]
         scores += np.bincount(vi[a] * V + vi[b], weights=w, minlength=V * V)
         lo = hi
     S = scores.reshape(V, V)
@@ -260,8 +268,7 @@ def geometric_scores(scene: Scene, config: ViewConfig = ViewConfig(), grid: int 
         theta = np.degrees(np.arctan2(np.linalg.norm(np.cross(ra[None], rb), axis=-1), cos))
         ratio = np.linalg.norm(rb, axis=-1) / np.maximum(np.linalg.norm(ra, axis=-1), 1e-12)[None]  # [V, P]
         ok = inside & (ratio >= 0.5) & (ratio <= 2.0) & (theta >= config.fill_angles[0]) & (theta <= config.fill_angles[1])
-        sigma = np.where(theta <= config.theta0, config.sigma_low, config.sigma_high)
-        wgt = np.exp(-((theta - config.theta0) ** 2) / (2.0 * sigma**2))
+        wgt = mvsnet_score(theta, config)
         n_ok = ok.sum(1)
         G[i] = n_ok / len(X) + (wgt * ok).sum(1) / np.maximum(n_ok, 1)
         G[i, i] = 0.0
@@ -563,6 +570,6 @@ def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources
     return plans
 
 
-__all__ = ["DepthRange", "DEPTH_SAMPLINGS", "sampling_for", "narrowed_range", "ViewPlan", "NoDepthRange", "check_config", "need_two_views", "view_scores", "geometric_scores",
+__all__ = ["DepthRange", "DEPTH_SAMPLINGS", "sampling_for", "narrowed_range", "ViewPlan", "NoDepthRange", "check_config", "need_two_views", "mvsnet_score", "view_scores", "geometric_scores",
            "select_sources", "view_depths", "trim_tails",
            "robust_range", "depth_range", "plan_view", "plan_views"]

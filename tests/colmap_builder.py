@@ -13,19 +13,16 @@ import cv2
 import numpy as np
 import pycolmap
 
+from fastmvs_cli.synthetic.cameras import look_at as synthetic_look_at
 
-def look_at(centre: np.ndarray, target: np.ndarray, up=(0.0, -1.0, 0.0)) -> np.ndarray:
-    """cam_from_world [4, 4] of a camera at ``centre`` looking at ``target`` (x right, y down, z forward)."""
-    z = np.asarray(target, float) - np.asarray(centre, float)
-    z /= np.linalg.norm(z)
-    x = np.cross(np.asarray(up, float), z)  # right, for y pointing down (up is -y)
-    x = -x / np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ np.asarray(centre, float)
-    return T
+#: Up in the builder's worlds: -y (rings of cameras lie in the plane y = height).
+UP = np.array([0.0, -1.0, 0.0])
+
+
+def look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """cam_from_world [4, 4] of a camera at ``centre`` looking at ``target``, up = -y
+    (:func:`fastmvs_cli.synthetic.cameras.look_at`)."""
+    return synthetic_look_at(centre, target, up=UP)
 
 
 def ring_poses(n: int, radius: float = 4.0, height: float = 0.0, arc_deg: float = 360.0) -> list[np.ndarray]:

@@ -17,26 +17,13 @@ from fastmvs_cli.depth_io import DepthCamera, write_cam_txt, write_pfm
 from fastmvs_cli.errors import DepthFileError
 from fastmvs_cli.fusion import (PLY_PROPERTIES, FuseInput, FusionError, depth_normals, fuse_views,
                                 ply_header, write_ply)
+from fastmvs_cli.synthetic.cameras import look_at
 
 # the scene: plane z = PLANE_Z (world up = +z) and a sphere resting on it
 PLANE_Z = -1.0
 SPHERE_C = np.array([0.0, 0.0, 0.0])
 SPHERE_R = 1.0
 H, W = 64, 80  # depth-map size
-
-
-def look_at(centre: np.ndarray, target: np.ndarray, up=np.array([0.0, 0.0, 1.0])) -> np.ndarray:
-    """cam_from_world [4, 4] of a camera at ``centre`` looking at ``target`` (x right, y down, z forward)."""
-    z = target - centre
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, up)
-    x = x / np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ centre
-    return T
 
 
 def ring_cameras(n: int = 6, radius: float = 5.0, height: float = 2.0, spread_deg: float = 60.0, scale: int = 1):

@@ -14,9 +14,10 @@ import torch
 from fastmvs_cli.geometry import quarter_turn
 from fastmvs_cli.network import FastMVSNet
 from fastmvs_cli.train.dataset import (MVSTrainDataset, TrainDataError, gt_at_input, load_dtu_training,
-                                       load_synthetic_scene, mvsnet_score, read_pair_txt)
+                                       load_synthetic_scene, read_pair_txt)
 from fastmvs_cli.train.loss import fastmvs_loss, interval_l1, valid_mask
 from fastmvs_cli.train.trainer import Trainer, model_settings, param_groups
+from fastmvs_cli.views import mvsnet_score
 
 from train_scenes import SMALL, default_poses, render, write_dtu_layout, write_synthetic
 

@@ -40,10 +40,11 @@ from torch.utils.data import Dataset, Sampler
 
 from fastmvs_cli import depth_io
 from fastmvs_cli.config import ViewConfig
-from fastmvs_cli.train.config import TrainConfig
 from fastmvs_cli.errors import ProjectError
 from fastmvs_cli.images import imread
 from fastmvs_cli.geometry import camera_centre, crop_intrinsics, scale_intrinsics, turn_cameras, turn_image
+from fastmvs_cli.train.config import TrainConfig
+from fastmvs_cli.views import mvsnet_score
 
 log = logging.getLogger("fastmvs")
 
@@ -83,13 +84,6 @@ class ViewSet:
     @property
     def num_views(self) -> int:
         return len(self.image_paths)
-
-
-def mvsnet_score(angles_deg: np.ndarray, config: ViewConfig = ViewConfig()) -> np.ndarray:
-    """MVSNet's view-selection score of triangulation angles (piecewise Gaussian around theta0)."""
-    a = np.asarray(angles_deg, dtype=np.float64)
-    s = np.where(a <= config.theta0, config.sigma_low, config.sigma_high)
-    return np.exp(-((a - config.theta0) ** 2) / (2 * s ** 2))
 
 
 def rank_sources_from_depth(K: np.ndarray, cam_from_world: np.ndarray, depths: Sequence[np.ndarray],
