@@ -145,7 +145,7 @@ def test_deterministic_and_options(tmp_path):
     e = make_scene(tmp_path / "e", seed=3, supersample=2, **kw)
     assert np.array_equal(a.depth(a.names[1]), e.depth(e.names[1]))
     assert np.abs(a.image(a.names[0]).astype(int) - e.image(e.names[0]).astype(int)).mean() < 8.0
-    with pytest.raises(FastMVSError, match="unknown synthetic scene option"):
+    with pytest.raises(FastMVSError, match="synthetic scene options: SyntheticConfig has no field 'no_such_option'"):
         make_scene(tmp_path / "e", no_such_option=1, **kw)
     with pytest.raises(FastMVSError, match="kind"):
         make_scene(tmp_path / "e", kind="moon", **kw)

@@ -26,19 +26,20 @@ import json
 import logging
 import os
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 import open3d as o3d
 
-from fastmvs_cli.synthetic.config import SyntheticConfig
+from fastmvs_cli.config import from_dict
 from fastmvs_cli.depth_io import atomic_file, read_pfm, stem_of, write_pfm
 from fastmvs_cli.errors import FastMVSError
 from fastmvs_cli.images import imread
 from fastmvs_cli.json_io import write_json
 from fastmvs_cli.synthetic.colmap_writer import SparsePoints, sample_points, write_model
+from fastmvs_cli.synthetic.config import SyntheticConfig
 from fastmvs_cli.synthetic.render import Light, Renderer
 from fastmvs_cli.synthetic.scenes import KINDS, SceneLayout, build
 from fastmvs_cli.synthetic.sensor import Exposure, draw_exposure, encode, to_photo
@@ -107,17 +108,10 @@ class SyntheticScene:
 
 
 def make_config(config: SyntheticConfig | None = None, **options) -> SyntheticConfig:
-    """``config`` (default SyntheticConfig()) with ``options`` applied; unknown names are a FastMVSError."""
+    """``config`` (default SyntheticConfig()) with ``options`` applied (None too: it means "the kind's
+    default" for some options); unknown names are a ConfigError (a FastMVSError)."""
     base = config if config is not None else SyntheticConfig()
-    names = {f.name for f in fields(SyntheticConfig)}
-    bad = sorted(set(options) - names)
-    if bad:
-        raise FastMVSError(f"unknown synthetic scene option(s) {', '.join(bad)}; valid: {', '.join(sorted(names))}")
-    kw = asdict(base)
-    kw.update(options)
-    for k in ("specular", "light_strength", "background"):
-        kw[k] = tuple(kw[k])
-    return SyntheticConfig(**kw)
+    return from_dict(SyntheticConfig, {**asdict(base), **options}, "synthetic scene options")
 
 
 def auto_texture_size(width: int) -> int:
