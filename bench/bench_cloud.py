@@ -43,6 +43,7 @@ from fastmvs_cli.config import DEFAULT_WEIGHTS, FuseConfig, NetworkConfig, Scene
 from fastmvs_cli.depth_io import read_pfm
 from fastmvs_cli.eval import cloud as cloud_mod
 from fastmvs_cli.eval.masks import read_point_ids
+from fastmvs_cli.json_io import write_json
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -254,7 +255,7 @@ def main(argv: list[str] | None = None) -> None:
                 row["colmap"] = {**truth.score(xyz), "seconds": secs}
                 print(label, spec.name, "colmap", json.dumps(row["colmap"]), flush=True)
             a.out.mkdir(parents=True, exist_ok=True)
-            results_path.write_text(json.dumps(results, indent=1))
+            write_json(results_path, results)
     (a.out / "table.md").write_text(table(results))
     print(table(results))
 

@@ -15,7 +15,6 @@ Options: ``--eta --views --prob`` for ours; COLMAP runs with its defaults except
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import resource
 import time
@@ -28,6 +27,7 @@ from fastmvs_cli.depth_io import DepthCamera, stem_of, write_cam_txt, write_pfm
 from fastmvs_cli.export import run_export
 from fastmvs_cli.fusion import neighbour_stems, run_fuse
 from fastmvs_cli.geometry import pixel_grid, scale_intrinsics
+from fastmvs_cli.json_io import write_json
 from fastmvs_cli.scene import load_scene
 
 from colmap_fusion import colmap_fuse
@@ -136,7 +136,7 @@ def main() -> None:
     print(f"speed-up: {t_colmap / t_ours:.1f}x wall, {c_colmap / max(c_ours, 1e-9):.1f}x cpu "
           f"(load average now {os.getloadavg()[0]:.1f})")
     if a.json:
-        a.json.write_text(json.dumps(res, indent=2))
+        write_json(a.json, res)
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ from fastmvs_cli.depth import FeatureCache, infer_view
 from fastmvs_cli.depth_io import read_pfm, stem_of
 from fastmvs_cli.eval.metrics import sparse_pairs
 from fastmvs_cli.geometry import scale_intrinsics
+from fastmvs_cli.json_io import write_json
 from fastmvs_cli.scene import load_scene
 from fastmvs_cli.views import narrowed_range, plan_views
 from fastmvs_cli.weights import load_model
@@ -125,7 +126,7 @@ def run_scene(name: str, wname: str, methods, views_mode: str, ratio: float, out
             print(f"{wname} {name} {plan.ref.name} ratio {rat:.2f} {m}: {vres[m]['w1'] / max(vres[m]['n'], 1):.3f}"
                   f" ({time.perf_counter() - t0:.1f} s)", flush=True)
             f.parent.mkdir(parents=True, exist_ok=True)
-            f.write_text(json.dumps(cache_res))
+            write_json(f, cache_res)
     return cache_res
 
 

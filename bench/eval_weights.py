@@ -33,8 +33,6 @@ session's weights: 0.94 % median error unturned; a run trained without turned sa
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import tempfile
 import time
 from pathlib import Path
@@ -47,6 +45,7 @@ from fastmvs_cli.depth import FeatureCache, infer_view
 from fastmvs_cli.depth_io import read_pfm, stem_of
 from fastmvs_cli.eval.metrics import sparse_pairs
 from fastmvs_cli.geometry import scale_intrinsics
+from fastmvs_cli.json_io import write_json
 from fastmvs_cli.scene import load_scene
 from fastmvs_cli.train.variety import scene_options
 from fastmvs_cli.views import plan_views
@@ -263,7 +262,7 @@ def main() -> None:
         results[str(w)] = r
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=1, default=lambda x: None if isinstance(x, float) and math.isnan(x) else str(x)))
+        write_json(args.json, results)
 
 
 if __name__ == "__main__":

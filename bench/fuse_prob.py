@@ -17,7 +17,6 @@ A better threshold keeps completeness without letting more bad pixels into the c
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -26,6 +25,7 @@ import numpy as np
 from fastmvs_cli.config import FuseConfig, SceneConfig
 from fastmvs_cli.depth_io import read_cam_txt, read_pfm
 from fastmvs_cli.fusion import fuse_views, neighbour_stems, scene_inputs
+from fastmvs_cli.json_io import write_json
 from fastmvs_cli.scene import load_scene
 
 
@@ -118,8 +118,7 @@ def main() -> None:
               f"{100 * row['recall_t0']:.1f} / {100 * row['recall_t1']:.1f} / {100 * row['recall_t2']:.1f} %"
               f"  ({secs:.1f} s)")
     if a.json:
-        a.json.write_text(json.dumps({"eta": a.eta, "views": a.min_views, "thresholds": a.thresholds,
-                                      "rows": rows}, indent=2))
+        write_json(a.json, {"eta": a.eta, "views": a.min_views, "thresholds": a.thresholds, "rows": rows})
 
 
 if __name__ == "__main__":
