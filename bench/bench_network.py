@@ -13,19 +13,16 @@ from __future__ import annotations
 
 import argparse
 import resource
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from fastmvs_cli.weights import load_model
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
-sys.path.insert(0, str(REPO))
-
-from fastmvs_cli.weights import load_model  # noqa: E402
-
 STAGES = ("features", "cost_volume", "regularizer", "propagation", "gauss_newton")
 DEPTH_KEYS = ("coarse_depth", "coarse_depth_up", "propagated_depth", "refined_depth")
 PROB_KEYS = ("prob_volume", "coarse_prob_lowres", "coarse_prob", "prop_weights")

@@ -25,3 +25,7 @@ class DepthFileError(FastMVSError):
 
 class FusionError(FastMVSError):
     """Fusion cannot run with the given inputs or settings."""
+
+
+class ConfigError(FastMVSError):
+    """Settings that name no field of their config (a typo, or a file from another program)."""

@@ -17,26 +17,13 @@ from fastmvs_cli.depth_io import DepthCamera, write_cam_txt, write_pfm
 from fastmvs_cli.errors import DepthFileError
 from fastmvs_cli.fusion import (PLY_PROPERTIES, FuseInput, FusionError, depth_normals, fuse_views,
                                 ply_header, write_ply)
+from fastmvs_cli.synthetic.cameras import look_at
 
 # the scene: plane z = PLANE_Z (world up = +z) and a sphere resting on it
 PLANE_Z = -1.0
 SPHERE_C = np.array([0.0, 0.0, 0.0])
 SPHERE_R = 1.0
 H, W = 64, 80  # depth-map size
-
-
-def look_at(centre: np.ndarray, target: np.ndarray, up=np.array([0.0, 0.0, 1.0])) -> np.ndarray:
-    """cam_from_world [4, 4] of a camera at ``centre`` looking at ``target`` (x right, y down, z forward)."""
-    z = target - centre
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, up)
-    x = x / np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ centre
-    return T
 
 
 def ring_cameras(n: int = 6, radius: float = 5.0, height: float = 2.0, spread_deg: float = 60.0, scale: int = 1):
@@ -437,7 +424,7 @@ def test_export_is_fused_by_pycolmap_near_our_cloud(tmp_path):
     import open3d as o3d
     import pycolmap
 
-    from fastmvs_cli.export import EXPORT_MARKER, colmap_fuse, run_export
+    from fastmvs_cli.export import EXPORT_MARKER, INPUT_TYPE, run_export
     from fastmvs_cli.fusion import run_fuse
 
     scene, ws = analytic_project(tmp_path / "proj")
@@ -455,7 +442,9 @@ def test_export_is_fused_by_pycolmap_near_our_cloud(tmp_path):
     cam = rec.cameras[rec.find_image_with_name(name).camera_id]
     assert (cam.width, cam.height) == (IMG_W // 2, IMG_H // 2)
     assert np.allclose(cam.params, [70, 70, IMG_W / 4 - 0.5, IMG_H / 4 - 0.5])  # COLMAP MVS pixel centres
-    xyz, rgb = colmap_fuse(out, out / "fused.ply", {"min_num_pixels": 3})
+    fused = pycolmap.stereo_fusion(str(out / "fused.ply"), str(out), workspace_format="COLMAP", input_type=INPUT_TYPE,
+                                   options=pycolmap.StereoFusionOptions(min_num_pixels=3), output_type="PLY")
+    xyz = np.array([p.xyz for p in fused.points3D.values()]).reshape(-1, 3)
     assert xyz.shape[0] > 100
     footprint = 5.0 / 70.0
     d_surf = surface_distance(xyz)

@@ -14,13 +14,14 @@ import torch
 
 from fastmvs_cli import geometry
 from fastmvs_cli.config import FuseConfig, ViewConfig, to_dict
-from fastmvs_cli.depth_io import DepthCamera, atomic_file, read_cam_txt, stem_of
+from fastmvs_cli.depth_io import DepthCamera, read_cam_txt, stem_of
 from fastmvs_cli.errors import DepthFileError, FusionError
 from fastmvs_cli.fusion.cloud import ViewStats
 from fastmvs_cli.fusion.colour import ViewColour
 from fastmvs_cli.fusion.filters import check_config, fuse_views, warn_if_sparse
 from fastmvs_cli.fusion.inputs import FuseInput
 from fastmvs_cli.fusion.ply import write_ply
+from fastmvs_cli.json_io import write_json
 
 log = logging.getLogger("fastmvs")
 
@@ -34,11 +35,6 @@ class FuseResult:
     cloud_stats: list[ViewStats]
     totals: dict[str, int]
     seconds: float
-
-
-def write_json(path: Path, data: dict) -> None:
-    with atomic_file(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2))
 
 
 def plan_neighbours(plans) -> dict[str, list[str]]:

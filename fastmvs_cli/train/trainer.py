@@ -30,9 +30,10 @@ import torch
 import torch.nn as nn
 from torch.utils.data import DataLoader
 
-from fastmvs_cli.config import ModelSettings, TrainConfig, to_dict
+from fastmvs_cli.config import ModelSettings, to_dict
 from fastmvs_cli.depth_io import atomic_file
 from fastmvs_cli.devices import resolve_precision
+from fastmvs_cli.train.config import TrainConfig
 from fastmvs_cli.train.dataset import StreamSampler
 from fastmvs_cli.train.loss import fastmvs_loss
 
@@ -486,6 +487,18 @@ def run_train(config: TrainConfig, sources: TrainSources, out_dir: Path, resume:
     if export is not None:
         trainer.export(export, model=final)
     return trainer, path
+
+
+def checkpoint_model(path: Path) -> nn.Module:
+    """The network of a training checkpoint (``checkpoint.pt``) on the CPU in eval mode, its
+    BatchNorm running statistics as the last steps left them (``export`` recalibrates them)."""
+    from fastmvs_cli.network import FastMVSNet
+
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    cfg = json.loads(ckpt["config"])
+    model = FastMVSNet(ModelSettings(input_norm=cfg["input_norm"], bn_mode="eval"))
+    model.load_state_dict(ckpt["model"])
+    return model.eval()
 
 
 def _init_from(model: nn.Module, path: Path, config: TrainConfig) -> None:
