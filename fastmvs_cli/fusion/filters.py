@@ -203,7 +203,8 @@ def _fuse_reference_kernel(ref: Maps, neighbours: list[Maps], config: FuseConfig
     eta = config.eta if config.eta is not None else 0.0
     m = kernels.fuse_reference(depth, kinv, [nb.samplable[0, 0].numpy() for nb in neighbours], proj, centre,
                                config.eta is not None, config.rel_depth, eta, 0.5 * float(K[0, 0] + K[1, 1]),
-                               config.views, world, np.ascontiguousarray(rgb), rec, pix)
+                               config.views, world, np.ascontiguousarray(rgb), rec, pix,
+                               threads=config.cpu_threads or torch.get_num_threads())
     return rec[:m], pix[:m], n_photo
 
 

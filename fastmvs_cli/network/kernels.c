@@ -14,6 +14,7 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 #include <omp.h>
 
@@ -249,7 +250,10 @@ void gauss_newton(const float *depth, const float *rays, const float *f_ref, con
  * used only when the in-image valid taps hold >= 1 - 1e-4 of the weight (as grid_sample on
  * (inv * valid, valid) with zero padding). Rules as fusion.filters._fuse_reference (paper != 0: eta).
  * world [12]: world_from_ref R (9), t (3). rgb [h, w, 3]. Writes the kept points in raster order:
- * rec [M, 27] (x y z nx ny nz float32 LE, r g b uint8: the PLY vertex), pix [M]; returns M. */
+ * rec [M, 27] (x y z nx ny nz float32 LE, r g b uint8: the PLY vertex), pix [M]; returns M.
+ * Rows are shared among `threads` threads (dynamic: a thread on a busy core takes fewer rows); each
+ * row writes at the offset of its first survivor, then the rows are compacted in order, so the
+ * output is the same for any thread count. */
 #define FUSE_REC 27
 
 INLINE void fuse_point_normal(const float *depth, int h, int w, const float *kinv, int i, int j,
@@ -294,14 +298,24 @@ INLINE void fuse_point_normal(const float *depth, int h, int w, const float *kin
 int64_t fuse_reference(const float *depth, int h, int w, const float *kinv, int S, const float *const *inv,
                        const int *hs, const int *ws, const float *proj, const float *centre, int paper,
                        float rel_depth, float eta, float f_ref, int views, const float *world,
-                       const uint8_t *rgb, uint8_t *rec, int64_t *pix) {
-    int64_t m = 0;
+                       const uint8_t *rgb, uint8_t *rec, int64_t *pix, int threads) {
     float cnorm[64];
     for (int s = 0; s < S && s < 64; s++) {
         const float *c = centre + 3 * s;
         cnorm[s] = sqrtf(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]);
     }
+    int64_t *row_start = (int64_t *)malloc(sizeof(int64_t) * (h + 1));
+    int64_t *row_kept = (int64_t *)malloc(sizeof(int64_t) * (h + 1));
+    if (!row_start || !row_kept) { free(row_start); free(row_kept); return -1; }
+    row_start[0] = 0;
     for (int i = 0; i < h; i++) {
+        int64_t c = 0;
+        for (int j = 0; j < w; j++) c += depth[(int64_t)i * w + j] > 0.0f;
+        row_start[i + 1] = row_start[i] + c;
+    }
+    #pragma omp parallel for schedule(dynamic, 4) num_threads(threads)
+    for (int i = 0; i < h; i++) {
+        int64_t m = row_start[i];
         for (int j = 0; j < w; j++) {
             int64_t p = (int64_t)i * w + j;
             float d = depth[p];
@@ -373,6 +387,15 @@ int64_t fuse_reference(const float *depth, int h, int w, const float *kinv, int 
             o[24] = rgb[3 * p]; o[25] = rgb[3 * p + 1]; o[26] = rgb[3 * p + 2];
             pix[m++] = p;
         }
+        row_kept[i] = m - row_start[i];
     }
+    int64_t m = 0;
+    for (int i = 0; i < h; i++) {   /* compaction in row order: row_start[i] >= m */
+        memmove(rec + m * FUSE_REC, rec + row_start[i] * FUSE_REC, (size_t)row_kept[i] * FUSE_REC);
+        memmove(pix + m, pix + row_start[i], (size_t)row_kept[i] * sizeof(int64_t));
+        m += row_kept[i];
+    }
+    free(row_start);
+    free(row_kept);
     return m;
 }

@@ -83,7 +83,7 @@ def library() -> ctypes.CDLL | None:
             lib.gauss_newton.restype = None
             lib.gn_feature_map.argtypes = [p, p] + [i] * 4 + [p, i]
             lib.gn_feature_map.restype = None
-            lib.fuse_reference.argtypes = [p, i, i, p, i, p, p, p, p, p, i, f, f, f, i, p, p, p, p]
+            lib.fuse_reference.argtypes = [p, i, i, p, i, p, p, p, p, p, i, f, f, f, i, p, p, p, p, i]
             lib.fuse_reference.restype = ctypes.c_int64
             _LIB = lib
         except (RuntimeError, OSError) as e:
@@ -162,12 +162,13 @@ def gn_feature_map(conv1: torch.Tensor, conv2: torch.Tensor, out: torch.Tensor, 
 
 
 def fuse_reference(depth, kinv, inv_maps, proj, centre, paper: bool, rel_depth: float, eta: float,
-                   f_ref: float, views: int, world, rgb, rec, pix) -> int:
+                   f_ref: float, views: int, world, rgb, rec, pix, threads: int = 1) -> int:
     """One reference view's fusion (fusion.filters._fuse_reference's rules, normals and PLY records) in one
     pass. numpy arrays, all C-contiguous: depth [h, w] float32 (0 = not a survivor), kinv [3, 3]
     float32, inv_maps: S arrays [h_n, w_n] float32 (inverse depth, 0 = invalid), proj [S, 12] and
     centre [S, 3] float32, world [12] float32, rgb [h, w, 3] uint8 -> fills rec (>= survivors
-    records of 27 bytes) and pix [>= survivors] int64; returns the number of points. See kernels.c."""
+    records of 27 bytes) and pix [>= survivors] int64; returns the number of points (the same for
+    any ``threads``). See kernels.c."""
     import numpy as np
 
     h, w = depth.shape
@@ -184,11 +185,14 @@ def fuse_reference(depth, kinv, inv_maps, proj, centre, paper: bool, rel_depth: 
     hs = (ctypes.c_int * max(n, 1))(*[m.shape[0] for m in inv_maps])
     ws = (ctypes.c_int * max(n, 1))(*[m.shape[1] for m in inv_maps])
     v = ctypes.c_void_p
-    return int(library().fuse_reference(
+    m = int(library().fuse_reference(
         v(depth.ctypes.data), h, w, v(kinv.ctypes.data), n, ctypes.cast(ptrs, v), ctypes.cast(hs, v),
         ctypes.cast(ws, v), v(proj.ctypes.data), v(centre.ctypes.data), int(paper), float(rel_depth),
         float(eta), float(f_ref), int(views), v(world.ctypes.data), v(rgb.ctypes.data), v(rec.ctypes.data),
-        v(pix.ctypes.data)))
+        v(pix.ctypes.data), max(1, int(threads))))
+    if m < 0:
+        raise MemoryError("fuse_reference: out of memory")
+    return m
 
 
 def main() -> None:
