@@ -651,6 +651,8 @@ def test_c_kernel_fuses_as_the_torch_code(config, monkeypatch):
         pytest.skip("no C compiler here: the fused kernels are not built (the torch code is used)")
     items = analytic_inputs(noise={i: 0.004 for i in range(6)}, seed=3, neighbours=2)
     fast = fuse_views(items, config, "cpu")
+    two = fuse_views(items, replace(config, cpu_threads=2), "cpu")  # rows shared by two threads
+    assert two.vertices.tobytes() == fast.vertices.tobytes() and (two.pixel_index == fast.pixel_index).all()
     monkeypatch.setattr(filters, "_use_kernel", lambda device: False)
     ref = fuse_views(items, config, "cpu")
     assert 0.2 * ref.totals()["photometric"] < ref.num_points < 0.98 * ref.totals()["photometric"]
