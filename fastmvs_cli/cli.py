@@ -282,7 +282,8 @@ def info(
 ) -> None:
     """Show what the project becomes for the network: cameras, images, points; per view its sources and depth range."""
     from fastmvs_cli.errors import ViewError
-    from fastmvs_cli.info import render, run_info, write_json
+    from fastmvs_cli.info import render, run_info
+    from fastmvs_cli.json_io import write_json
 
     keys, src = view_keys(view), view_keys(sources)
     if src and (not keys or len(keys) != 1):
@@ -576,7 +577,7 @@ def eval_cmd(
 
 # --- train ---------------------------------------------------------------------------------------
 
-from fastmvs_cli.config import TrainConfig  # noqa: E402  (this section's defaults)
+from fastmvs_cli.train.config import TrainConfig  # noqa: E402  (this section's defaults)
 
 
 def _train_size(text: str) -> tuple[int, int]:

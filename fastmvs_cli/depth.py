@@ -33,7 +33,8 @@ from fastmvs_cli import depth_io
 from fastmvs_cli.errors import DepthFileError, FastMVSError, ViewError
 from fastmvs_cli.devices import resolve_device  # noqa: F401  (re-exported for callers)
 from fastmvs_cli.geometry import crop_intrinsics, scale_intrinsics, turn_cameras, turn_image
-from fastmvs_cli.scene import input_padding, pad_array
+from fastmvs_cli.json_io import json_ready, write_json
+from fastmvs_cli.sizing import input_padding, pad_array
 
 log = logging.getLogger("fastmvs")
 
@@ -83,7 +84,7 @@ def _sampling_settings(r) -> dict:
 def made_with_matches(out_dir: Path, view_name: str, settings: dict) -> bool:
     """True when this view's ``<stem>.made_with.json`` records exactly ``settings`` (made_with)."""
     try:
-        return json.loads(depth_paths(out_dir, view_name)["made_with"].read_text()) == json.loads(json.dumps(settings))
+        return json.loads(depth_paths(out_dir, view_name)["made_with"].read_text()) == json_ready(settings)
     except (OSError, ValueError):
         return False
 
@@ -147,8 +148,7 @@ def write_view_outputs(out_dir: Path, plan, outputs: dict[str, np.ndarray], save
                 p[key] = out_dir / f"{stem}{suffix}"
                 depth_io.write_pfm(p[key], outputs[key])
     if settings is not None:
-        with depth_io.atomic_file(p["made_with"]) as tmp:
-            tmp.write_text(json.dumps(settings, indent=1))
+        write_json(p["made_with"], settings)
     depth_io.write_cam_txt(p["cam"], cam)
     return p
 
@@ -411,7 +411,7 @@ def available_memory(device: torch.device | str = "cpu") -> tuple[int, str]:
 def network_input_sizes(scene, scene_config) -> list[tuple[int, int]]:
     """The distinct network inputs (Wp, Hp) the scene's views get under ``scene_config`` (resized
     by :func:`fastmvs_cli.scene.network_fit`, then padded to ``multiple``), largest first."""
-    from fastmvs_cli.scene import network_fit
+    from fastmvs_cli.sizing import network_fit
 
     out = set()
     for w, h in {(v.image_camera.width, v.image_camera.height) for v in scene.views}:
