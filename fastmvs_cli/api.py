@@ -115,8 +115,9 @@ def compute_depth_maps(scene, model, workspace: str | Path | None = None, view_c
 
 @dataclass
 class FusedPoints:
-    """The fused cloud: xyz [N, 3] world points, rgb [N, 3] uint8; ply: the file written (None
-    with ``ply=False``); totals: pixels kept by each filter; stats: per reference view (ViewStats)."""
+    """The fused cloud: xyz [N, 3] world points, rgb [N, 3] uint8, normals [N, 3] (world, unit);
+    ply: the file written (None with ``ply=False``); totals: pixels kept by each filter; stats: per
+    reference view (ViewStats)."""
 
     xyz: np.ndarray
     rgb: np.ndarray
@@ -124,6 +125,7 @@ class FusedPoints:
     totals: dict[str, int]
     stats: list = field(default_factory=list)
     seconds: float = 0.0
+    normals: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -147,7 +149,6 @@ def fuse(workspace: str | Path | None = None, project: str | Path | None = None,
 
     from fastmvs_cli import fusion
     from fastmvs_cli import workspace as wspace
-    from fastmvs_cli.depth_io import read_cam_txt
     from fastmvs_cli.errors import ProjectError
     from fastmvs_cli.scene import load_scene as read_scene
     from fastmvs_cli.scene import verify_images
@@ -167,21 +168,9 @@ def fuse(workspace: str | Path | None = None, project: str | Path | None = None,
             scfg = scene_config if scene_config is not None else wspace.recorded_scene_config(ws)
             scene = read_scene(Path(project), images=images and Path(images), workspace=ws, config=scfg, write=ply)
         verify_images(scene)
-        if ply:
-            res = fusion.run_fuse(scene, config, ws, device=device, view_config=view_config, progress=progress)
-    if ply:
-        from fastmvs_cli.render import read_cloud
-
-        xyz, rgb = read_cloud(res.path)
-        return FusedPoints(xyz, rgb, res.path, res.totals, res.cloud_stats, res.seconds)
-    _, _, _, items = fusion.workspace_inputs(scene, config, ws, view_config, None)
-    present = {it.stem for it in items if Path(it.depth).is_file()}  # as run_fuse: the views with depth maps
-    for it, v in zip(items, scene.views):
-        it.neighbours = [n for n in it.neighbours if n in present]
-        if it.stem in present:
-            fusion.check_depth_camera(read_cam_txt(it.camera), v, it.camera)
-    cloud = fusion.fuse_views([it for it in items if it.stem in present], config, device, progress=progress)
-    return FusedPoints(cloud.xyz, cloud.rgb, None, cloud.totals(), cloud.stats, cloud.seconds)
+        res = fusion.run_fuse(scene, config, ws, device=device, view_config=view_config, progress=progress, write=ply)
+    c = res.cloud
+    return FusedPoints(c.xyz, c.rgb, res.path, res.totals, res.cloud_stats, res.seconds, c.normals)
 
 
 def reconstruct(project: str | Path, output: str | Path | None = None, *, model=None,

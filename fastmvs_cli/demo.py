@@ -34,7 +34,6 @@ class DemoResult:
 def run_demo(folder: Path, config: DemoConfig = DemoConfig(), network: NetworkConfig = NetworkConfig(),
              progress: Progress | None = None) -> DemoResult:
     """Everything the demo does; returns where its outputs are and the eval report."""
-    from fastmvs_cli import depth_io
     from fastmvs_cli.eval.run import REPORT_NAME, run_eval, write_report
     from fastmvs_cli.render import render_cloud_png
     from fastmvs_cli.synthetic import make_scene

@@ -8,7 +8,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-import torch
 
 from fastmvs_cli.config import SceneConfig, ViewConfig
 from fastmvs_cli.depth import FeatureCache, infer_view

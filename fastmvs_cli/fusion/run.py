@@ -16,7 +16,7 @@ from fastmvs_cli import geometry
 from fastmvs_cli.config import FuseConfig, ViewConfig, to_dict
 from fastmvs_cli.depth_io import DepthCamera, read_cam_txt, stem_of
 from fastmvs_cli.errors import DepthFileError, FusionError
-from fastmvs_cli.fusion.cloud import ViewStats
+from fastmvs_cli.fusion.cloud import FusedCloud, ViewStats
 from fastmvs_cli.fusion.colour import ViewColour
 from fastmvs_cli.fusion.filters import check_config, fuse_views, warn_if_sparse
 from fastmvs_cli.fusion.inputs import FuseInput
@@ -28,13 +28,15 @@ log = logging.getLogger("fastmvs")
 
 @dataclass
 class FuseResult:
-    """What :func:`run_fuse` wrote: the PLY, its settings/statistics JSON and the counts."""
+    """What :func:`run_fuse` made: the PLY and its settings/statistics JSON (None when not
+    written), the counts and the cloud itself."""
 
-    path: Path
-    json_path: Path
+    path: Path | None
+    json_path: Path | None
     cloud_stats: list[ViewStats]
     totals: dict[str, int]
     seconds: float
+    cloud: FusedCloud | None = None
 
 
 def plan_neighbours(plans) -> dict[str, list[str]]:
@@ -112,13 +114,14 @@ def check_depth_camera(cam: DepthCamera, view, path: Path) -> None:
 def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = None,
              device: str | torch.device | None = "auto", view_config: ViewConfig = ViewConfig(),
              views: Sequence[str] | None = None, neighbours: dict[str, list[str]] | None = None,
-             progress: Callable[[ViewStats], None] | None = None) -> FuseResult:
+             progress: Callable[[ViewStats], None] | None = None, write: bool = True) -> FuseResult:
     """Fuse ``WORKSPACE/depth/`` into ``WORKSPACE/fused.ply`` (+ ``fused.json``: settings, counts).
 
     workspace: default ``scene.workspace``; views: image names (or stems) used as reference views
     (default all registered views); neighbours: stem -> neighbour stems (e.g. the sources the
     depth stage used; default :func:`neighbour_stems`). Missing or corrupt depth files raise
     DepthFileError before the PLY is touched (it is written to a temporary name and renamed).
+    write: False returns the cloud (``FuseResult.cloud``) without writing a file.
     """
     check_config(config)
     ws, depth_dir, nbs, items = workspace_inputs(scene, config, workspace, view_config, neighbours)
@@ -152,8 +155,10 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
         rule = f"eta={config.eta}" if config.eta is not None else f"rel_depth={config.rel_depth}"
         raise FusionError(f"no point passed the filters (prob={config.prob}, {rule}, views={config.views}); "
                           f"try a larger --rel-depth or --eta, fewer --views or a lower --prob")
-    out = write_ply(ws / "fused.ply", cloud)
     totals = cloud.totals()
+    if not write:
+        return FuseResult(None, None, cloud.stats, totals, cloud.seconds, cloud)
+    out = write_ply(ws / "fused.ply", cloud)
     json_path = ws / "fused.json"
     write_json(json_path, {
         "config": to_dict(config), "view_config": to_dict(view_config), "points": cloud.num_points,
@@ -162,4 +167,4 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
     })
     log.info("fused %d points from %d views in %.2f s -> %s", cloud.num_points, len(cloud.stats),
              cloud.seconds, out)
-    return FuseResult(out, json_path, cloud.stats, totals, cloud.seconds)
+    return FuseResult(out, json_path, cloud.stats, totals, cloud.seconds, cloud)
