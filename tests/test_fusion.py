@@ -664,3 +664,15 @@ def test_c_kernel_fuses_as_the_torch_code(config, monkeypatch):
     assert np.abs(fast.normals[ia] - ref.normals[ib]).max() < 1e-4
     assert (fast.rgb[ia] == ref.rgb[ib]).all()
     assert (np.diff(ia) > 0).all()  # the same order
+
+
+def test_short_neighbour_warning_is_said_once(caplog):
+    """reconstruct checks its plans' sources before the depth stage and fusion its inputs after:
+    the same views short of --views are named once."""
+    from fastmvs_cli.fusion import check_neighbour_counts
+
+    cfg = FuseConfig(eta=0.12, views=3)
+    with caplog.at_level("WARNING", logger="fastmvs"):
+        check_neighbour_counts(cfg, {"a.jpg": ["b", "c", "d"], "q7.jpg": ["a"]}, "sources (--num-src)")
+        check_neighbour_counts(cfg, {"a": ["b", "c", "d"], "q7": ["a"]})
+    assert sum("fewer than 3" in r.getMessage() for r in caplog.records) == 1

@@ -56,6 +56,7 @@ import torch
 
 from fastmvs_cli import geometry
 from fastmvs_cli.config import FuseConfig
+from fastmvs_cli.depth_io import stem_of
 from fastmvs_cli.devices import resolve_device
 from fastmvs_cli.errors import FusionError
 from fastmvs_cli.fusion.cloud import VERTEX, FusedCloud, ViewStats, vertex_array
@@ -231,6 +232,9 @@ def check_config(config: FuseConfig) -> None:
         raise FusionError(f"--check-views must be >= 1 (got {config.check_views})")
 
 
+_WARNED_SHORT: set = set()
+
+
 def check_neighbour_counts(config: FuseConfig, neighbours: dict[str, Sequence[str]], what: str = "neighbours") -> None:
     """Refuse settings that cannot give a single point, before any work: the paper's rule counts
     ``views`` absolutely, so a view with fewer neighbours than that keeps nothing."""
@@ -242,7 +246,9 @@ def check_neighbour_counts(config: FuseConfig, neighbours: dict[str, Sequence[st
         raise FusionError(f"--eta with --views {config.views} needs {config.views} {what} per view, but no view has more "
                           f"than {most}; lower --views to {most}, raise --num-src (or --check-views), or leave out --eta "
                           "(the default rule counts the neighbours that see each point)")
-    if short:
+    key = (frozenset(stem_of(str(s)) for s in short), config.views)
+    if short and key not in _WARNED_SHORT:  # reconstruct checks its plans, then fusion its inputs: say it once
+        _WARNED_SHORT.add(key)
         log.warning("%d of %d views have fewer than %d %s (e.g. %s), so the paper's rule (--eta) keeps nothing of them",
                     len(short), len(neighbours), config.views, what, short[0])
 
