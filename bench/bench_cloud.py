@@ -43,6 +43,7 @@ from fastmvs_cli.config import DEFAULT_WEIGHTS, FuseConfig, NetworkConfig, Scene
 from fastmvs_cli.depth_io import read_pfm
 from fastmvs_cli.eval import cloud as cloud_mod
 from fastmvs_cli.eval.masks import read_point_ids
+from fastmvs_cli.json_io import write_json
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -137,7 +138,9 @@ def fuse_cloud(scene, plans, ws: Path, config: FuseConfig):
 
 def colmap_cloud(scene, plans, ws: Path) -> tuple[np.ndarray, float]:
     """pycolmap.stereo_fusion (its defaults) on the maps exported as a COLMAP workspace -> (xyz, seconds)."""
-    from fastmvs_cli.export import colmap_fuse, run_export
+    from colmap_fusion import colmap_fuse
+
+    from fastmvs_cli.export import run_export
     from fastmvs_cli.fusion import plan_neighbours
 
     exp = run_export(scene, FuseConfig(), ws, device="cpu", neighbours=plan_neighbours(plans))
@@ -252,7 +255,7 @@ def main(argv: list[str] | None = None) -> None:
                 row["colmap"] = {**truth.score(xyz), "seconds": secs}
                 print(label, spec.name, "colmap", json.dumps(row["colmap"]), flush=True)
             a.out.mkdir(parents=True, exist_ok=True)
-            results_path.write_text(json.dumps(results, indent=1))
+            write_json(results_path, results)
     (a.out / "table.md").write_text(table(results))
     print(table(results))
 

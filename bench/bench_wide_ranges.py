@@ -22,26 +22,24 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+import torch
+
+from fastmvs_cli.config import DEFAULT_WEIGHTS, SceneConfig, ViewConfig
+from fastmvs_cli.depth import FeatureCache, infer_view
+from fastmvs_cli.depth_io import read_pfm, stem_of
+from fastmvs_cli.eval.metrics import sparse_pairs
+from fastmvs_cli.geometry import scale_intrinsics
+from fastmvs_cli.json_io import write_json
+from fastmvs_cli.scene import load_scene
+from fastmvs_cli.views import narrowed_range, plan_views
+from fastmvs_cli.estimator import load_estimator
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from fastmvs_cli.config import DEFAULT_WEIGHTS, SceneConfig, ViewConfig  # noqa: E402
-from fastmvs_cli.depth import FeatureCache, infer_view  # noqa: E402
-from fastmvs_cli.depth_io import read_pfm, stem_of  # noqa: E402
-from fastmvs_cli.eval.metrics import sparse_pairs  # noqa: E402
-from fastmvs_cli.geometry import scale_intrinsics  # noqa: E402
-from fastmvs_cli.scene import load_scene  # noqa: E402
-from fastmvs_cli.views import narrowed_range, plan_views  # noqa: E402
-from fastmvs_cli.estimator import load_estimator  # noqa: E402
-
 SHARED = REPO.parent / "shared"
 WEIGHTS = {"default": DEFAULT_WEIGHTS, "official": SHARED / "reference" / "fastmvsnet_official" / "pretrained.pth"}
 REAL = ("dtu_scan65", "lund_door", "templeSparseRing", "castle-P30", "entry-P10")
@@ -128,7 +126,7 @@ def run_scene(name: str, wname: str, methods, views_mode: str, ratio: float, out
             print(f"{wname} {name} {plan.ref.name} ratio {rat:.2f} {m}: {vres[m]['w1'] / max(vres[m]['n'], 1):.3f}"
                   f" ({time.perf_counter() - t0:.1f} s)", flush=True)
             f.parent.mkdir(parents=True, exist_ok=True)
-            f.write_text(json.dumps(cache_res))
+            write_json(f, cache_res)
     return cache_res
 
 

@@ -34,7 +34,8 @@ from typing import Callable
 
 import torch
 
-from fastmvs_cli.config import AdaptConfig, TrainConfig, to_dict
+from fastmvs_cli.config import AdaptConfig, to_dict
+from fastmvs_cli.train.config import TrainConfig
 
 log = logging.getLogger("fastmvs")
 
@@ -232,11 +233,10 @@ def _reuse(rec: dict, base, folder: Path) -> AdaptResult | None:
 
 
 def _write_record(folder: Path, record: dict) -> None:
-    from fastmvs_cli.depth_io import atomic_file
+    from fastmvs_cli.json_io import write_json
 
     folder.mkdir(parents=True, exist_ok=True)
-    with atomic_file(folder / RECORD_NAME) as tmp:
-        tmp.write_text(json.dumps(record, indent=1))
+    write_json(folder / RECORD_NAME, record)
 
 
 def _train(scene, plans, train, held, base, folder: Path, config: AdaptConfig, record: dict, t_start: float,

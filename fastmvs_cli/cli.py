@@ -283,7 +283,8 @@ def info(
 ) -> None:
     """Show what the project becomes for the network: cameras, images, points; per view its sources and depth range."""
     from fastmvs_cli.errors import ViewError
-    from fastmvs_cli.info import render, run_info, write_json
+    from fastmvs_cli.info import render, run_info
+    from fastmvs_cli.json_io import write_json
 
     keys, src = view_keys(view), view_keys(sources)
     if src and (not keys or len(keys) != 1):
@@ -328,13 +329,6 @@ def adapt_config(adapt: bool, minutes: float) -> Optional[AdaptConfig]:
     return replace_some(AdaptConfig(), minutes=minutes) if adapt else None
 
 
-def load_network(weights: Optional[Path], device_name: str, precision: str = NetworkConfig.precision):
-    """The DepthEstimator of the CLI's --weights/--device/--precision options (api.load_model)."""
-    from fastmvs_cli.api import load_model
-
-    return load_model(weights, device_name, precision)
-
-
 @app.command()
 def depth(
     project: Path = PROJECT_ARG,
@@ -364,7 +358,7 @@ def depth(
     import time
 
     from fastmvs_cli.adapt import check_config as check_adapt
-    from fastmvs_cli.api import adapt_model, compute_depth_maps
+    from fastmvs_cli.api import adapt_model, compute_depth_maps, load_model
     from fastmvs_cli.config import ReconstructConfig
     from fastmvs_cli.depth import load_scene_within_memory
     from fastmvs_cli.devices import precision_name
@@ -382,7 +376,7 @@ def depth(
     if acfg is not None:
         check_adapt(acfg)
     ws = workspace_of(project, images, output)
-    model = load_network(weights, device, precision)
+    model = load_model(weights, device, precision)
     with workspace_session(ws):
         scene, scfg = load_scene_within_memory(project, images, ws, scfg, vcfg, model.device)  # may lower --max-size
         if scene.undistorted:
@@ -610,7 +604,7 @@ def eval_cmd(
 
 # --- train ---------------------------------------------------------------------------------------
 
-from fastmvs_cli.config import TrainConfig  # noqa: E402  (this section's defaults)
+from fastmvs_cli.train.config import TrainConfig  # noqa: E402  (this section's defaults)
 
 
 def _train_size(text: str) -> tuple[int, int]:

@@ -23,5 +23,13 @@ class DepthFileError(FastMVSError):
     """A depth map, confidence map or camera file is missing or corrupt."""
 
 
+class FusionError(FastMVSError):
+    """Fusion cannot run with the given inputs or settings."""
+
+
+class ConfigError(FastMVSError):
+    """Settings that name no field of their config (a typo, or a file from another program)."""
+
+
 class AdaptError(FastMVSError):
     """A scene-adaptation (--adapt) setting cannot be used."""

@@ -24,7 +24,6 @@ a grid of pixels of each view, observed in each neighbour where the depths agree
 
 from __future__ import annotations
 
-import json
 import logging
 import shutil
 import tempfile
@@ -40,7 +39,8 @@ import torch
 from fastmvs_cli import geometry
 from fastmvs_cli.config import FuseConfig, ViewConfig, to_dict
 from fastmvs_cli.depth_io import stem_of
-from fastmvs_cli.fusion import (FuseInput, FusionError, _load_colour, _load_maps, _MapCache, check_config,
+from fastmvs_cli.json_io import write_json
+from fastmvs_cli.fusion import (FuseInput, FusionError, load_colour, load_maps, MapCache, check_config,
                                 cpu_threads, depth_normals, resolve_device,
                                 workspace_inputs)
 
@@ -69,7 +69,7 @@ def tracks_from_depth(items: Sequence[FuseInput], config: FuseConfig = FuseConfi
     ``rel_depth`` (nearest pixel)."""
     dev = resolve_device(device)
     by_stem = {it.stem: it for it in items}
-    cache = _MapCache(by_stem, config.prob, dev, max([config.cache_maps] + [len(it.neighbours) + 1 for it in items]))
+    cache = MapCache(by_stem, config.prob, dev, max([config.cache_maps] + [len(it.neighbours) + 1 for it in items]))
     xyz_all: list[np.ndarray] = []
     obs: dict[str, tuple[list, list]] = {it.stem: ([], []) for it in items}
     n_pts = 0
@@ -175,7 +175,7 @@ def export_colmap_workspace(items: Sequence[FuseInput], out_dir: Path, config: F
         views = []
         with torch.no_grad(), cpu_threads(config.cpu_threads, dev):
             for it in items:
-                maps = _load_maps(it, config.prob, dev)  # one view at a time
+                maps = load_maps(it, config.prob, dev)  # one view at a time
                 _, _, h, w = maps.depth.shape
                 name = names[it.stem]
                 depth = maps.depth[0, 0]
@@ -193,7 +193,7 @@ def export_colmap_workspace(items: Sequence[FuseInput], out_dir: Path, config: F
                     obj.write(str(path))
                 img_path = tmp / "images" / name
                 img_path.parent.mkdir(parents=True, exist_ok=True)
-                bgr = np.ascontiguousarray(_load_colour(it.image, h, w, it.stem)[..., ::-1])
+                bgr = np.ascontiguousarray(load_colour(it.image, h, w, it.stem)[..., ::-1])
                 if not cv2.imwrite(str(img_path), bgr):
                     raise FusionError(f"{img_path}: could not write the image (unknown extension?)")
                 views.append({"stem": it.stem, "name": name, "K": maps.K[0].double().cpu().numpy(),
@@ -208,10 +208,10 @@ def export_colmap_workspace(items: Sequence[FuseInput], out_dir: Path, config: F
             srcs = [names[s] for s in it.neighbours if s in by_stem and s != it.stem]
             pm += [names[it.stem], ", ".join(srcs) if srcs else "__auto__, 20"]
         (stereo / "patch-match.cfg").write_text("\n".join(pm) + "\n")
-        (tmp / EXPORT_MARKER).write_text(json.dumps({
+        write_json(tmp / EXPORT_MARKER, {
             "config": to_dict(config), "views": len(items), "input_type": INPUT_TYPE,
             "pixel_centres": "COLMAP MVS (integer); cameras have cx - 0.5, cy - 0.5",
-            "sparse_points": int(tracks.xyz.shape[0]), "seconds": time.perf_counter() - t0}, indent=2))
+            "sparse_points": int(tracks.xyz.shape[0]), "seconds": time.perf_counter() - t0})
         if out_dir.exists():
             old = out_dir.with_name(f".{out_dir.name}.old")
             shutil.rmtree(old, ignore_errors=True)
@@ -254,24 +254,5 @@ def run_export(scene, config: FuseConfig = FuseConfig(), workspace: Path | None 
                                    scene_tracks(scene, shapes), device)
 
 
-def colmap_fuse(workspace: Path, output: Path, options: dict | None = None, log_path: Path | None = None):
-    """Run ``pycolmap.stereo_fusion`` on an exported workspace (its log into ``log_path``).
-
-    Returns the fused pycolmap reconstruction's points as (xyz [N, 3], rgb [N, 3] uint8)."""
-    import pycolmap
-
-    from fastmvs_cli.scene import _native_output_to
-
-    opts = pycolmap.StereoFusionOptions(**(options or {}))
-    log_path = Path(log_path) if log_path else Path(workspace) / "stereo_fusion.log"
-    with _native_output_to(log_path):
-        rec = pycolmap.stereo_fusion(str(output), str(workspace), workspace_format="COLMAP",
-                                     input_type=INPUT_TYPE, options=opts, output_type="PLY")
-    pts = rec.points3D
-    xyz = np.array([p.xyz for p in pts.values()], np.float64).reshape(-1, 3)
-    rgb = np.array([p.color for p in pts.values()], np.uint8).reshape(-1, 3)
-    return xyz, rgb
-
-
 __all__ = ["SparseTracks", "tracks_from_depth", "export_colmap_workspace", "scene_tracks", "run_export",
-           "colmap_fuse", "EXPORT_MARKER"]
+           "EXPORT_MARKER", "INPUT_TYPE"]

@@ -79,7 +79,6 @@ def test_adaptation_lowers_the_held_out_loss_and_the_depth_error(runs, project):
     assert 0 < rec["best_step"] <= rec["steps"] <= ADAPT.max_steps
     assert held["views"] and not set(held["views"]) - set(project.names)
     e_base, e_adapted = _depth_error(project, base.workspace), _depth_error(project, adapted.workspace)
-    # measured: 1.92 -> 1.33 % (seed 1); on seed 2 3.74 -> 3.44 %
     assert e_adapted < 0.95 * e_base, f"mean relative depth error {e_base:.4f} -> {e_adapted:.4f}"
 
 
