@@ -155,8 +155,19 @@ class NetworkConfig:
 #: Architecture tag written into our weights' JSON; a file with another tag is refused.
 FASTMVSNET_ARCH = "fastmvsnet-v1"
 
-#: The project's default weights (safetensors + JSON of ModelSettings beside it), at the repo root.
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "fastmvsnet.safetensors"
+
+def _default_weights() -> Path:
+    """The project's default weights (safetensors + JSON of ModelSettings beside it): the copy an
+    installed wheel carries as package data (``fastmvs_cli/default_weights/``, setup.py), else
+    ``weights/`` at the top of the checkout this package runs from (a clone or an editable install)."""
+    packaged = Path(__file__).resolve().parent / "default_weights" / "fastmvsnet.safetensors"
+    if packaged.is_file():
+        return packaged
+    return Path(__file__).resolve().parents[1] / "weights" / "fastmvsnet.safetensors"
+
+
+#: The project's default weights (see _default_weights).
+DEFAULT_WEIGHTS = _default_weights()
 
 
 @dataclass(frozen=True)
