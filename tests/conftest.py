@@ -4,6 +4,8 @@
 object on a table, 320 x 256, seed 0), rendered by ``fastmvs_cli.synthetic.make_scene``. Its image
 ids are deliberately non-contiguous and not in name order (as in dtu_scan65): match views by name
 or by ``scene.image_ids``, never by position + 1. Treat it as read-only (other tests share it).
+
+Tests marked ``shared`` (``shared_data.need``) are skipped here when a path they name is absent.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import pytest
 import torch
 
 from fastmvs_cli.synthetic import SyntheticScene, make_scene
+from shared_data import missing_shared
 
 #: Settings of the shared scene (tests may quote them).
 SYNTHETIC_FIXTURE = dict(kind="object", num_views=8, size=(320, 256), seed=0, shuffle_ids=True, texture_size=256)
@@ -31,3 +34,11 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    missing = missing_shared(item)
+    if missing:
+        pytest.skip(f"{', '.join(map(str, missing))} not present (../shared, beside the repository: CI has "
+                    "it, a fresh clone does not)")

@@ -11,6 +11,8 @@ from fastmvs_cli.cli import app
 from shared_data import DTU, GOLDEN_SMALL, OFFICIAL, any_weights, need
 
 runner = CliRunner()
+#: What the golden run reads from ../shared (the mark of every test that uses it).
+GOLDEN_RUN = need(DTU, GOLDEN_SMALL, OFFICIAL)
 
 # --pad crop: the golden input is the reference's 640x448 centre crop of DTU's 640x480
 GOLDEN_ARGS = ["--view", "000010.jpg", "--max-size", "640", "--pad", "crop", "--num-depth", "48", "--depth-min", "425",
@@ -19,8 +21,8 @@ GOLDEN_ARGS = ["--view", "000010.jpg", "--max-size", "640", "--pad", "crop", "--
 
 @pytest.fixture(scope="module")
 def golden_run(tmp_path_factory):
-    """`fastmvs depth` on DTU view 000010 with the golden settings and the official checkpoint."""
-    need(DTU), need(GOLDEN_SMALL), need(OFFICIAL)
+    """`fastmvs depth` on DTU view 000010 with the golden settings and the official checkpoint
+    (for tests marked GOLDEN_RUN)."""
     out = tmp_path_factory.mktemp("dtu_ws")
     res = runner.invoke(app, ["depth", str(DTU), *GOLDEN_ARGS, "--weights", str(OFFICIAL), "--output", str(out),
                               "--device", "cpu", "--save-stages"])
@@ -28,6 +30,7 @@ def golden_run(tmp_path_factory):
     return out / "depth", np.load(GOLDEN_SMALL)
 
 
+@GOLDEN_RUN
 def test_cli_refined_depth_equals_golden(golden_run):
     depth_dir, g = golden_run
     d = depth_io.read_pfm(depth_dir / "000010.pfm")
@@ -37,6 +40,7 @@ def test_cli_refined_depth_equals_golden(golden_run):
     assert np.median(err) < 1e-3
 
 
+@GOLDEN_RUN
 def test_cli_stages_match_golden(golden_run):
     depth_dir, g = golden_run
     prop = depth_io.read_pfm(depth_dir / "000010.propagated.pfm")
@@ -46,6 +50,7 @@ def test_cli_stages_match_golden(golden_run):
     assert np.abs(coarse - g["coarse_depth"]).max() < 0.05
 
 
+@GOLDEN_RUN
 def test_cli_files(golden_run):
     depth_dir, g = golden_run
     conf = depth_io.read_pfm(depth_dir / "000010.conf.pfm")
@@ -74,14 +79,14 @@ def _one_line_error(res) -> str:
 
 @pytest.mark.parametrize("args, expect", [
     (["--view", "nope.jpg"], "no view"),
-    (["--view", "000010.jpg", "--depth-min", "500", "--depth-max", "400"], "depth"),
-    (["--view", "000010.jpg", "--depth-min", "-5", "--depth-max", "400"], "depth"),
-    (["--view", "000010.jpg", "--max-size", "40"], "64"),
-    (["--view", "000010.jpg", "--num-depth", "50"], "multiple of 8"),
+    (["--view", "000001.png", "--depth-min", "5", "--depth-max", "4"], "depth"),
+    (["--view", "000001.png", "--depth-min", "-5", "--depth-max", "4"], "depth"),
+    (["--view", "000001.png", "--max-size", "40"], "64"),
+    (["--view", "000001.png", "--num-depth", "50"], "multiple of 8"),
 ])
-def test_bad_view_options(tmp_path, args, expect):
-    need(DTU)
-    res = runner.invoke(app, ["depth", str(DTU), *args, "--output", str(tmp_path), "--weights", str(any_weights())])
+def test_bad_view_options(tmp_path, synthetic_scene, args, expect):
+    res = runner.invoke(app, ["depth", str(synthetic_scene.path), *args, "--output", str(tmp_path),
+                              "--weights", str(any_weights())])
     assert expect in _one_line_error(res)
     assert not (tmp_path / "depth").exists() or not any((tmp_path / "depth").iterdir())
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -14,6 +12,7 @@ from fastmvs_cli.eval.metrics import (
     sample_depth, sparse_pairs, summarize,
 )
 from fastmvs_cli.geometry import crop_intrinsics, scale_intrinsics
+from shared_data import DTU, GOLDEN, need
 
 REL = (0.005, 0.01, 0.02)
 ABS = (0.01, 0.02, 0.1)
@@ -503,18 +502,13 @@ def test_synthetic_sparse_metric_agrees_with_dense(synthetic_scene, tmp_path):
     assert abs(d["within_rel"][0.01] - s["within_rel"][0.01]) < 0.03
 
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-
-
-@pytest.mark.shared
+@need(DTU / "masks", DTU / "points3D_ids_inside_all_masks.txt")
 def test_dtu_masks_match_images_and_their_hull_matches_the_listed_points(tmp_path):
     """scan65's masks (000.png <-> 000000.jpg, original frame) keep the listed object points and drop the rest."""
     from fastmvs_cli.eval.inputs import colmap_camera, img_from_cam
     from fastmvs_cli.scene import load_scene
 
-    project = SHARED / "data" / "dtu_scan65"
-    if not (project / "masks").is_dir():
-        pytest.skip(f"{project}/masks not found (../shared beside the repository holds the test data)")
+    project = DTU
     scene = load_scene(project, workspace=tmp_path / "ws")
     idx = MaskIndex(project / "masks")
     views = []
@@ -528,7 +522,7 @@ def test_dtu_masks_match_images_and_their_hull_matches_the_listed_points(tmp_pat
     assert (inside & ~listed).sum() < 0.01 * (~listed).sum()
 
 
-@pytest.mark.shared
+@need(GOLDEN / "ref010_full_raw_bneval_1280x960_ac1.npz", DTU / "masks")
 def test_golden_depth_of_dtu_view_10_scores_like_the_measured_reference(tmp_path):
     """The reference network's refined depth of 000010 (1280x960 input) against the triangulated points.
 
@@ -540,10 +534,8 @@ def test_golden_depth_of_dtu_view_10_scores_like_the_measured_reference(tmp_path
     from fastmvs_cli.eval.run import run_eval
     from fastmvs_cli.scene import load_scene
 
-    golden = SHARED / "golden" / "ref010_full_raw_bneval_1280x960_ac1.npz"
-    project = SHARED / "data" / "dtu_scan65"
-    if not golden.is_file() or not project.is_dir():
-        pytest.skip(f"{golden} or {project} not found (../shared beside the repository holds them)")
+    golden = GOLDEN / "ref010_full_raw_bneval_1280x960_ac1.npz"
+    project = DTU
     ws = tmp_path / "ws"
     scene = load_scene(project, workspace=ws)
     view = scene.view("000010.jpg")

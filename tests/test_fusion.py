@@ -18,6 +18,7 @@ from fastmvs_cli.errors import DepthFileError
 from fastmvs_cli.fusion import (PLY_PROPERTIES, FuseInput, FusionError, depth_normals, fuse_views,
                                 ply_header, write_ply)
 from fastmvs_cli.synthetic.cameras import look_at
+from shared_data import DTU, need
 
 # the scene: plane z = PLANE_Z (world up = +z) and a sphere resting on it
 PLANE_Z = -1.0
@@ -574,6 +575,7 @@ def test_wide_baseline_pair_and_sparse_ring_fuse_densely():
     assert np.percentile(surface_distance(dflt.xyz.astype(np.float64)), 95) < 0.02
 
 
+@need(DTU)
 def test_view_colour_reduced_jpeg_matches_network_image(tmp_path):
     """DTU's JPEGs are decoded at 1/4 size for 640x480 depth maps; colours equal the network image
     resized to the depth-map size (what a plain implementation would do) within JPEG/filter noise."""
@@ -581,9 +583,7 @@ def test_view_colour_reduced_jpeg_matches_network_image(tmp_path):
 
     from fastmvs_cli.fusion import ViewColour
     from fastmvs_cli.scene import load_scene
-    from shared_data import DTU, need
-
-    scene = load_scene(need(DTU), workspace=tmp_path / "ws")
+    scene = load_scene(DTU, workspace=tmp_path / "ws")
     for v in scene.views[:3]:
         h, w = v.camera.height // 2, v.camera.width // 2
         ours = ViewColour(v)(h, w).astype(np.float64)

@@ -17,9 +17,8 @@ from fastmvs_cli.cli import app
 from fastmvs_cli.config import ViewConfig
 from fastmvs_cli.scene import load_scene
 from fastmvs_cli.views import plan_views
+from shared_data import DTU, need
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-DTU = SHARED / "data" / "dtu_scan65"
 runner = CliRunner()
 
 
@@ -166,9 +165,8 @@ def test_bad_input_one_line_errors_console_script(tmp_path):
         assert len(lines) == 1 and word in lines[0] and "Traceback" not in r.stderr, r.stderr
 
 
+@need(DTU)
 def test_info_dtu(tmp_path):
-    if not DTU.exists():
-        pytest.skip(f"{DTU} not present (shared data lives beside the repository)")
     out = tmp_path / "dtu.json"
     res = runner.invoke(app, ["info", str(DTU), "--json", str(out)])
     assert res.exit_code == 0, res.output

@@ -18,7 +18,7 @@ from fastmvs_cli.network.cost_volume import variance_cost_volume
 from fastmvs_cli.network.gauss_newton import gauss_newton_step, jacobian_taps
 from fastmvs_cli.network.parallel import map_chunks
 from fastmvs_cli.network.propagation import propagate, soft_argmax, two_bin_confidence
-from tests.shared_data import GOLDEN_SMALL, OFFICIAL, need
+from shared_data import GOLDEN_SMALL, OFFICIAL, need
 
 FEATURES_SMALL = GOLDEN_SMALL.with_name(GOLDEN_SMALL.stem + "_features.npz")
 
@@ -33,19 +33,21 @@ def golden_inputs(g) -> tuple[torch.Tensor, ...]:
 
 @pytest.fixture(scope="module")
 def golden_run():
-    """(golden arrays, official model, its outputs on the golden small input)."""
+    """(golden arrays, official model, its outputs on the golden small input); for tests marked
+    ``need(GOLDEN_SMALL, OFFICIAL)``."""
     from fastmvs_cli.weights import load_model
 
-    g = dict(np.load(need(GOLDEN_SMALL)))
-    model, _ = load_model(need(OFFICIAL), "cpu")
+    g = dict(np.load(GOLDEN_SMALL))
+    model, _ = load_model(OFFICIAL, "cpu")
     with torch.inference_mode():
         out = model(*golden_inputs(g))
     return g, model, {k: v[0].numpy() for k, v in out.items()}
 
 
+@need(GOLDEN_SMALL, OFFICIAL, FEATURES_SMALL)
 def test_golden_features(golden_run):
     g, model, _ = golden_run
-    f = np.load(need(FEATURES_SMALL))
+    f = np.load(FEATURES_SMALL)
     with torch.inference_mode():
         fs = model.extract_features(golden_inputs(g)[0])
     for key, ours in (("coarse_feat_conv2", fs.coarse), ("gn_feat_conv1", fs.gn_conv1), ("gn_feat_conv2", fs.gn_conv2)):
@@ -54,6 +56,7 @@ def test_golden_features(golden_run):
         assert err <= 1e-4 * np.abs(ref).max(), f"{key}: max |diff| {err:.3g} vs scale {np.abs(ref).max():.3g}"
 
 
+@need(GOLDEN_SMALL, OFFICIAL)
 def test_golden_stages(golden_run):
     """README tolerances: prob_volume 1e-4; every depth stage up to propagated_depth within 0.01 mm
     (here: 99.5 % within 0.005 mm, max 0.02 mm, see below); refined_depth >= 99.5 % within 0.01 mm
@@ -317,6 +320,7 @@ def test_input_checks():
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="half precision is a CUDA option; no CUDA device here")
+@need(GOLDEN_SMALL, OFFICIAL)
 def test_half_precision_on_cuda(golden_run):
     g, model, out = golden_run
     model = model.cuda()
@@ -423,6 +427,7 @@ def test_precision_choice():
         resolve_precision("fp8", cpu)
 
 
+@need(GOLDEN_SMALL, OFFICIAL)
 def test_bfloat16_keeps_accuracy_on_golden(golden_run):
     """bfloat16 convolutions on the CPU: not bitwise the reference, but the same depth to well
     under a millimetre almost everywhere (measured on all 49 DTU views: median error vs the

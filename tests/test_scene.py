@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -15,16 +14,7 @@ from colmap_builder import CameraSpec, ImageSpec, ring_poses, ring_project, sphe
 from fastmvs_cli.config import SceneConfig
 from fastmvs_cli.errors import ProjectError, ViewError
 from fastmvs_cli.scene import load_scene, locate_model, network_fit
-
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-DATA = SHARED / "data"
-GOLDEN = SHARED / "golden" / "ref010_small_raw_bneval_640x448_ac1.npz"
-
-
-def need(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"{path} not present (shared data lives beside the repository)")
-    return path
+from shared_data import DATA, DTU, GOLDEN_SMALL, need
 
 
 def project_uv(view, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -260,11 +250,10 @@ def test_unreadable_image_is_named(tmp_path):
 # --- real projects -----------------------------------------------------------------------------
 
 
+@need(DTU, GOLDEN_SMALL)
 def test_dtu_golden_preprocessing():
     """max_size 640 reproduces the reference network's input image and K for view 000010 exactly."""
-    need(DATA / "dtu_scan65")
-    need(GOLDEN)
-    g = np.load(GOLDEN)
+    g = np.load(GOLDEN_SMALL)
     scene = load_scene(DATA / "dtu_scan65", config=SceneConfig(max_size=640, pad="crop"))
     v = scene.view("000010.jpg")
     assert v.image_id == 12  # ids are not in name order
@@ -284,8 +273,8 @@ def test_dtu_golden_preprocessing():
     assert np.abs(v.cam_from_world - g["extrinsics"][0]).max() < 1e-4
 
 
+@need(DTU)
 def test_dtu_full_size_and_ids():
-    need(DATA / "dtu_scan65")
     t = time.perf_counter()
     scene = load_scene(DATA / "dtu_scan65")
     assert time.perf_counter() - t < 5.0
@@ -296,8 +285,8 @@ def test_dtu_full_size_and_ids():
     assert not scene.undistorted
 
 
+@need(DATA / "templeSparseRing")
 def test_temple_loads():
-    need(DATA / "templeSparseRing")
     scene = load_scene(DATA / "templeSparseRing")
     assert len(scene.views) == 16 and all(v.camera.size == (640, 480) for v in scene.views)
     v = scene.views[0]
@@ -307,8 +296,8 @@ def test_temple_loads():
     assert np.median(np.linalg.norm(uv - v.keypoints_uv, axis=1)) < 1.0
 
 
+@need(DATA / "lund_door")
 def test_lund_door_comes_out_undistorted(tmp_path):
-    need(DATA / "lund_door")
     scene = load_scene(DATA / "lund_door", workspace=tmp_path)
     assert scene.undistorted and not scene.undistort_reused
     assert scene.cameras[1].model == "SIMPLE_RADIAL"

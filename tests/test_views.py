@@ -14,9 +14,8 @@ from fastmvs_cli.config import ViewConfig
 from fastmvs_cli.errors import ViewError
 from fastmvs_cli.scene import load_scene
 from fastmvs_cli.views import depth_range, plan_view, plan_views, trim_tails, view_depths, view_scores
+from shared_data import DTU, need
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-DTU = SHARED / "data" / "dtu_scan65"
 
 
 def brute_force_scores(scene, cfg: ViewConfig) -> np.ndarray:
@@ -224,9 +223,8 @@ def test_depth_overrides(tmp_path):
             depth_range(scene, v, bad)
 
 
+@need(DTU)
 def test_dtu_ring_neighbours_and_depth_ranges():
-    if not DTU.exists():
-        pytest.skip(f"{DTU} not present (shared data lives beside the repository)")
     scene = load_scene(DTU)
     t = time.perf_counter()
     plans = plan_views(scene)

@@ -15,7 +15,7 @@ from fastmvs_cli.config import OFFICIAL_SETTINGS, ModelSettings
 from fastmvs_cli.errors import FastMVSError, WeightsError
 from fastmvs_cli.network import FastMVSNet
 from fastmvs_cli.weights import OFFICIAL_UNUSED_PREFIXES, load_model, map_official_state, save_weights
-from tests.shared_data import OFFICIAL, need
+from shared_data import OFFICIAL, need
 
 
 def _inputs(seed: int = 0):
@@ -40,8 +40,9 @@ def _random_model(settings=ModelSettings(), seed=0) -> FastMVSNet:
     return model.eval()
 
 
+@need(OFFICIAL)
 def test_official_checkpoint_loads_strictly_with_every_key_mapped():
-    path = need(OFFICIAL)
+    path = OFFICIAL
     model, settings = load_model(path, "cpu")
     assert settings == OFFICIAL_SETTINGS
     raw = torch.load(path, map_location="cpu", weights_only=True)["model"]
@@ -58,8 +59,9 @@ def test_official_checkpoint_loads_strictly_with_every_key_mapped():
     assert sum(p.numel() for p in model.parameters()) == 455_472 - 20_896
 
 
+@need(OFFICIAL)
 def test_official_checkpoint_with_extra_or_missing_key_fails(tmp_path):
-    raw = torch.load(need(OFFICIAL), map_location="cpu", weights_only=True)
+    raw = torch.load(OFFICIAL, map_location="cpu", weights_only=True)
     extra = dict(raw["model"])
     extra["module.upnet.conv4.weight"] = torch.zeros(3)
     torch.save({"model": extra}, tmp_path / "extra.pth")
@@ -127,8 +129,11 @@ def test_corrupt_files(tmp_path):
     (tmp_path / "junk.pth").write_bytes(b"PK\x03\x04 definitely not a checkpoint" * 10)
     with pytest.raises(WeightsError, match="checkpoint"):
         load_model(tmp_path / "junk.pth")
-    official = need(OFFICIAL)
-    (tmp_path / "cut.pth").write_bytes(official.read_bytes()[:200_000])
+
+
+@need(OFFICIAL)
+def test_truncated_official_checkpoint(tmp_path):
+    (tmp_path / "cut.pth").write_bytes(OFFICIAL.read_bytes()[:200_000])
     with pytest.raises(WeightsError, match="corrupt"):
         load_model(tmp_path / "cut.pth")
 
@@ -202,7 +207,12 @@ def test_load_estimator_sets_the_precision_per_source(tmp_path):
     assert est.weights_id == weights_id(ours) and est.weights_file == ours
     assert not hasattr(est.model, "precision") and not hasattr(est.model, "scratch")
     assert load_estimator(ours, "cpu", precision="float32").precision == torch.float32
-    official = load_estimator(need(OFFICIAL), "cpu", precision="auto")
-    assert official.settings.source == "official" and official.precision == torch.float32
     with pytest.raises(FastMVSError, match="--precision 'fp8'"):
         load_estimator(tmp_path / "missing.safetensors", "cpu", precision="fp8")
+
+
+@need(OFFICIAL)
+def test_official_checkpoint_runs_in_float32_by_default():
+    """--precision auto keeps the official checkpoint in float32 (its golden outputs are float32)."""
+    official = load_estimator(OFFICIAL, "cpu", precision="auto")
+    assert official.settings.source == "official" and official.precision == torch.float32
