@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -65,28 +64,50 @@ def _cli(project: Path, ws: Path) -> list[str]:
             "--weights", str(any_weights())]
 
 
-def test_killed_run_resumes_to_the_same_cloud(full_run, synthetic_scene, tmp_path):
+#: A run killed (SIGKILL, from its progress callback) right after its k-th finished view: the same
+#: settings as _cli through the library call, so the CLI run after it finds those views done.
+KILLED_RUN = """
+import os, signal, sys
+from pathlib import Path
+from fastmvs_cli.config import FuseConfig, NetworkConfig, SceneConfig, ViewConfig
+from fastmvs_cli.reconstruct import run_reconstruct
+
+project, ws, weights, k = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3], int(sys.argv[4])
+
+def progress(stage, done, total, message):
+    if stage == "depth" and done == k:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+run_reconstruct(project, workspace=ws, scene_config=SceneConfig(max_size=320),
+                view_config=ViewConfig(num_depth=48, num_src=3), network=NetworkConfig(device="cpu", weights=weights),
+                fuse_config=FuseConfig(views=2), progress=progress)
+"""
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_to_the_same_cloud(synthetic_scene, tmp_path):
+    """Killed after 3 of 8 views, `fastmvs reconstruct` again skips those 3 (their files untouched),
+    computes the other 5 and writes the same fused.ply, byte for byte, as an uninterrupted run."""
     # Reference: one uninterrupted run in a fresh process (the same environment as the resumed run:
     # torch's thread count changes float rounding, so in-process results are not compared here).
-    ref = subprocess.run(_cli(synthetic_scene.path, tmp_path / "ref"), capture_output=True, text=True, timeout=600)
+    env = dict(os.environ, COLUMNS="200")
+    ref = subprocess.run(_cli(synthetic_scene.path, tmp_path / "ref"), capture_output=True, text=True, timeout=600,
+                         env=env)
     assert ref.returncode == 0, ref.stderr
-    ws = tmp_path / "ws"
-    cmd = _cli(synthetic_scene.path, ws)
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 300
-    # kill -9 in the middle of the depth stage: right after the first finished view (at 320 px a
-    # view takes ~50 ms, so waiting for 3 with a 50 ms poll once let all 8 finish first)
-    while not (ws / "depth").is_dir() or not any((ws / "depth").glob("*_cam.txt")):
-        if time.time() > deadline:
-            break
-        time.sleep(0.002)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    done = len(list((ws / "depth").glob("*_cam.txt")))
-    assert 1 <= done < 8, f"{done} views finished before the kill"
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    ws, k = tmp_path / "ws", 3
+    killed = subprocess.run([sys.executable, "-c", KILLED_RUN, str(synthetic_scene.path), str(ws), str(any_weights()),
+                             str(k)], capture_output=True, text=True, timeout=600)
+    assert killed.returncode == -signal.SIGKILL, (killed.returncode, killed.stderr[-2000:])
+    assert not (ws / "fused.ply").exists()
+    def files(paths):  # a rewrite (temporary name + rename) changes the inode even for equal bytes
+        return {p: (p.stat().st_ino, p.stat().st_mtime_ns, p.read_bytes()) for p in paths}
+
+    done = files(p for p in (ws / "depth").iterdir() if not p.name.startswith("."))
+    assert len([p for p in done if p.name.endswith("_cam.txt")]) == k, sorted(p.name for p in done)
+    res = subprocess.run(_cli(synthetic_scene.path, ws), capture_output=True, text=True, timeout=600, env=env)
     assert res.returncode == 0, res.stderr
-    assert "already done" in res.stdout
+    assert f"{8 - k} views computed" in res.stdout and f"{k} already done" in res.stdout, res.stdout
+    assert files(done) == done, "the finished views were rewritten"
     assert (ws / "fused.ply").read_bytes() == (tmp_path / "ref" / "fused.ply").read_bytes()
     assert not [p for p in (ws / "depth").iterdir() if p.name.startswith(".")], "temporary files left"
 
