@@ -319,18 +319,26 @@ def test_input_checks():
         model(images[:, :1], K[:, :1], cams[:, :1], dv)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="half precision is a CUDA option; no CUDA device here")
+#: Refined depth on CUDA vs the golden float32 CPU output (mm): (median |diff| below, share within 1 mm
+#: above). float32 convolutions on CUDA may run in TF32 (torch's default for cuDNN), so no precision
+#: is bitwise the reference there; each must match it as closely as bfloat16 does on the CPU.
+CUDA_PARITY = {"float32": (0.05, 0.98), "bfloat16": (0.05, 0.97), "float16": (0.05, 0.98)}
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="a CUDA check; no CUDA device here")
+@pytest.mark.parametrize("precision", list(CUDA_PARITY))
 @need(GOLDEN_SMALL, OFFICIAL)
-def test_half_precision_on_cuda(golden_run):
+def test_precisions_on_cuda_match_golden(golden_run, precision):
     g, model, out = golden_run
     model = model.cuda()
     try:
         with torch.inference_mode():
-            half = model(*(t.cuda() for t in golden_inputs(g)), run=NetworkRun(precision=torch.float16))
+            res = model(*(t.cuda() for t in golden_inputs(g)), run=NetworkRun(precision=getattr(torch, precision)))
     finally:
         model.cpu()
-    diff = np.abs(half["refined_depth"][0, 0].float().cpu().numpy() - g["refined_depth"])
-    assert np.median(diff) < 0.05 and (diff < 1.0).mean() > 0.98
+    diff = np.abs(res["refined_depth"][0, 0].float().cpu().numpy() - g["refined_depth"])
+    median, within = CUDA_PARITY[precision]
+    assert np.median(diff) < median and (diff < 1.0).mean() > within, (np.median(diff), (diff < 1.0).mean())
 
 
 def test_tuning_does_not_change_results():
