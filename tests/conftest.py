@@ -5,16 +5,21 @@ object on a table, 320 x 256, seed 0), rendered by ``fastmvs_cli.synthetic.make_
 ids are deliberately non-contiguous and not in name order (as in dtu_scan65): match views by name
 or by ``scene.image_ids``, never by position + 1. Treat it as read-only (other tests share it).
 
-Tests marked ``shared`` (``shared_data.need``) are skipped here when a path they name is absent.
+Tests marked ``shared`` (``shared_data.need``) are skipped here when a path they name is absent, and
+collection stops on a test that reads a path under ../shared (a global of its module, used by the
+test or one of its fixtures) without that marker.
 """
 
 from __future__ import annotations
+
+from pathlib import Path
+from types import CodeType
 
 import pytest
 import torch
 
 from fastmvs_cli.synthetic import SyntheticScene, make_scene
-from shared_data import missing_shared
+from shared_data import SHARED, missing_shared
 
 #: Settings of the shared scene (tests may quote them).
 SYNTHETIC_FIXTURE = dict(kind="object", num_views=8, size=(320, 256), seed=0, shuffle_ids=True, texture_size=256)
@@ -42,3 +47,28 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
     if missing:
         pytest.skip(f"{', '.join(map(str, missing))} not present (../shared, beside the repository: CI has "
                     "it, a fresh clone does not)")
+
+
+def _global_names(code: CodeType) -> set[str]:
+    """Every global or attribute name a function's code (and the code nested in it) uses."""
+    names = set(code.co_names)
+    for const in code.co_consts:
+        if isinstance(const, CodeType):
+            names |= _global_names(const)
+    return names
+
+
+def _reads_shared(item: pytest.Item) -> bool:
+    """Whether the test or one of its fixtures uses a global of its module that lies under ../shared."""
+    under = {name for name, value in vars(item.module).items()
+             if isinstance(value, Path) and value.is_relative_to(SHARED)}
+    funcs = [item.function] + [d.func for defs in item._fixtureinfo.name2fixturedefs.values() for d in defs]
+    return any(under & _global_names(f.__code__) for f in funcs if hasattr(f, "__code__"))
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    unmarked = [item.nodeid for item in items if isinstance(item, pytest.Function)
+                and item.get_closest_marker("shared") is None and _reads_shared(item)]
+    if unmarked:
+        raise pytest.UsageError(f"{', '.join(unmarked)}: use ../shared but lack the shared marker; decorate them "
+                                "with @need(PATHS) from tests/shared_data.py")
