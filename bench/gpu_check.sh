@@ -78,6 +78,7 @@ grep -E "passed|failed|SKIPPED" "$LOGS/tests.log" | tail -n 4 | sed 's/^/    /'
 
 # 2. the demo (default weights, synthetic project)
 step demo 30 "$PY" -m fastmvs_cli demo "$LOGS/demo" --device "$DEVICE"
+rm -rf "$LOGS/demo/project" "$LOGS/demo/workspace/depth" "$LOGS/demo/workspace/fused.ply"  # keep eval.json, cloud.png
 
 # 3. the speed benchmark, one process per precision
 for p in "${PRECISIONS[@]}"; do
@@ -94,12 +95,13 @@ if [ $have_shared = 1 ]; then
 else skip reconstruct_dtu "needs $DTU"; fi
 
 echo "--- measured ($DEVICE; $((SECONDS - START)) s in all; logs in $LOGS)"
-grep -h -E "^demo |P / R / F @" "$LOGS/demo.log" 2>/dev/null | tail -n 2
+grep -h -E "^demo " "$LOGS/demo.log" 2>/dev/null
+grep -h -E "P / R / F @" "$LOGS/demo.log" 2>/dev/null | tail -n 1
 for p in "${PRECISIONS[@]}"; do
     [ -f "$LOGS/bench_depth_$p.log" ] || continue
     echo "$p:"
     grep -h -E "network forward pass|whole .fastmvs depth. process|peak CUDA memory|vs triangulated points" \
         "$LOGS/bench_depth_$p.log" | sed 's/^/  /'
 done
-[ -f "$LOGS/reconstruct_dtu.log" ] && grep -h -E "depth|fuse|total" "$LOGS/reconstruct_dtu.log" | tail -n 6
+[ -f "$LOGS/reconstruct_dtu.log" ] && grep -h -E "^. (depth|fuse|total) " "$LOGS/reconstruct_dtu.log"
 exit $failed
