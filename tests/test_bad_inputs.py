@@ -325,6 +325,7 @@ def test_a_one_image_project_is_told_mvs_needs_two_views(tmp_path):
     assert not (proj / "fastmvs").exists()
 
 
+@pytest.mark.slow
 def test_fusion_settings_that_cannot_give_a_cloud_are_refused_before_the_depth_stage(tmp_path):
     """Issue 15: the paper's rule counts --views absolutely, so --eta with more --views than any view
     has sources keeps nothing; that is said before any depth map is made, with the fix. The default
@@ -497,6 +498,7 @@ def test_depth_memory_estimate_grows_with_size_planes_and_sources():
     assert depth_memory_bytes(1280, 960, 48, 4) < base and depth_memory_bytes(1280, 960, 96, 2) < base
 
 
+@pytest.mark.slow
 def test_a_very_large_image_lowers_max_size_to_fit_the_memory(tmp_path, monkeypatch):
     """8000x6000 flat JPEGs with their camera: at --max-size 1280 (1280x960) the estimate exceeds a
     $FASTMVS_MEMORY_LIMIT_MB of 150 MiB, so the run warns naming --max-size and uses a size that fits;

@@ -41,6 +41,7 @@ def test_demo_reconstructs_and_scores_its_synthetic_project(tmp_path):
     assert rep["fscore"][widest] > 0.9 and rep["precision"][widest] > 0.85, rep["fscore"]
 
 
+@pytest.mark.slow
 def test_fuse_also_exports_a_colmap_workspace(tmp_path):
     """`fuse --colmap-workspace DIR` writes fused.ply and the depth maps as a COLMAP dense workspace
     that pycolmap reads: each map is ours where the photometric filter keeps it, 0 elsewhere."""

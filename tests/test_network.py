@@ -435,6 +435,7 @@ def test_precision_choice():
         resolve_precision("fp8", cpu)
 
 
+@pytest.mark.slow
 @need(GOLDEN_SMALL, OFFICIAL)
 def test_bfloat16_keeps_accuracy_on_golden(golden_run):
     """bfloat16 convolutions on the CPU: not bitwise the reference, but the same depth to well

@@ -112,6 +112,7 @@ def test_killed_run_resumes_to_the_same_cloud(synthetic_scene, tmp_path):
     assert not [p for p in (ws / "depth").iterdir() if p.name.startswith(".")], "temporary files left"
 
 
+@pytest.mark.slow
 def test_rerun_with_other_settings_redoes_the_views(full_run, synthetic_scene, tmp_path):
     """A view made with other depth hypotheses, sources or weights is not 'already done': its
     made_with file differs, so the rerun recomputes it and its files then say how it was made."""
@@ -134,6 +135,7 @@ def test_rerun_with_other_settings_redoes_the_views(full_run, synthetic_scene, t
     assert fewer.computed == 8
 
 
+@pytest.mark.slow
 def test_overwrite_recomputes(full_run, synthetic_scene):
     res = _run(synthetic_scene.path, full_run.workspace, config=ReconstructConfig(overwrite=True))
     assert res.computed == 8 and res.skipped == 0
@@ -174,6 +176,7 @@ def test_cache_friendly_order_and_eviction_need_fewer_feature_computations():
     assert smart <= n + 3 and lru > 2 * n, (lru, smart)
 
 
+@pytest.mark.slow
 def test_poor_views_are_counted_not_fatal(tmp_path):
     """Issue 16.6/16.8: one view without points does not stop reconstruct; the summary counts the
     skipped and poor views, the feature computations and the turns."""
