@@ -193,9 +193,9 @@ def test_pickled_code_is_refused_without_running(tmp_path, legacy):
 
 
 def test_load_estimator_sets_the_precision_per_source(tmp_path):
-    """--precision auto: float32 for the official checkpoint (golden parity), bfloat16 for ours on a
-    CPU with bfloat16 units; a bad value fails before any file is read. The precision is the
-    estimator's (its NetworkRun), not an attribute of the network module."""
+    """--precision auto: bfloat16 for ours on a CPU with bfloat16 units (the official checkpoint:
+    the next test); a bad value fails before any file is read. The precision is the estimator's
+    (its NetworkRun), not an attribute of the network module."""
     from fastmvs_cli.devices import cpu_has_bf16_units
     from fastmvs_cli.estimator import load_estimator
     from fastmvs_cli.weights import weights_id
@@ -214,5 +214,7 @@ def test_load_estimator_sets_the_precision_per_source(tmp_path):
 @need(OFFICIAL)
 def test_official_checkpoint_runs_in_float32_by_default():
     """--precision auto keeps the official checkpoint in float32 (its golden outputs are float32)."""
+    from fastmvs_cli.estimator import load_estimator
+
     official = load_estimator(OFFICIAL, "cpu", precision="auto")
     assert official.settings.source == "official" and official.precision == torch.float32
