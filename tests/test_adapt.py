@@ -22,7 +22,7 @@ from fastmvs_cli.synthetic import make_scene
 from fastmvs_cli.weights import file_sha256, weights_id
 from shared_data import any_weights
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.slow]  # each 10 s or more with its runs
 
 SCENE = SceneConfig(max_size=160)
 VIEWS = ViewConfig(num_depth=32, num_src=2)
