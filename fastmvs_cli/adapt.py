@@ -153,6 +153,8 @@ def _adapted_estimator(base, path: Path):
 
 
 def _batches(dataset, device: torch.device):
+    """Every sample of ``dataset`` as a batch of one on ``device``: images [1, V, 3, H, W], K
+    [1, V, 3, 3], cam_from_world [1, V, 4, 4], depth_values [1, D]."""
     for k in range(len(dataset)):
         yield {key: v[None].to(device) for key, v in dataset[k].items()}
 
