@@ -443,6 +443,36 @@ class ReconstructConfig:
 
 
 @dataclass(frozen=True)
+class RayConfig:
+    """Running depth and fusion on Ray (``--ray``, the ``fastmvs[ray]`` extra; fastmvs_cli.distributed)."""
+
+    address: str | None = None
+    """None: no Ray (the local run). ``"local"``: start a Ray instance on this machine; ``"auto"``:
+    join the running cluster; ``"ray://host:10001"``: join that cluster through Ray Client."""
+    actors: int | None = None
+    """Depth actors (each loads the model once and keeps its own feature cache); None: one per GPU
+    of the cluster, or one per CPU when it has none."""
+    threads: int | None = None
+    """torch CPU threads in each actor and fusion task; None: the driver's own count, so that
+    float rounding (which depends on it) and hence every file is the same as in a local run."""
+    group_views: int = 8
+    """Reference views per actor call: consecutive views of the feature-cache order, so an actor
+    reuses the features of the images they share; results come back (and the bar moves) per group."""
+    images: str = "auto"
+    """How actors read images and fusion tasks depth maps: ``"path"`` (the files, a shared or local
+    file system), ``"ship"`` (through the object store), ``"auto"`` (path when the whole cluster
+    is this machine, else ship)."""
+    fuse_window: int = 32
+    """Fusion tasks in flight at once: bounds the maps and points the driver waits on."""
+    retries: int = 3
+    """Restarts of a killed actor and retries of its calls and of a failed fusion task."""
+    local_cpus: int | None = None
+    """CPUs of the instance ``"local"`` starts (None: all of this machine's)."""
+    object_store_mb: int | None = None
+    """Object store of the instance ``"local"`` starts, in MiB (None: Ray's default)."""
+
+
+@dataclass(frozen=True)
 class DemoConfig:
     """``fastmvs demo``: the synthetic scene it renders and reconstructs."""
 

@@ -15,11 +15,12 @@ import json
 import logging
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
 from fastmvs_cli import depth_io
-from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig, to_dict
+from fastmvs_cli.config import FuseConfig, NetworkConfig, RayConfig, ReconstructConfig, SceneConfig, ViewConfig, to_dict
 from fastmvs_cli.depth import (FeatureCache, load_scene_within_memory, made_with, made_with_matches, outputs_valid,
                                resolve_device, run_depth)
 from fastmvs_cli.devices import precision_name
@@ -155,8 +156,12 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
                     scene_config: SceneConfig = SceneConfig(), view_config: ViewConfig = ViewConfig(),
                     network: NetworkConfig = NetworkConfig(), fuse_config: FuseConfig = FuseConfig(),
                     config: ReconstructConfig = ReconstructConfig(),
-                    progress: Progress | None = None) -> ReconstructResult:
+                    progress: Progress | None = None, ray_address: str | None = None,
+                    ray_config: RayConfig = RayConfig()) -> ReconstructResult:
     """Run every stage on a COLMAP project; returns counts and seconds per stage.
+
+    ``ray_address`` (or ``ray_config.address``): run the depth and fusion stages on Ray
+    (fastmvs_cli.distributed: ``"local"``, ``"auto"`` or ``"ray://host:10001"``), with the same files.
 
     Before any work: every option, the project, the workspace (a writable folder, locked for this
     run: a second run on it is refused) and every image file (complete, of its camera's size) are
@@ -167,6 +172,12 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
     from fastmvs_cli.weights import load_model
 
     device = check_options(scene_config, view_config, network, fuse_config)
+    ray_config = dataclasses.replace(ray_config, address=ray_address or ray_config.address)
+    if ray_config.address is not None:
+        from fastmvs_cli import distributed
+
+        distributed.import_ray()
+        distributed.check_config(ray_config)
     ws = workspace_of(project, images, workspace)
     t = time.perf_counter()
     # The model is loaded even when every view may be done: which weights and precision made a
@@ -174,13 +185,18 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
     model, _ = load_model(network.weights, device, precision=network.precision)
     t_model = time.perf_counter() - t
     with wspace.session(ws):
-        return _reconstruct(project, images, ws, scene_config, view_config, network, fuse_config, config,
-                            progress, model, device, t_model)
+        if ray_config.address is None:
+            return _reconstruct(project, images, ws, scene_config, view_config, network, fuse_config, config,
+                                progress, model, device, t_model)
+        with distributed.connected(ray_config) as ray_config:
+            return _reconstruct(project, images, ws, scene_config, view_config, network, fuse_config, config,
+                                progress, model, device, t_model, ray_config)
 
 
 def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_config: SceneConfig,
                  view_config: ViewConfig, network: NetworkConfig, fuse_config: FuseConfig, config: ReconstructConfig,
-                 progress: Progress | None, model, device, model_seconds: float) -> ReconstructResult:
+                 progress: Progress | None, model, device, model_seconds: float,
+                 ray_config: RayConfig | None = None) -> ReconstructResult:
     from fastmvs_cli.errors import ViewError
     from fastmvs_cli.fusion import check_neighbour_counts, plan_neighbours, run_fuse
     from fastmvs_cli.scene import verify_images
@@ -211,7 +227,12 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
     where = f"{device}, {precision_name(model.precision)}"
     seconds["load_weights"] = model_seconds
     t = time.perf_counter()
-    depth_run = compute_depth_maps(scene, plans, model, ws, device, config, tell)
+    if ray_config is None:
+        depth_run = compute_depth_maps(scene, plans, model, ws, device, config, tell)
+    else:
+        from fastmvs_cli import distributed
+
+        depth_run = distributed.compute_depth_maps(scene, plans, model, ws, device, config, tell, ray_config)
     seconds["depth"] = time.perf_counter() - t
     todo, cache, skipped = depth_run.computed, depth_run.cache, depth_run.skipped
     per_view = seconds["depth"] / len(todo) if todo else 0.0
@@ -228,8 +249,9 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
     # Check each view against exactly the sources its depth map was computed with (unless
     # --check-views asks for the K best-scored views instead).
     neighbours = None if fuse_config.check_views is not None else plan_neighbours(plans)
-    fused = run_fuse(scene, fuse_config, ws, device=device, view_config=view_config, neighbours=neighbours,
-                     progress=fuse_progress)
+    fuse = run_fuse if ray_config is None else partial(distributed.run_fuse, ray_config=ray_config)
+    fused = fuse(scene, fuse_config, ws, device=device, view_config=view_config, neighbours=neighbours,
+                 progress=fuse_progress)
     seconds["fuse"] = time.perf_counter() - t
     res = ReconstructResult(ws, fused.path, len(plans), len(todo), skipped, int(fused.totals["geometric"]),
                             seconds, per_view, where, fused.totals,

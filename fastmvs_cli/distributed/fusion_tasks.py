@@ -1,0 +1,240 @@
+"""Fusion on Ray: one task per reference view, merged on the driver into the local run's PLY.
+
+A reference view's points depend only on its own maps and its neighbours' maps
+(:func:`fastmvs_cli.fusion.fuse_views` with ``refs=[stem]``), so the driver submits one task per
+view in :func:`fastmvs_cli.fusion.cache_friendly_order` (the local order of the points), at most
+``RayConfig.fuse_window`` at a time, and appends each view's points to the PLY in that order as
+they arrive: the same bytes as :func:`fastmvs_cli.fusion.write_ply` of the local run. Each
+view's inputs are put into the object store once, when a task first needs them, and released
+after the last task that needs them; with ``images="path"`` they are file paths instead (the
+tasks read the maps and the colour image themselves).
+
+Driver memory: the window's maps and points and one record per view (its counts), not the cloud:
+the points go to a temporary body file, which is copied behind the header at the end.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from collections import deque
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from fastmvs_cli.config import FuseConfig, RayConfig, ViewConfig, to_dict
+
+log = logging.getLogger("fastmvs")
+
+
+def fuse_one(config: FuseConfig, device: str, threads: int, ref, colour, *neighbours):
+    """One reference view's points (a Ray task): ``ref`` and ``neighbours`` are FuseInputs (arrays
+    or paths), ``colour`` the reference's BGR image [h, w, 3] or None (then ``ref.image``).
+    -> (xyz [M, 3] float32, rgb [M, 3] uint8, normals [M, 3] float32, ViewStats)."""
+    import dataclasses
+
+    import torch
+
+    from fastmvs_cli.fusion import fuse_views
+
+    torch.set_num_threads(threads)
+    if colour is not None:
+        ref = dataclasses.replace(ref, image=colour)
+    items = [_writable(it) for it in (ref, *neighbours)]
+    cloud = fuse_views(items, config, device, refs=[ref.stem])
+    return cloud.xyz, cloud.rgb, cloud.normals, cloud.stats[0]
+
+
+def _writable(item):
+    """The FuseInput with its arrays copied (object-store arrays are read-only; torch warns on them)."""
+    import dataclasses
+
+    from fastmvs_cli.depth_io import DepthCamera
+
+    arrays = {k: np.array(getattr(item, k)) for k in ("depth", "conf") if isinstance(getattr(item, k), np.ndarray)}
+    if isinstance(item.camera, DepthCamera):
+        arrays["camera"] = dataclasses.replace(item.camera, K=np.array(item.camera.K),
+                                               cam_from_world=np.array(item.camera.cam_from_world))
+    return dataclasses.replace(item, **arrays) if arrays else item
+
+
+def shipped_input(item):
+    """The FuseInput with its maps and camera read into memory (for workers that cannot see them)."""
+    import dataclasses
+
+    from fastmvs_cli.depth_io import read_cam_txt, read_pfm
+
+    return dataclasses.replace(item, depth=read_pfm(Path(item.depth)), conf=read_pfm(Path(item.conf)),
+                               camera=read_cam_txt(Path(item.camera)), image=None)
+
+
+class PlyStream:
+    """fusion.write_ply's file, written view by view: the records go to a temporary body file and
+    :meth:`finish` writes the header with the final count and the body behind it, atomically."""
+
+    def __init__(self, path: Path):
+        from fastmvs_cli.depth_io import atomic_path
+
+        self.path = Path(path)
+        self.body = atomic_path(self.path)
+        self.fh = open(self.body, "wb")
+        self.count = 0
+
+    def append(self, xyz: np.ndarray, normals: np.ndarray, rgb: np.ndarray) -> None:
+        """Points [M, 3] (float32 xyz and normals, uint8 rgb) behind the ones written so far."""
+        from fastmvs_cli.fusion import PLY_PROPERTIES
+
+        n = len(xyz)
+        rec = np.empty(n, dtype=[(k, "<f4") for k in PLY_PROPERTIES[:6]] + [(k, "u1") for k in PLY_PROPERTIES[6:]])
+        for k, col in zip(PLY_PROPERTIES[:3], np.asarray(xyz, np.float32).T):
+            rec[k] = col
+        for k, col in zip(PLY_PROPERTIES[3:6], np.asarray(normals, np.float32).T):
+            rec[k] = col
+        for k, col in zip(PLY_PROPERTIES[6:], np.asarray(rgb, np.uint8).T):
+            rec[k] = col
+        rec.tofile(self.fh)
+        self.count += n
+
+    def finish(self) -> Path:
+        from fastmvs_cli.depth_io import atomic_file
+        from fastmvs_cli.fusion import PLY_PROPERTIES
+
+        self.fh.close()
+        header = ["ply", "format binary_little_endian 1.0", f"element vertex {self.count}"]
+        header += [f"property float {k}" for k in PLY_PROPERTIES[:6]]
+        header += [f"property uchar {k}" for k in PLY_PROPERTIES[6:]]
+        with atomic_file(self.path) as tmp:
+            with open(tmp, "wb") as out, open(self.body, "rb") as body:
+                out.write(("\n".join(header + ["end_header"]) + "\n").encode("ascii"))
+                shutil.copyfileobj(body, out, 2**22)
+        return self.path
+
+    def close(self) -> None:
+        """Remove the body file (after finish, or when the run failed)."""
+        self.fh.close()
+        self.body.unlink(missing_ok=True)
+
+
+def fuse_inputs(scene, config: FuseConfig, workspace: Path | None, view_config: ViewConfig,
+                neighbours: dict[str, list[str]] | None):
+    """(workspace, depth dir, FuseInputs by stem, reference stems in the local order, scene view
+    by stem): what fusion.run_fuse prepares for all views, with its checks and warnings."""
+    from fastmvs_cli.depth_io import read_cam_txt
+    from fastmvs_cli.errors import DepthFileError
+    from fastmvs_cli.fusion import (FusionError, cache_friendly_order, check_depth_camera, check_neighbour_counts,
+                                    workspace_inputs)
+
+    ws, depth_dir, nbs, items = workspace_inputs(scene, config, workspace, view_config, neighbours)
+    present = {it.stem for it in items if any(Path(p).is_file() for p in (it.depth, it.conf, it.camera))}
+    if not present:
+        raise DepthFileError(f"{depth_dir}: no depth maps of this project's views; run `fastmvs depth` or "
+                             "`fastmvs reconstruct` first (or pass --output)")
+    if len(items) > len(present):
+        log.warning("%d of %d views have no depth map in %s; fusing the other %d", len(items) - len(present),
+                    len(items), depth_dir, len(present))
+    keep = [(it, v) for it, v in zip(items, scene.views) if it.stem in present]
+    for it, _ in keep:
+        it.neighbours = [n for n in it.neighbours if n in present]
+    by_stem = {it.stem: it for it, _ in keep}
+    if len(by_stem) != len(keep):
+        raise FusionError("two fusion inputs share a stem; stems must be unique")
+    refs = list(by_stem)
+    for it, v in keep:
+        check_depth_camera(read_cam_txt(it.camera), v, it.camera)
+    check_neighbour_counts(config, {s: [n for n in by_stem[s].neighbours if n != s] for s in refs})
+    order = cache_friendly_order(refs, {s: by_stem[s].neighbours for s in refs})
+    return ws, depth_dir, by_stem, order, {it.stem: v for it, v in keep}
+
+
+def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = None, device: str = "cpu",
+             view_config: ViewConfig = ViewConfig(), neighbours: dict[str, list[str]] | None = None, progress=None,
+             ray_config: RayConfig = RayConfig(address="local")):
+    """fusion.run_fuse (all views with depth maps) as Ray tasks: the same fused.ply and fused.json
+    counts. Ray must be connected. -> fusion.FuseResult (with ``transfer_bytes`` and ``map_loads``)."""
+    import torch
+
+    from fastmvs_cli.distributed.cluster import import_ray
+    from fastmvs_cli.fusion import (FusedCloud, FuseResult, FusionError, ViewColour, check_config, warn_if_sparse,
+                                    write_json)
+
+    ray = import_ray()
+    check_config(config)
+    ws, depth_dir, by_stem, order, view_of = fuse_inputs(scene, config, workspace, view_config, neighbours)
+    ship = ray_config.images == "ship"
+    threads = ray_config.threads or torch.get_num_threads()
+    dev = "cpu" if str(device) == "auto" else str(device)  # tasks take no GPU: fusion is light elementwise work
+    task = ray.remote(fuse_one).options(num_cpus=1, max_retries=ray_config.retries)
+    needed = [[s] + [n for n in by_stem[s].neighbours if n != s] for s in order]
+    last_use = {s: k for k, stems in enumerate(needed) for s in stems}
+    refs: dict = {}                                  # stem -> ObjectRef of its FuseInput (while needed)
+    shapes: dict = {}                                # stem -> (h, w) of its maps (shipped inputs)
+    sent = [0]
+    loads = [0]
+
+    def put(stem: str):
+        if stem not in refs:
+            item = by_stem[stem]
+            if ship:
+                item = shipped_input(item)
+                shapes[stem] = item.depth.shape
+                sent[0] += item.depth.nbytes + item.conf.nbytes
+            refs[stem] = ray.put(item)
+        return refs[stem]
+
+    def submit(k: int):
+        stem = order[k]
+        args = [put(s) for s in needed[k]]
+        colour = None                                # path mode: the task reads ref.image (a ViewColour)
+        if ship:
+            colour = ViewColour(view_of[stem])(*shapes[stem])
+            sent[0] += colour.nbytes
+        loads[0] += len(args)
+        return task.remote(config, dev, threads, args[0], colour, *args[1:])
+
+    t0 = time.perf_counter()
+    ply = PlyStream(ws / "fused.ply")
+    stats = []
+    try:
+        window: deque = deque()
+        nxt = 0
+        while nxt < len(order) or window:
+            while nxt < len(order) and len(window) < ray_config.fuse_window:
+                window.append((nxt, submit(nxt)))
+                nxt += 1
+            k, ref = window.popleft()                # in order: the points' order is the local one
+            xyz, rgb, normals, st = ray.get(ref)
+            sent[0] += xyz.nbytes + rgb.nbytes + normals.nbytes
+            ply.append(xyz, normals, rgb)
+            stats.append(st)
+            for s in needed[k]:
+                if last_use[s] == k:
+                    refs.pop(s, None)
+            log.info("fuse %s: %d with depth, %d photometric, %d geometric (%d neighbours)",
+                     st.stem, st.with_depth, st.photometric, st.geometric, st.neighbours)
+            if progress is not None:
+                progress(st)
+        seconds = time.perf_counter() - t0
+        empty = np.zeros((0, 3), np.float32)
+        summary = FusedCloud(empty, empty.astype(np.uint8), empty, stats, seconds, map_loads=loads[0])
+        warn_if_sparse(summary, config)
+        if ply.count == 0:
+            rule = f"eta={config.eta}" if config.eta is not None else f"rel_depth={config.rel_depth}"
+            raise FusionError(f"no point passed the filters (prob={config.prob}, {rule}, views={config.views}); "
+                              f"try a larger --rel-depth or --eta, fewer --views or a lower --prob")
+        out = ply.finish()
+    finally:
+        ply.close()
+    totals = summary.totals()
+    json_path = ws / "fused.json"
+    write_json(json_path, {
+        "config": to_dict(config), "view_config": to_dict(view_config), "points": ply.count,
+        "totals": totals, "seconds": seconds, "map_loads": loads[0],
+        "views": [asdict(s) for s in stats],
+    })
+    log.info("fused %d points from %d views in %.2f s on Ray -> %s", ply.count, len(stats), seconds, out)
+    res = FuseResult(out, json_path, stats, totals, seconds)
+    res.transfer_bytes = sent[0]
+    return res
+
