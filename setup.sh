@@ -13,7 +13,7 @@ fi
 
 [ -x .venv/bin/python ] || python3 -m venv .venv
 .venv/bin/python -m pip install -q "${FASTMVS_TORCH:-torch==2.13.0}"
-.venv/bin/python -m pip install -q -e '.[dev]'
+.venv/bin/python -m pip install -q -e ".[${FASTMVS_EXTRAS:-dev}]"
 # the fused CPU kernels (C, built once per machine into ~/.cache/fastmvs; optional: without a
 # C compiler fastmvs runs its slower pure-torch code)
 .venv/bin/python -c "from fastmvs_cli.network import kernels; kernels.main()" || echo "note: fused CPU kernels not built; fastmvs will be slower"

@@ -57,6 +57,9 @@ DEPTH_SAMPLING_OPT = typer.Option(ViewConfig.depth_sampling, "--depth-sampling",
 SECOND_PASS_OPT = typer.Option(ViewConfig.second_pass_ratio, "--second-pass",
                                help="Run views whose far/near depth ratio is at least this twice, the second time over "
                                     "the range of their confident first-pass depths; default: off.")
+RAY_OPT = typer.Option(None, "--ray", help="Run on Ray: local (start one on this machine, e.g. a multi-GPU box), "
+                       "auto (join the running cluster) or ray://HOST:10001; needs pip install \"fastmvs[ray]\".",
+                       show_default="no Ray")
 UPRIGHT_OPT = typer.Option(ViewConfig.upright, "--upright/--no-upright",
                            help="Turn views a quarter at a time so that up (from a ring of cameras) is at the top before the network.")
 
@@ -169,6 +172,7 @@ def fuse_cmd(
     colmap_workspace: Optional[Path] = typer.Option(None, "--colmap-workspace", help="Also export the depth maps there as a COLMAP dense workspace."),
     per_view: bool = typer.Option(False, "--per-view", help="Also print what each filter kept in every view."),
     device: str = FUSE_DEVICE_OPT,
+    ray: Optional[str] = RAY_OPT,
 ) -> None:
     """Fuse the depth maps of DIR/depth/ into DIR/fused.ply (photometric + geometric filter).
 
@@ -186,7 +190,14 @@ def fuse_cmd(
         scfg = recorded_scene_config(project, images, output, max_size, upscale, pad)
         scene = load_scene(project, images=images, workspace=ws, config=scfg)
         verify_images(scene)
-        res = run_fuse(scene, cfg, scene.workspace, device=device, view_config=vcfg)
+        if ray is None:
+            res = run_fuse(scene, cfg, scene.workspace, device=device, view_config=vcfg)
+        else:
+            from fastmvs_cli import distributed
+            from fastmvs_cli.config import RayConfig
+
+            with distributed.connected(RayConfig(address=ray)) as rcfg:
+                res = distributed.run_fuse(scene, cfg, scene.workspace, device=device, view_config=vcfg, ray_config=rcfg)
     t = res.totals
     if per_view:
         from rich.table import Table
@@ -331,7 +342,8 @@ def load_network(weights: Optional[Path], device_name: str, precision: str = Net
 @app.command()
 def depth(
     project: Path = PROJECT_ARG,
-    view: str = typer.Option(..., "--view", help="Reference view: image id or image name."),
+    view: str = typer.Option(..., "--view", help="Reference view: image id or image name (with --ray: a "
+                             "comma-separated list)."),
     images: Optional[Path] = IMAGES_OPT,
     output: Optional[Path] = OUTPUT_OPT,
     weights: Optional[Path] = WEIGHTS_OPT,
@@ -350,6 +362,7 @@ def depth(
     upright: bool = UPRIGHT_OPT,
     depth_sampling: str = DEPTH_SAMPLING_OPT,
     second_pass: Optional[float] = SECOND_PASS_OPT,
+    ray: Optional[str] = RAY_OPT,
 ) -> None:
     """Depth and confidence of one reference view into DIR/depth/ (<stem>.pfm, .conf.pfm, _cam.txt, .png)."""
     import time
@@ -367,6 +380,15 @@ def depth(
     vcfg = view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright, depth_sampling, second_pass)
     check_scene(scfg)
     check_views(vcfg)                                   # every option and the weights before any work
+    keys = view_keys(view) or [view]
+    if ray is not None:
+        return _depth_on_ray(project, images, output, keys, view_keys(sources), weights, device, precision, save_stages,
+                             scfg, vcfg, ray)
+    if len(keys) > 1:
+        from fastmvs_cli.errors import ViewError
+
+        raise ViewError(f"--view {view}: several views need --ray (e.g. --ray local); without it run `fastmvs depth` "
+                        "once per view, or `fastmvs reconstruct` for all")
     ws = workspace_of(project, images, output)
     model, settings, dev = load_network(weights, device, precision)
     with workspace_session(ws):
@@ -384,6 +406,37 @@ def depth(
                   f"{time.perf_counter() - t0:.2f} s total on {dev} "
                   f"({precision_name(model.precision)})", highlight=False)
     console.print(f"wrote {res.paths['depth']} (+ .conf.pfm, _cam.txt, .png)", highlight=False)
+
+
+def _depth_on_ray(project, images, output, keys, sources, weights, device, precision, save_stages, scfg, vcfg,
+                  ray) -> None:
+    """`fastmvs depth --view A,B,... --ray ADDRESS`: those views' depth maps on a Ray actor pool (--sources
+    only with one view)."""
+    from fastmvs_cli import distributed
+    from fastmvs_cli.config import RayConfig, ReconstructConfig
+    from fastmvs_cli.depth import load_scene_within_memory
+    from fastmvs_cli.scene import verify_images, workspace_of
+    from fastmvs_cli.views import plan_view
+    from fastmvs_cli.workspace import session as workspace_session
+
+    rcfg = RayConfig(address=ray)
+    distributed.import_ray()
+    distributed.check_config(rcfg)
+    ws = workspace_of(project, images, output)
+    model, _, dev = load_network(weights, device, precision)
+    bars, tell = _progress_bars()
+    with workspace_session(ws):
+        scene, scfg = load_scene_within_memory(project, images, ws, scfg, vcfg, dev)
+        verify_images(scene)
+        if sources and len(keys) > 1:
+            from fastmvs_cli.errors import ViewError
+
+            raise ViewError("--sources needs exactly one reference view in --view")
+        plans = [plan_view(scene, k, vcfg, sources=sources) for k in dict.fromkeys(keys)]
+        with distributed.connected(rcfg) as rcfg, bars:
+            run = distributed.compute_depth_maps(scene, plans, model, scene.workspace, dev,
+                                                 ReconstructConfig(overwrite=True, save_stages=save_stages), tell, rcfg)
+    console.print(f"{len(run.computed)} views on {run.actors} Ray actors -> {scene.workspace / 'depth'}", highlight=False)
 
 
 # --- reconstruct -----------------------------------------------------------------------------------
@@ -456,6 +509,7 @@ def reconstruct(
     views: Optional[int] = VIEWS_OPT,
     prob: Optional[float] = PROB_OPT,
     check_views: Optional[int] = CHECK_VIEWS_OPT,
+    ray: Optional[str] = RAY_OPT,
 ) -> None:
     """Everything: depth for every registered image (resumable), fusion into DIR/fused.ply, and a summary."""
     from rich.table import Table
@@ -470,7 +524,8 @@ def reconstruct(
             view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright, depth_sampling, second_pass),
             replace_some(NetworkConfig(), device=device, precision=precision, weights=str(weights) if weights else None),
             fuse_config(eta, views, prob, check_views, rel_depth),
-            replace_some(ReconstructConfig(), overwrite=overwrite, save_stages=save_stages), progress=tell)
+            replace_some(ReconstructConfig(), overwrite=overwrite, save_stages=save_stages), progress=tell,
+            ray_address=ray)
     table = Table(title=f"fastmvs reconstruct: {res.workspace}", title_justify="left")
     table.add_column("stage")
     table.add_column("seconds", justify="right")
