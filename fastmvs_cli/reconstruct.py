@@ -53,6 +53,7 @@ class ReconstructResult:
     skipped_views: dict[str, str] = field(default_factory=dict)  # image name -> why it has no depth map
     poor_views: dict[str, str] = field(default_factory=dict)  # image name -> where its depth range came from
     turns: dict[int, int] = field(default_factory=dict)  # quarter turns (0-3) -> reference views turned so
+    ray: dict = field(default_factory=dict)  # on Ray: actors, images, bytes through the object store (depth, fusion)
 
 
 def feature_cache_order(plans: list, capacity: int) -> list:
@@ -259,6 +260,10 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
                             len(scene.views), skipped_views,
                             {p.ref.name: p.depth.origin for p in plans if p.depth.origin in ("neighbours", "sources")},
                             turn_counts(plans))
+    if ray_config is not None:
+        res.ray = {"address": ray_config.address, "images": ray_config.images, "actors": depth_run.actors,
+                   "depth_image_bytes": depth_run.image_bytes, "depth_result_bytes": depth_run.result_bytes,
+                   "fuse_bytes": getattr(fused, "transfer_bytes", 0)}
     _write_settings(ws, scene_config, view_config, network, fuse_config, config)  # with the results
     _write_summary(ws, res)
     return res
