@@ -434,7 +434,7 @@ def _depth_on_ray(project, images, output, keys, sources, weights, device, preci
             raise ViewError("--sources needs exactly one reference view in --view")
         plans = [plan_view(scene, k, vcfg, sources=sources) for k in dict.fromkeys(keys)]
         with distributed.connected(rcfg) as rcfg, bars:
-            run = distributed.compute_depth_maps(scene, plans, model, scene.workspace, dev,
+            run = distributed.compute_depth_maps(scene, plans, model, scene.workspace, device,
                                                  ReconstructConfig(overwrite=True, save_stages=save_stages), tell, rcfg)
     console.print(f"{len(run.computed)} views on {run.actors} Ray actors -> {scene.workspace / 'depth'}", highlight=False)
 

@@ -233,7 +233,8 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
     else:
         from fastmvs_cli import distributed
 
-        depth_run = distributed.compute_depth_maps(scene, plans, model, ws, device, config, tell, ray_config)
+        depth_run = distributed.compute_depth_maps(scene, plans, model, ws, network.device, config, tell,
+                                                   ray_config)
     seconds["depth"] = time.perf_counter() - t
     todo, cache, skipped = depth_run.computed, depth_run.cache, depth_run.skipped
     per_view = seconds["depth"] / len(todo) if todo else 0.0

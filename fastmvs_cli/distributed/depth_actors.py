@@ -171,6 +171,21 @@ class DepthWorker:
                 "seconds": time.perf_counter() - t0}
 
 
+def failed_as_one_line(ray, get, what: str):
+    """``get()``, with a Ray failure (a worker lost beyond its retries, a node gone) as one RayError
+    line; errors of fastmvs itself (a bad image) pass as they are."""
+    from fastmvs_cli.distributed.cluster import RayError
+    from fastmvs_cli.errors import FastMVSError
+
+    try:
+        return get()
+    except FastMVSError:
+        raise
+    except ray.exceptions.RayError as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise RayError(f"{what} failed on Ray ({first}); the finished views' files are kept: rerun to go on") from None
+
+
 def pending_plans(scene, plans: list, model, out_dir: Path, overwrite: bool) -> tuple[list, int, int]:
     """(plans to compute, skipped, redone): the local run's rule (reconstruct.compute_depth_maps):
     valid files made with the same settings are skipped unless ``overwrite``."""
@@ -190,12 +205,13 @@ def pending_plans(scene, plans: list, model, out_dir: Path, overwrite: bool) -> 
 def compute_depth_maps(scene, plans: list, model, workspace: Path, device, config: ReconstructConfig = ReconstructConfig(),
                        progress=None, ray_config: RayConfig = RayConfig(address="local")) -> RayDepthRun:
     """reconstruct.compute_depth_maps on a Ray actor pool (Ray must be connected:
-    :func:`fastmvs_cli.distributed.cluster.connected`). ``device``: the driver's; the actors use a
-    GPU each when the cluster has GPUs and ``device`` is not the CPU."""
+    :func:`fastmvs_cli.distributed.cluster.connected`). ``device``: --device ('auto', 'cpu',
+    'cuda'), not the driver's resolved device (a head node without a GPU may drive GPU workers):
+    the actors take a GPU each when the cluster has GPUs, unless it is 'cpu'."""
     import torch
 
     from fastmvs_cli.depth import made_with, write_view_outputs
-    from fastmvs_cli.distributed.cluster import actor_count, import_ray, use_gpus
+    from fastmvs_cli.distributed.cluster import RayError, actor_count, import_ray, use_gpus
     from fastmvs_cli.reconstruct import feature_cache_order
 
     ray = import_ray()
@@ -215,7 +231,9 @@ def compute_depth_maps(scene, plans: list, model, workspace: Path, device, confi
         return run
     todo = feature_cache_order(todo, config.feature_cache)
     settings = {p.ref.name: made_with(p, model, scene.config.pad) for p in todo}
-    gpus = use_gpus(str(device)) if torch.device(device).type != "cpu" else False
+    gpus = use_gpus(str(device))
+    if str(device).startswith("cuda") and not gpus:
+        raise RayError(f"--device {device}: the Ray cluster has no GPU; use --device auto or cpu, or add GPU nodes")
     n_actors = min(actor_count(ray_config, gpus), -(-len(todo) // ray_config.group_views))
     threads = ray_config.threads or torch.get_num_threads()
     opts = dict(num_cpus=1, num_gpus=1 if gpus else 0, max_restarts=ray_config.retries,
@@ -251,7 +269,7 @@ def compute_depth_maps(scene, plans: list, model, workspace: Path, device, confi
     t0, done = time.perf_counter(), 0
     try:
         while pool.has_next():
-            res = pool.get_next_unordered()
+            res = failed_as_one_line(ray, pool.get_next_unordered, "a depth actor")
             submit(pool)
             cache.hits += res["hits"]
             cache.misses += res["misses"]

@@ -152,10 +152,12 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
              view_config: ViewConfig = ViewConfig(), neighbours: dict[str, list[str]] | None = None, progress=None,
              ray_config: RayConfig = RayConfig(address="local")):
     """fusion.run_fuse (all views with depth maps) as Ray tasks: the same fused.ply and fused.json
-    counts. Ray must be connected. -> fusion.FuseResult (with ``transfer_bytes`` and ``map_loads``)."""
+    counts. Ray must be connected; ``device`` is accepted for run_fuse's signature (the tasks run on
+    the CPU). -> fusion.FuseResult, with ``transfer_bytes`` (through the object store)."""
     import torch
 
     from fastmvs_cli.distributed.cluster import import_ray
+    from fastmvs_cli.distributed.depth_actors import failed_as_one_line
     from fastmvs_cli.fusion import (FusedCloud, FuseResult, FusionError, ViewColour, check_config, warn_if_sparse,
                                     write_json)
 
@@ -164,7 +166,7 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
     ws, depth_dir, by_stem, order, view_of = fuse_inputs(scene, config, workspace, view_config, neighbours)
     ship = ray_config.images == "ship"
     threads = ray_config.threads or torch.get_num_threads()
-    dev = "cpu" if str(device) == "auto" else str(device)  # tasks take no GPU: fusion is light elementwise work
+    dev = "cpu"  # tasks take no GPU (fusion is light elementwise work), so the PLY is the local CPU run's
     task = ray.remote(fuse_one).options(num_cpus=1, max_retries=ray_config.retries)
     needed = [[s] + [n for n in by_stem[s].neighbours if n != s] for s in order]
     last_use = {s: k for k, stems in enumerate(needed) for s in stems}
@@ -204,7 +206,7 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
                 window.append((nxt, submit(nxt)))
                 nxt += 1
             k, ref = window.popleft()                # in order: the points' order is the local one
-            xyz, rgb, normals, st = ray.get(ref)
+            xyz, rgb, normals, st = failed_as_one_line(ray, lambda: ray.get(ref), "a fusion task")
             sent[0] += xyz.nbytes + rgb.nbytes + normals.nbytes
             ply.append(xyz, normals, rgb)
             stats.append(st)
