@@ -5,9 +5,10 @@ feature cache (:func:`fastmvs_cli.reconstruct.feature_cache_order`) and cuts tha
 of ``RayConfig.group_views`` consecutive views, which share most of their images. Ray's ActorPool
 hands each group to an idle actor; at most two groups per actor are submitted at a time, so what
 the driver holds does not grow with the number of views. An actor returns the maps of its group
-through the object store and the driver writes each view's files with
-:func:`fastmvs_cli.depth.write_view_outputs` (the local run's atomic files), so the workers need
-no access to the workspace. With ``images="ship"`` the driver sends the encoded image files of a
+through the object store, with each view's preview PNG already encoded (the costliest part of
+writing a view), and the driver writes the files with :func:`write_outputs`: the local run's
+files (:func:`fastmvs_cli.depth.write_view_outputs`), each atomic, so the workers need no access
+to the workspace. With ``images="ship"`` the driver sends the encoded image files of a
 group along with it; with ``"path"`` the actors read them from the project.
 
 The same inputs, weights and torch thread count give the same floats, so the files equal the
@@ -152,7 +153,8 @@ class DepthWorker:
 
     def run(self, shared: list, plans: list, files: dict | None = None, save_stages: bool = False) -> dict:
         """Depth of each plan (infer_two_pass). -> {"views": [(plan of the last pass, {key: map
-        [h, w] float32})], "hits", "misses" (this call's feature cache counts), "seconds"}."""
+        [h, w] float32}, preview PNG bytes)], "hits", "misses" (this call's feature cache counts),
+        "seconds"}."""
         from fastmvs_cli.depth import STAGE_FILES, infer_two_pass
 
         t0 = time.perf_counter()
@@ -165,10 +167,51 @@ class DepthWorker:
         out = []
         for plan in plans:
             maps, last = infer_two_pass(self.model, self.scene, plan, self.device, self.cache)
-            out.append((last, {k: maps[k] for k in keys if k in maps}))
+            out.append((last, {k: maps[k] for k in keys if k in maps}, preview_png(last, maps)))
         self.scene.files = {}
         return {"views": out, "hits": self.cache.hits - hits, "misses": self.cache.misses - misses,
                 "seconds": time.perf_counter() - t0}
+
+
+def preview_png(plan, maps: dict) -> bytes:
+    """The ``<stem>.png`` preview of depth.write_view_outputs, encoded (in the actor: PNG encoding
+    is the costliest part of writing a view, and the driver writes for every actor)."""
+    import cv2
+
+    from fastmvs_cli.depth import depth_camera, preview_image
+
+    depth, conf = maps["refined_depth"], maps["confidence"]
+    cam = depth_camera(plan, depth.shape)
+    ok, buf = cv2.imencode(".png", preview_image(depth, conf, cam.depth_min, cam.depth_max))
+    if not ok:
+        raise RuntimeError(f"cannot encode the preview of view {plan.ref.name}")
+    return buf.tobytes()
+
+
+def write_outputs(out_dir: Path, plan, maps: dict, png: bytes, save_stages: bool, settings: dict) -> None:
+    """depth.write_view_outputs with the preview already encoded: the same files, each atomic, in the
+    same order (the camera file last, so a kill mid-way leaves the view "not done")."""
+    import json
+
+    from fastmvs_cli import depth_io
+    from fastmvs_cli.depth import STAGE_FILES, depth_camera, depth_paths
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    p = depth_paths(out_dir, plan.ref.name)
+    for k in ("cam", "made_with"):  # an earlier run's files must not vouch for half-replaced maps
+        p[k].unlink(missing_ok=True)
+    depth_io.write_pfm(p["depth"], maps["refined_depth"])
+    depth_io.write_pfm(p["conf"], maps["confidence"])
+    with depth_io.atomic_file(p["preview"]) as tmp:
+        tmp.write_bytes(png)
+    if save_stages:
+        stem = depth_io.stem_of(plan.ref.name)
+        for key, suffix in STAGE_FILES.items():
+            if key in maps:
+                depth_io.write_pfm(out_dir / f"{stem}{suffix}", maps[key])
+    with depth_io.atomic_file(p["made_with"]) as tmp:
+        tmp.write_text(json.dumps(settings, indent=1))
+    depth_io.write_cam_txt(p["cam"], depth_camera(plan, maps["refined_depth"].shape))
 
 
 def failed_as_one_line(ray, get, what: str):
@@ -179,9 +222,10 @@ def failed_as_one_line(ray, get, what: str):
 
     try:
         return get()
-    except FastMVSError:
-        raise
     except ray.exceptions.RayError as exc:
+        cause = getattr(exc, "cause", None)
+        if isinstance(cause, FastMVSError):             # the worker's own one-line error
+            raise cause from None
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
         raise RayError(f"{what} failed on Ray ({first}); the finished views' files are kept: rerun to go on") from None
 
@@ -210,7 +254,7 @@ def compute_depth_maps(scene, plans: list, model, workspace: Path, device, confi
     the actors take a GPU each when the cluster has GPUs, unless it is 'cpu'."""
     import torch
 
-    from fastmvs_cli.depth import made_with, write_view_outputs
+    from fastmvs_cli.depth import made_with
     from fastmvs_cli.distributed.cluster import RayError, actor_count, import_ray, use_gpus
     from fastmvs_cli.reconstruct import feature_cache_order
 
@@ -274,9 +318,9 @@ def compute_depth_maps(scene, plans: list, model, workspace: Path, device, confi
             cache.hits += res["hits"]
             cache.misses += res["misses"]
             run.seconds["actors"] = run.seconds.get("actors", 0.0) + res["seconds"]
-            for plan, maps in res["views"]:
-                run.result_bytes += sum(m.nbytes for m in maps.values())
-                write_view_outputs(out_dir, plan, maps, config.save_stages, settings[plan.ref.name])
+            for plan, maps, png in res["views"]:
+                run.result_bytes += sum(m.nbytes for m in maps.values()) + len(png)
+                write_outputs(out_dir, plan, maps, png, config.save_stages, settings[plan.ref.name])
                 run.computed.append(plan)
                 done += 1
                 rate = done / max(time.perf_counter() - t0, 1e-9)
