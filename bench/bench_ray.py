@@ -29,12 +29,28 @@ def child(mode: str, project: Path, ws: Path, max_size: int, num_depth: int) -> 
         actors = int(mode[3:])  # one core per actor: 2 threads for 1, 1 thread each for 2
         rc = RayConfig(address="local", actors=actors, threads=max(1, 2 // actors), local_cpus=2, images="ship",
                        object_store_mb=512)
+    import threading
+
+    import psutil
+
+    me, stage, peaks, done = psutil.Process(), ["scene"], {}, threading.Event()
+
+    def watch() -> None:                 # the driver's own peak RSS and USS (no shared pages) per stage
+        while not done.is_set():
+            m = me.memory_full_info()
+            p = peaks.setdefault(stage[0], {"rss": 0.0, "uss": 0.0})
+            p["rss"], p["uss"] = max(p["rss"], m.rss / 2**20), max(p["uss"], m.uss / 2**20)
+            time.sleep(0.1)
+
+    threading.Thread(target=watch, daemon=True).start()
     t0 = time.perf_counter()
     res = run_reconstruct(project, workspace=ws, scene_config=SceneConfig(max_size=max_size),
                           view_config=ViewConfig(num_depth=num_depth), network=NetworkConfig(device="cpu"),
-                          fuse_config=FuseConfig(), config=ReconstructConfig(overwrite=True), ray_config=rc)
+                          fuse_config=FuseConfig(), config=ReconstructConfig(overwrite=True), ray_config=rc,
+                          progress=lambda st, *a: stage.__setitem__(0, st))
+    done.set()
     print(json.dumps({"wall": time.perf_counter() - t0, "seconds": res.seconds, "views": res.views,
-                      "points": res.points, "cache": res.feature_cache, "ray": res.ray}))
+                      "points": res.points, "cache": res.feature_cache, "ray": res.ray, "driver_stages_mb": peaks}))
 
 
 def sample(proc: subprocess.Popen) -> dict:
