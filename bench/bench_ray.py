@@ -35,10 +35,10 @@ def child(mode: str, project: Path, ws: Path, max_size: int, num_depth: int) -> 
 
     me, stage, peaks, done = psutil.Process(), ["scene"], {}, threading.Event()
 
-    def watch() -> None:                 # the driver's own peak RSS and USS (no shared pages) per stage
+    def watch() -> None:     # the driver's peak RSS and USS (no shared pages) per stage, and USS at its start
         while not done.is_set():
             m = me.memory_full_info()
-            p = peaks.setdefault(stage[0], {"rss": 0.0, "uss": 0.0})
+            p = peaks.setdefault(stage[0], {"rss": 0.0, "uss": 0.0, "uss_at_start": m.uss / 2**20})
             p["rss"], p["uss"] = max(p["rss"], m.rss / 2**20), max(p["uss"], m.uss / 2**20)
             time.sleep(0.1)
 
