@@ -177,14 +177,17 @@ def reconstruct(project: str | Path, output: str | Path | None = None, *, model=
                 images: str | Path | None = None, scene_config: SceneConfig = SceneConfig(),
                 view_config: ViewConfig = ViewConfig(), fuse_config: FuseConfig = FuseConfig(),
                 config: ReconstructConfig = ReconstructConfig(), network: NetworkConfig = NetworkConfig(),
-                progress=None):
+                progress=None, ray_address: str | None = None):
     """The whole job on a COLMAP project: depth for every registered view (resumable), fusion into
     ``OUTPUT/fused.ply`` (OUTPUT: default PROJECT/fastmvs), settings.json and reconstruct.json.
 
     model: a DepthEstimator from :func:`load_model`, reused as is (load it once for many
     projects); None loads ``network``'s weights, device and precision for this call.
+    ray_address: ``"local"``, ``"auto"`` or ``"ray://host:10001"`` runs the depth and fusion stages
+    on Ray (the ``[ray]`` extra; the same files as a local run).
     -> :class:`fastmvs_cli.reconstruct.ReconstructResult` (counts, seconds per stage, the PLY)."""
     from fastmvs_cli.reconstruct import run_reconstruct
 
     return run_reconstruct(Path(project), images and Path(images), output and Path(output), scene_config,
-                           view_config, network, fuse_config, config, progress=progress, estimator=model)
+                           view_config, network, fuse_config, config, progress=progress, estimator=model,
+                           ray_address=ray_address)

@@ -10,13 +10,15 @@ maps are computed once per run and kept in a bounded cache (:class:`fastmvs_cli.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
-from fastmvs_cli.config import FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig
+from fastmvs_cli.config import FuseConfig, NetworkConfig, RayConfig, ReconstructConfig, SceneConfig, ViewConfig
 from fastmvs_cli.depth import (FeatureCache, load_scene_within_memory, made_with, made_with_matches, outputs_valid,
                                resolve_device, run_depth)
 from fastmvs_cli.devices import precision_name
@@ -49,6 +51,7 @@ class ReconstructResult:
     skipped_views: dict[str, str] = field(default_factory=dict)  # image name -> why it has no depth map
     poor_views: dict[str, str] = field(default_factory=dict)  # image name -> where its depth range came from
     turns: dict[int, int] = field(default_factory=dict)  # quarter turns (0-3) -> reference views turned so
+    ray: dict = field(default_factory=dict)  # on Ray: actors, images, bytes through the object store (depth, fusion)
 
 
 def feature_cache_order(plans: list, capacity: int) -> list:
@@ -155,11 +158,14 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
                     scene_config: SceneConfig = SceneConfig(), view_config: ViewConfig = ViewConfig(),
                     network: NetworkConfig = NetworkConfig(), fuse_config: FuseConfig = FuseConfig(),
                     config: ReconstructConfig = ReconstructConfig(),
-                    progress: Progress | None = None, estimator=None) -> ReconstructResult:
+                    progress: Progress | None = None, estimator=None, ray_address: str | None = None,
+                    ray_config: RayConfig = RayConfig()) -> ReconstructResult:
     """Run every stage on a COLMAP project; returns counts and seconds per stage.
 
     estimator: a loaded :class:`fastmvs_cli.estimator.DepthEstimator` to use (and reuse across
     projects) instead of loading ``network``'s weights; ``network`` is then not read.
+    ``ray_address`` (or ``ray_config.address``): run the depth and fusion stages on Ray
+    (fastmvs_cli.distributed: ``"local"``, ``"auto"`` or ``"ray://host:10001"``), with the same files.
     Before any work: every option, the project, the workspace (a writable folder, locked for this
     run: a second run on it is refused) and every image file (complete, of its camera's size) are
     checked, and the temporary files of a killed earlier run are removed. settings.json is
@@ -172,6 +178,12 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
         network = NetworkConfig(device=str(estimator.device), precision=precision_name(estimator.precision),
                                 weights=estimator.weights_file and str(estimator.weights_file))
     check_options(scene_config, view_config, network, fuse_config)
+    ray_config = dataclasses.replace(ray_config, address=ray_address or ray_config.address)
+    if ray_config.address is not None:
+        from fastmvs_cli import distributed
+
+        distributed.import_ray()
+        distributed.check_config(ray_config)
     ws = workspace_of(project, images, workspace)
     t = time.perf_counter()
     # The model is loaded even when every view may be done: which weights and precision made a
@@ -180,13 +192,18 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
         estimator = load_estimator(network.weights, network.device, network.precision)
     t_model = time.perf_counter() - t
     with wspace.session(ws):
-        return _reconstruct(project, images, ws, scene_config, view_config, network, fuse_config, config,
-                            progress, estimator, t_model)
+        if ray_config.address is None:
+            return _reconstruct(project, images, ws, scene_config, view_config, network, fuse_config, config,
+                                progress, estimator, t_model)
+        with distributed.connected(ray_config) as ray_config:
+            return _reconstruct(project, images, ws, scene_config, view_config, network, fuse_config, config,
+                                progress, estimator, t_model, ray_config)
 
 
 def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_config: SceneConfig,
                  view_config: ViewConfig, network: NetworkConfig, fuse_config: FuseConfig, config: ReconstructConfig,
-                 progress: Progress | None, estimator, model_seconds: float) -> ReconstructResult:
+                 progress: Progress | None, estimator, model_seconds: float,
+                 ray_config: RayConfig | None = None) -> ReconstructResult:
     from fastmvs_cli.errors import ViewError
     from fastmvs_cli.fusion import check_neighbour_counts, plan_neighbours, run_fuse
     from fastmvs_cli.scene import verify_images
@@ -218,7 +235,13 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
     where = f"{device}, {precision_name(estimator.precision)}"
     seconds["load_weights"] = model_seconds
     t = time.perf_counter()
-    depth_run = compute_depth_maps(scene, plans, estimator, ws, config, tell)
+    if ray_config is None:
+        depth_run = compute_depth_maps(scene, plans, estimator, ws, config, tell)
+    else:
+        from fastmvs_cli import distributed
+
+        depth_run = distributed.compute_depth_maps(scene, plans, estimator, ws, network.device, config, tell,
+                                                   ray_config)
     seconds["depth"] = time.perf_counter() - t
     todo, cache, skipped = depth_run.computed, depth_run.cache, depth_run.skipped
     per_view = seconds["depth"] / len(todo) if todo else 0.0
@@ -235,8 +258,9 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
     # Check each view against exactly the sources its depth map was computed with (unless
     # --check-views asks for the K best-scored views instead).
     neighbours = None if fuse_config.check_views is not None else plan_neighbours(plans)
-    fused = run_fuse(scene, fuse_config, ws, device=device, view_config=view_config, neighbours=neighbours,
-                     progress=fuse_progress)
+    fuse = run_fuse if ray_config is None else partial(distributed.run_fuse, ray_config=ray_config)
+    fused = fuse(scene, fuse_config, ws, device=device, view_config=view_config, neighbours=neighbours,
+                 progress=fuse_progress)
     seconds["fuse"] = time.perf_counter() - t
     res = ReconstructResult(ws, fused.path, len(plans), len(todo), skipped, int(fused.totals["geometric"]),
                             seconds, per_view, where, fused.totals,
@@ -244,6 +268,10 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
                             len(scene.views), skipped_views,
                             {p.ref.name: p.depth.origin for p in plans if p.depth.origin in ("neighbours", "sources")},
                             turn_counts(plans))
+    if ray_config is not None:
+        res.ray = {"address": ray_config.address, "images": ray_config.images, "actors": depth_run.actors,
+                   "depth_image_bytes": depth_run.image_bytes, "depth_result_bytes": depth_run.result_bytes,
+                   "fuse_bytes": getattr(fused, "transfer_bytes", 0)}
     _write_settings(ws, project, images, scene_config, view_config, network, fuse_config, config)  # with the results
     _write_summary(ws, res)
     return res

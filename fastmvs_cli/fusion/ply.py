@@ -34,15 +34,20 @@ def ply_header(path: Path) -> tuple[str, int, list[str]]:
     return fmt, count, props
 
 
+def ply_header_bytes(count: int) -> bytes:
+    """The header of a fused cloud's PLY with ``count`` :data:`VERTEX` records behind it."""
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {count}"]
+    header += [f"property float {k}" for k in PLY_PROPERTIES[:6]] + [f"property uchar {k}" for k in PLY_PROPERTIES[6:]]
+    return ("\n".join(header + ["end_header"]) + "\n").encode("ascii")
+
+
 def write_ply(path: Path, cloud: FusedCloud) -> Path:
     """Binary little-endian PLY with x y z nx ny nz (float) red green blue (uchar), atomically: the
     cloud's :data:`VERTEX` records are the file's vertex bytes, written in one call (open3d's
     writer converts to double and back: 2.6 s for DTU's 9.96 M points; tests read it with open3d)."""
     path = Path(path)
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {cloud.num_points}"]
-    header += [f"property float {k}" for k in PLY_PROPERTIES[:6]] + [f"property uchar {k}" for k in PLY_PROPERTIES[6:]]
     with atomic_file(path) as tmp:
         with open(tmp, "wb") as fh:
-            fh.write(("\n".join(header + ["end_header"]) + "\n").encode("ascii"))
+            fh.write(ply_header_bytes(cloud.num_points))
             np.ascontiguousarray(cloud.vertices, VERTEX).tofile(fh)
     return path
