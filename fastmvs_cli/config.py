@@ -231,8 +231,9 @@ class FuseConfig:
     """Depth maps kept in memory at once (LRU; about 5 MB each at 640x480); raised to the
     neighbour count + 1 when smaller."""
     cpu_threads: int = 1
-    """torch CPU threads while fusing (0: leave torch's setting). Fusion is elementwise work on a
-    few 100k pixels at a time, which gains little from threads and loses a lot when the cores are shared."""
+    """CPU threads while fusing (the fusion kernel's and torch's; 0: torch's setting). Fusion is
+    memory-bound work on a few 100k pixels at a time, which gains little from threads and loses a
+    lot when the cores are shared (OpenMP threads wait for a busy core)."""
 
 
 @dataclass(frozen=True)

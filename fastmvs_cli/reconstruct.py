@@ -103,6 +103,30 @@ class DepthRun:
     results: list = field(default_factory=list)  # a depth.DepthResult per computed plan, in that order
 
 
+def pending_plans(scene, plans: list, estimator, out_dir: Path, overwrite: bool) -> tuple[list, int, int]:
+    """(plans to compute, skipped, redone): views whose files in ``out_dir`` are valid and were made
+    with the same settings are skipped unless ``overwrite``; redone: valid files made otherwise
+    (warned about)."""
+    todo, skipped, redone = [], 0, 0
+    for p in plans:
+        if not overwrite and outputs_valid(out_dir, p.ref.name):
+            if made_with_matches(out_dir, p.ref.name, made_with(p, estimator, scene.config.pad)):
+                skipped += 1
+                continue
+            redone += 1
+        todo.append(p)
+    if redone:
+        log.warning("%d views in %s were made with other settings (weights, precision, sources or depth "
+                    "range): recomputing them", redone, out_dir)
+    return todo, skipped, redone
+
+
+def pending_message(skipped: int, redone: int) -> str:
+    """The depth bar's first message: how many views were already done or are redone."""
+    done_msg = [f"{skipped} views already done"] if skipped else []
+    return ", ".join(done_msg + ([f"{redone} made with other settings: redone"] if redone else []))
+
+
 def compute_depth_maps(scene, plans: list, estimator, workspace: Path, config: ReconstructConfig = ReconstructConfig(),
                        progress: Progress | None = None) -> DepthRun:
     """Depth and confidence maps of every plan into ``WORKSPACE/depth/`` with ``estimator`` (a
@@ -111,26 +135,14 @@ def compute_depth_maps(scene, plans: list, estimator, workspace: Path, config: R
     the views share a FeatureCache and the estimator's reusable buffers (it keeps them for later calls)."""
     tell = progress or (lambda *a: None)
     out_dir = Path(workspace) / "depth"
-    todo, skipped, redone = [], 0, 0     # redone: valid files, but made with other settings
-    for p in plans:
-        if not config.overwrite and outputs_valid(out_dir, p.ref.name):
-            if made_with_matches(out_dir, p.ref.name, made_with(p, estimator, scene.config.pad)):
-                skipped += 1
-                continue
-            redone += 1
-        todo.append(p)
+    todo, skipped, redone = pending_plans(scene, plans, estimator, out_dir, config.overwrite)
     cache = None
     if len(todo) > 1:  # shared between views; one view runs plainly (`fastmvs depth`: a lower peak, the same maps)
         estimator.reuse_buffers()
         cache = FeatureCache(estimator, scene, config.feature_cache)
         todo = feature_cache_order(todo, config.feature_cache)
         cache.expect(todo)
-    if redone:
-        log.warning("%d views in %s were made with other settings (weights, precision, sources or depth "
-                    "range): recomputing them", redone, out_dir)
-    done_msg = [f"{skipped} views already done"] if skipped else []
-    done_msg += [f"{redone} made with other settings: redone"] if redone else []
-    tell("depth", 0, len(todo), ", ".join(done_msg))
+    tell("depth", 0, len(todo), pending_message(skipped, redone))
     results = []
     for k, plan in enumerate(todo):
         results.append(run_depth(scene, plan, estimator, workspace, save_stages=config.save_stages, overwrite=True,

@@ -190,22 +190,6 @@ def failed_as_one_line(ray, get, what: str):
         raise RayError(f"{what} failed on Ray ({first}); the finished views' files are kept: rerun to go on") from None
 
 
-def pending_plans(scene, plans: list, estimator, out_dir: Path, overwrite: bool) -> tuple[list, int, int]:
-    """(plans to compute, skipped, redone): the local run's rule (reconstruct.compute_depth_maps):
-    valid files made with the same settings are skipped unless ``overwrite``."""
-    from fastmvs_cli.depth import made_with, made_with_matches, outputs_valid
-
-    todo, skipped, redone = [], 0, 0
-    for p in plans:
-        if not overwrite and outputs_valid(out_dir, p.ref.name):
-            if made_with_matches(out_dir, p.ref.name, made_with(p, estimator, scene.config.pad)):
-                skipped += 1
-                continue
-            redone += 1
-        todo.append(p)
-    return todo, skipped, redone
-
-
 def compute_depth_maps(scene, plans: list, estimator, workspace: Path, device, config: ReconstructConfig = ReconstructConfig(),
                        progress=None, ray_config: RayConfig = RayConfig(address="local")) -> RayDepthRun:
     """reconstruct.compute_depth_maps on a Ray actor pool (Ray must be connected:
@@ -216,7 +200,7 @@ def compute_depth_maps(scene, plans: list, estimator, workspace: Path, device, c
 
     from fastmvs_cli.depth import made_with, write_view_outputs
     from fastmvs_cli.distributed.cluster import RayError, actor_count, import_ray, use_gpus
-    from fastmvs_cli.reconstruct import feature_cache_order
+    from fastmvs_cli.reconstruct import feature_cache_order, pending_message, pending_plans
 
     ray = import_ray()
     from ray.util import ActorPool
@@ -224,12 +208,7 @@ def compute_depth_maps(scene, plans: list, estimator, workspace: Path, device, c
     tell = progress or (lambda *a: None)
     out_dir = Path(workspace) / "depth"
     todo, skipped, redone = pending_plans(scene, plans, estimator, out_dir, config.overwrite)
-    if redone:
-        log.warning("%d views in %s were made with other settings (weights, precision, sources or depth "
-                    "range): recomputing them", redone, out_dir)
-    done_msg = [f"{skipped} views already done"] if skipped else []
-    done_msg += [f"{redone} made with other settings: redone"] if redone else []
-    tell("depth", 0, len(todo), ", ".join(done_msg))
+    tell("depth", 0, len(todo), pending_message(skipped, redone))
     run = RayDepthRun([], skipped, redone)
     if not todo:
         return run

@@ -44,7 +44,7 @@ def ply_header_bytes(count: int) -> bytes:
 def write_ply(path: Path, cloud: FusedCloud) -> Path:
     """Binary little-endian PLY with x y z nx ny nz (float) red green blue (uchar), atomically: the
     cloud's :data:`VERTEX` records are the file's vertex bytes, written in one call (open3d's
-    writer converts to double and back: 2.6 s for DTU's 9.96 M points; tests read it with open3d)."""
+    writer converts every point to double and back, several times slower; tests read it with open3d)."""
     path = Path(path)
     with atomic_file(path) as tmp:
         with open(tmp, "wb") as fh:
