@@ -130,10 +130,20 @@ def preview_image(depth: np.ndarray, conf: np.ndarray, dmin: float, dmax: float)
     return np.concatenate([dcol, ccol], axis=1)
 
 
+def preview_png(plan, depth: np.ndarray, conf: np.ndarray) -> bytes:
+    """The ``<stem>.png`` preview of a view's depth [h, w] and confidence [h, w], PNG-encoded."""
+    cam = depth_camera(plan, depth.shape)
+    ok, buf = cv2.imencode(".png", preview_image(depth, conf, cam.depth_min, cam.depth_max))
+    if not ok:
+        raise RuntimeError(f"cannot encode the preview of view {plan.ref.name}")
+    return buf.tobytes()
+
+
 def write_view_outputs(out_dir: Path, plan, outputs: dict[str, np.ndarray], save_stages: bool = False,
-                       settings: dict | None = None) -> dict[str, Path]:
+                       settings: dict | None = None, preview: bytes | None = None) -> dict[str, Path]:
     """Write one view's files atomically (each file: temporary name, then rename). outputs: [h, w]
-    float32 maps; settings: made_with, written as ``<stem>.made_with.json``."""
+    float32 maps; settings: made_with, written as ``<stem>.made_with.json``; preview: the PNG of
+    :func:`preview_png` when already encoded (by a Ray worker), else encoded here."""
     out_dir.mkdir(parents=True, exist_ok=True)
     p = depth_paths(out_dir, plan.ref.name)
     for k in ("cam", "made_with"):  # an earlier run's files must not vouch for half-replaced maps
@@ -144,9 +154,9 @@ def write_view_outputs(out_dir: Path, plan, outputs: dict[str, np.ndarray], save
     # The camera file goes last: outputs_valid() needs all three, so a kill mid-way leaves the view "not done".
     depth_io.write_pfm(p["depth"], depth)
     depth_io.write_pfm(p["conf"], conf)
+    png = preview if preview is not None else preview_png(plan, depth, conf)
     with depth_io.atomic_file(p["preview"]) as tmp:
-        depth_io.check_written(cv2.imwrite(str(tmp), preview_image(depth, conf, cam.depth_min, cam.depth_max)),
-                               p["preview"], "preview PNG")
+        tmp.write_bytes(png)
     if save_stages:
         stem = depth_io.stem_of(plan.ref.name)
         for key, suffix in STAGE_FILES.items():

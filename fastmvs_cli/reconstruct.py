@@ -10,13 +10,16 @@ maps are computed once per run and kept in a bounded cache (:class:`fastmvs_cli.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
-from fastmvs_cli.config import AdaptConfig, FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig
+from fastmvs_cli.config import (AdaptConfig, FuseConfig, NetworkConfig, RayConfig, ReconstructConfig, SceneConfig,
+                                ViewConfig)
 from fastmvs_cli.depth import (FeatureCache, load_scene_within_memory, made_with, made_with_matches, outputs_valid,
                                resolve_device, run_depth)
 from fastmvs_cli.devices import precision_name
@@ -50,6 +53,7 @@ class ReconstructResult:
     poor_views: dict[str, str] = field(default_factory=dict)  # image name -> where its depth range came from
     turns: dict[int, int] = field(default_factory=dict)  # quarter turns (0-3) -> reference views turned so
     adapt: dict = field(default_factory=dict)  # --adapt: result, message, weights, reused ({} when off)
+    ray: dict = field(default_factory=dict)  # on Ray: actors, images, bytes through the object store (depth, fusion)
 
 
 def feature_cache_order(plans: list, capacity: int) -> list:
@@ -101,6 +105,30 @@ class DepthRun:
     results: list = field(default_factory=list)  # a depth.DepthResult per computed plan, in that order
 
 
+def pending_plans(scene, plans: list, estimator, out_dir: Path, overwrite: bool) -> tuple[list, int, int]:
+    """(plans to compute, skipped, redone): views whose files in ``out_dir`` are valid and were made
+    with the same settings are skipped unless ``overwrite``; redone: valid files made otherwise
+    (warned about)."""
+    todo, skipped, redone = [], 0, 0
+    for p in plans:
+        if not overwrite and outputs_valid(out_dir, p.ref.name):
+            if made_with_matches(out_dir, p.ref.name, made_with(p, estimator, scene.config.pad)):
+                skipped += 1
+                continue
+            redone += 1
+        todo.append(p)
+    if redone:
+        log.warning("%d views in %s were made with other settings (weights, precision, sources or depth "
+                    "range): recomputing them", redone, out_dir)
+    return todo, skipped, redone
+
+
+def pending_message(skipped: int, redone: int) -> str:
+    """The depth bar's first message: how many views were already done or are redone."""
+    done_msg = [f"{skipped} views already done"] if skipped else []
+    return ", ".join(done_msg + ([f"{redone} made with other settings: redone"] if redone else []))
+
+
 def compute_depth_maps(scene, plans: list, estimator, workspace: Path, config: ReconstructConfig = ReconstructConfig(),
                        progress: Progress | None = None) -> DepthRun:
     """Depth and confidence maps of every plan into ``WORKSPACE/depth/`` with ``estimator`` (a
@@ -109,26 +137,14 @@ def compute_depth_maps(scene, plans: list, estimator, workspace: Path, config: R
     the views share a FeatureCache and the estimator's reusable buffers (it keeps them for later calls)."""
     tell = progress or (lambda *a: None)
     out_dir = Path(workspace) / "depth"
-    todo, skipped, redone = [], 0, 0     # redone: valid files, but made with other settings
-    for p in plans:
-        if not config.overwrite and outputs_valid(out_dir, p.ref.name):
-            if made_with_matches(out_dir, p.ref.name, made_with(p, estimator, scene.config.pad)):
-                skipped += 1
-                continue
-            redone += 1
-        todo.append(p)
+    todo, skipped, redone = pending_plans(scene, plans, estimator, out_dir, config.overwrite)
     cache = None
     if len(todo) > 1:  # shared between views; one view runs plainly (`fastmvs depth`: a lower peak, the same maps)
         estimator.reuse_buffers()
         cache = FeatureCache(estimator, scene, config.feature_cache)
         todo = feature_cache_order(todo, config.feature_cache)
         cache.expect(todo)
-    if redone:
-        log.warning("%d views in %s were made with other settings (weights, precision, sources or depth "
-                    "range): recomputing them", redone, out_dir)
-    done_msg = [f"{skipped} views already done"] if skipped else []
-    done_msg += [f"{redone} made with other settings: redone"] if redone else []
-    tell("depth", 0, len(todo), ", ".join(done_msg))
+    tell("depth", 0, len(todo), pending_message(skipped, redone))
     results = []
     for k, plan in enumerate(todo):
         results.append(run_depth(scene, plan, estimator, workspace, save_stages=config.save_stages, overwrite=True,
@@ -156,12 +172,14 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
                     scene_config: SceneConfig = SceneConfig(), view_config: ViewConfig = ViewConfig(),
                     network: NetworkConfig = NetworkConfig(), fuse_config: FuseConfig = FuseConfig(),
                     config: ReconstructConfig = ReconstructConfig(),
-                    progress: Progress | None = None, estimator=None,
-                    adapt: AdaptConfig | None = None) -> ReconstructResult:
+                    progress: Progress | None = None, estimator=None, ray_address: str | None = None,
+                    ray_config: RayConfig = RayConfig(), adapt: AdaptConfig | None = None) -> ReconstructResult:
     """Run every stage on a COLMAP project; returns counts and seconds per stage.
 
     estimator: a loaded :class:`fastmvs_cli.estimator.DepthEstimator` to use (and reuse across
     projects) instead of loading ``network``'s weights; ``network`` is then not read.
+    ``ray_address`` (or ``ray_config.address``): run the depth and fusion stages on Ray
+    (fastmvs_cli.distributed: ``"local"``, ``"auto"`` or ``"ray://host:10001"``), with the same files.
     adapt: fine-tune the weights on the project's own views before the depth stage
     (:func:`fastmvs_cli.adapt.adapt_estimator`; the estimator passed in is left as it is).
     Before any work: every option, the project, the workspace (a writable folder, locked for this
@@ -180,6 +198,12 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
         from fastmvs_cli.adapt import check_config
 
         check_config(adapt)
+    ray_config = dataclasses.replace(ray_config, address=ray_address or ray_config.address)
+    if ray_config.address is not None:
+        from fastmvs_cli import distributed
+
+        distributed.import_ray()
+        distributed.check_config(ray_config)
     ws = workspace_of(project, images, workspace)
     t = time.perf_counter()
     # The model is loaded even when every view may be done: which weights and precision made a
@@ -188,14 +212,18 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
         estimator = load_estimator(network.weights, network.device, network.precision)
     t_model = time.perf_counter() - t
     with wspace.session(ws):
-        return _reconstruct(project, images, ws, scene_config, view_config, network, fuse_config, config,
-                            progress, estimator, t_model, adapt)
+        if ray_config.address is None:
+            return _reconstruct(project, images, ws, scene_config, view_config, network, fuse_config, config,
+                                progress, estimator, t_model, adapt=adapt)
+        with distributed.connected(ray_config) as ray_config:
+            return _reconstruct(project, images, ws, scene_config, view_config, network, fuse_config, config,
+                                progress, estimator, t_model, ray_config, adapt)
 
 
 def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_config: SceneConfig,
                  view_config: ViewConfig, network: NetworkConfig, fuse_config: FuseConfig, config: ReconstructConfig,
                  progress: Progress | None, estimator, model_seconds: float,
-                 adapt: AdaptConfig | None = None) -> ReconstructResult:
+                 ray_config: RayConfig | None = None, adapt: AdaptConfig | None = None) -> ReconstructResult:
     from fastmvs_cli.errors import ViewError
     from fastmvs_cli.fusion import check_neighbour_counts, plan_neighbours, run_fuse
     from fastmvs_cli.scene import verify_images
@@ -238,7 +266,13 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
                    "weights": estimator.weights_id, "adapted_from": estimator.adapted_from,
                    "reused": adaptation.reused}
     t = time.perf_counter()
-    depth_run = compute_depth_maps(scene, plans, estimator, ws, config, tell)
+    if ray_config is None:
+        depth_run = compute_depth_maps(scene, plans, estimator, ws, config, tell)
+    else:
+        from fastmvs_cli import distributed
+
+        depth_run = distributed.compute_depth_maps(scene, plans, estimator, ws, network.device, config, tell,
+                                                   ray_config)
     seconds["depth"] = time.perf_counter() - t
     todo, cache, skipped = depth_run.computed, depth_run.cache, depth_run.skipped
     per_view = seconds["depth"] / len(todo) if todo else 0.0
@@ -255,8 +289,9 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
     # Check each view against exactly the sources its depth map was computed with (unless
     # --check-views asks for the K best-scored views instead).
     neighbours = None if fuse_config.check_views is not None else plan_neighbours(plans)
-    fused = run_fuse(scene, fuse_config, ws, device=device, view_config=view_config, neighbours=neighbours,
-                     progress=fuse_progress)
+    fuse = run_fuse if ray_config is None else partial(distributed.run_fuse, ray_config=ray_config)
+    fused = fuse(scene, fuse_config, ws, device=device, view_config=view_config, neighbours=neighbours,
+                 progress=fuse_progress)
     seconds["fuse"] = time.perf_counter() - t
     res = ReconstructResult(ws, fused.path, len(plans), len(todo), skipped, int(fused.totals["geometric"]),
                             seconds, per_view, where, fused.totals,
@@ -264,6 +299,10 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
                             len(scene.views), skipped_views,
                             {p.ref.name: p.depth.origin for p in plans if p.depth.origin in ("neighbours", "sources")},
                             turn_counts(plans), adapted)
+    if ray_config is not None:
+        res.ray = {"address": ray_config.address, "images": ray_config.images, "actors": depth_run.actors,
+                   "depth_image_bytes": depth_run.image_bytes, "depth_result_bytes": depth_run.result_bytes,
+                   "fuse_bytes": getattr(fused, "transfer_bytes", 0)}
     _write_settings(ws, project, images, scene_config, view_config, network, fuse_config, config,
                     adapt)  # with the results
     _write_summary(ws, res)

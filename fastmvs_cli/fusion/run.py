@@ -37,6 +37,27 @@ class FuseResult:
     totals: dict[str, int]
     seconds: float
     cloud: FusedCloud | None = None
+    transfer_bytes: int = 0
+    """Bytes of points that came through Ray's object store (fastmvs_cli.distributed; 0 locally)."""
+
+
+def raise_if_empty(points: int, config: FuseConfig) -> None:
+    """A cloud without a point is an error that says which settings to loosen."""
+    if points == 0:
+        rule = f"eta={config.eta}" if config.eta is not None else f"rel_depth={config.rel_depth}"
+        raise FusionError(f"no point passed the filters (prob={config.prob}, {rule}, views={config.views}); "
+                          f"try a larger --rel-depth or --eta, fewer --views or a lower --prob")
+
+
+def write_fused_json(path: Path, config: FuseConfig, view_config: ViewConfig, stats: list[ViewStats],
+                     seconds: float, map_loads: int) -> Path:
+    """``fused.json`` beside the PLY: the settings, the counts per filter and per view, seconds."""
+    totals = {k: int(sum(getattr(s, k) for s in stats)) for k in ("pixels", "with_depth", "photometric", "geometric")}
+    write_json(path, {
+        "config": to_dict(config), "view_config": to_dict(view_config), "points": totals["geometric"],
+        "totals": totals, "seconds": seconds, "map_loads": map_loads, "views": [asdict(s) for s in stats],
+    })
+    return Path(path)
 
 
 def plan_neighbours(plans) -> dict[str, list[str]]:
@@ -111,25 +132,16 @@ def check_depth_camera(cam: DepthCamera, view, path: Path) -> None:
             f"({view.camera.width}x{view.camera.height}); pass the --max-size/--upscale/--pad used for `fastmvs depth`")
 
 
-def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = None,
-             device: str | torch.device | None = "auto", view_config: ViewConfig = ViewConfig(),
-             views: Sequence[str] | None = None, neighbours: dict[str, list[str]] | None = None,
-             progress: Callable[[ViewStats], None] | None = None, write: bool = True) -> FuseResult:
-    """Fuse ``WORKSPACE/depth/`` into ``WORKSPACE/fused.ply`` (+ ``fused.json``: settings, counts).
-
-    workspace: default ``scene.workspace``; views: image names (or stems) used as reference views
-    (default all registered views); neighbours: stem -> neighbour stems (e.g. the sources the
-    depth stage used; default :func:`neighbour_stems`). Missing or corrupt depth files raise
-    DepthFileError before the PLY is touched (it is written to a temporary name and renamed).
-    write: False returns the cloud (``FuseResult.cloud``) without writing a file.
-    """
-    check_config(config)
+def prepare_fuse(scene, config: FuseConfig, workspace: Path | None, view_config: ViewConfig,
+                 views: Sequence[str] | None = None, neighbours: dict[str, list[str]] | None = None):
+    """What :func:`run_fuse` fuses, checked: -> (workspace, FuseInputs, reference stems or None for
+    all the inputs). Without ``views``, the views that have depth maps (a user may have run `fastmvs
+    depth` on a few), neighbours without any depth file left out of the check; a view with some of
+    its files missing, or corrupt ones, still fails with the file's name. The depth maps' cameras
+    of every view used must match the scene's network cameras."""
     ws, depth_dir, nbs, items = workspace_inputs(scene, config, workspace, view_config, neighbours)
     refs = None if views is None else [stem_of(str(v)) for v in views]
     if refs is None:
-        # Fuse the views that have depth maps (a user may have run `fastmvs depth` on a few);
-        # neighbours without any depth file are left out of the check. A view with some of its
-        # files missing, or corrupt ones, still fails below with the file's name.
         present = {it.stem for it in items if any(Path(p).is_file() for p in (it.depth, it.conf, it.camera))}
         if not present:
             raise DepthFileError(f"{depth_dir}: no depth maps of this project's views; run `fastmvs depth` or "
@@ -149,22 +161,31 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
     for it, v in zip(items, fuse_scene_views):
         if it.stem in used:
             check_depth_camera(read_cam_txt(it.camera), v, it.camera)
+    return ws, items, refs
+
+
+def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = None,
+             device: str | torch.device | None = "auto", view_config: ViewConfig = ViewConfig(),
+             views: Sequence[str] | None = None, neighbours: dict[str, list[str]] | None = None,
+             progress: Callable[[ViewStats], None] | None = None, write: bool = True) -> FuseResult:
+    """Fuse ``WORKSPACE/depth/`` into ``WORKSPACE/fused.ply`` (+ ``fused.json``: settings, counts).
+
+    workspace: default ``scene.workspace``; views: image names (or stems) used as reference views
+    (default all registered views); neighbours: stem -> neighbour stems (e.g. the sources the
+    depth stage used; default :func:`neighbour_stems`). Missing or corrupt depth files raise
+    DepthFileError before the PLY is touched (it is written to a temporary name and renamed).
+    write: False returns the cloud (``FuseResult.cloud``) without writing a file.
+    """
+    check_config(config)
+    ws, items, refs = prepare_fuse(scene, config, workspace, view_config, views, neighbours)
     cloud = fuse_views(items, config, device, refs=refs, progress=progress)
     warn_if_sparse(cloud, config)
-    if cloud.num_points == 0:
-        rule = f"eta={config.eta}" if config.eta is not None else f"rel_depth={config.rel_depth}"
-        raise FusionError(f"no point passed the filters (prob={config.prob}, {rule}, views={config.views}); "
-                          f"try a larger --rel-depth or --eta, fewer --views or a lower --prob")
+    raise_if_empty(cloud.num_points, config)
     totals = cloud.totals()
     if not write:
         return FuseResult(None, None, cloud.stats, totals, cloud.seconds, cloud)
     out = write_ply(ws / "fused.ply", cloud)
-    json_path = ws / "fused.json"
-    write_json(json_path, {
-        "config": to_dict(config), "view_config": to_dict(view_config), "points": cloud.num_points,
-        "totals": totals, "seconds": cloud.seconds, "map_loads": cloud.map_loads,
-        "views": [asdict(s) for s in cloud.stats],
-    })
+    json_path = write_fused_json(ws / "fused.json", config, view_config, cloud.stats, cloud.seconds, cloud.map_loads)
     log.info("fused %d points from %d views in %.2f s -> %s", cloud.num_points, len(cloud.stats),
              cloud.seconds, out)
     return FuseResult(out, json_path, cloud.stats, totals, cloud.seconds, cloud)
