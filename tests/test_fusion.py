@@ -632,11 +632,11 @@ def test_a_cloud_under_one_percent_of_the_survivors_warns_naming_filter_and_view
     cloud = fuse_views(items, tight, DEVICE)
     assert cloud.num_points < 0.01 * cloud.totals()["photometric"]
     with caplog.at_level(logging.WARNING, logger="fastmvs"):
-        warn_if_sparse(cloud, tight)
+        warn_if_sparse(cloud.stats, tight)
     assert "--eta 0.001, --views 3" in caplog.text and "v0" in caplog.text and "neighbours" in caplog.text
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="fastmvs"):
-        warn_if_sparse(fuse_views(items, FuseConfig(), DEVICE), FuseConfig())  # the default keeps most: silent
+        warn_if_sparse(fuse_views(items, FuseConfig(), DEVICE).stats, FuseConfig())  # the default keeps most: silent
     assert caplog.text == ""
 
 

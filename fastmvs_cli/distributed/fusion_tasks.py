@@ -132,7 +132,8 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
     from fastmvs_cli.depth_io import stem_of
     from fastmvs_cli.distributed.cluster import import_ray
     from fastmvs_cli.distributed.depth_actors import failed_as_one_line
-    from fastmvs_cli.fusion import VERTEX, FusedCloud, FuseResult, ViewColour, check_config, warn_if_sparse
+    from fastmvs_cli.fusion import FuseResult, ViewColour, check_config, warn_if_sparse
+    from fastmvs_cli.fusion.cloud import totals_of
     from fastmvs_cli.fusion.run import raise_if_empty, write_fused_json
 
     ray = import_ray()
@@ -193,12 +194,11 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
             if progress is not None:
                 progress(st)
         seconds = time.perf_counter() - t0
-        summary = FusedCloud(np.zeros(0, VERTEX), stats, seconds, map_loads=loads[0])
-        warn_if_sparse(summary, config)
+        warn_if_sparse(stats, config)
         raise_if_empty(ply.count, config)
         out = ply.finish()
     finally:
         ply.close()
     json_path = write_fused_json(ws / "fused.json", config, view_config, stats, seconds, loads[0])
     log.info("fused %d points from %d views in %.2f s on Ray -> %s", ply.count, len(stats), seconds, out)
-    return FuseResult(out, json_path, stats, summary.totals(), seconds, transfer_bytes=sent[0])
+    return FuseResult(out, json_path, stats, totals_of(stats), seconds, transfer_bytes=sent[0])

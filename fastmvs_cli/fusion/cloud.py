@@ -24,6 +24,12 @@ class ViewStats:
     """Neighbours checked."""
 
 
+def totals_of(stats: list[ViewStats]) -> dict[str, int]:
+    """Per-view counts summed over the views: pixels, with_depth, photometric, geometric."""
+    keys = ("pixels", "with_depth", "photometric", "geometric")
+    return {k: int(sum(getattr(s, k) for s in stats)) for k in keys}
+
+
 PLY_PROPERTIES = ("x", "y", "z", "nx", "ny", "nz", "red", "green", "blue")
 
 #: One fused point as the PLY stores it (binary little endian, 27 bytes): position and normal
@@ -73,5 +79,4 @@ class FusedCloud:
 
     def totals(self) -> dict[str, int]:
         """Summed per-view counts (pixels, with_depth, photometric, geometric)."""
-        keys = ("pixels", "with_depth", "photometric", "geometric")
-        return {k: int(sum(getattr(s, k) for s in self.stats)) for k in keys}
+        return totals_of(self.stats)

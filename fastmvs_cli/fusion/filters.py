@@ -59,7 +59,7 @@ from fastmvs_cli.config import FuseConfig
 from fastmvs_cli.depth_io import stem_of
 from fastmvs_cli.devices import resolve_device
 from fastmvs_cli.errors import FusionError
-from fastmvs_cli.fusion.cloud import VERTEX, FusedCloud, ViewStats, vertex_array
+from fastmvs_cli.fusion.cloud import VERTEX, FusedCloud, ViewStats, totals_of, vertex_array
 from fastmvs_cli.fusion.colour import load_colour
 from fastmvs_cli.fusion.inputs import FuseInput, MapCache, Maps
 
@@ -253,10 +253,10 @@ def check_neighbour_counts(config: FuseConfig, neighbours: dict[str, Sequence[st
                     len(short), len(neighbours), config.views, what, short[0])
 
 
-def warn_if_sparse(cloud: "FusedCloud", config: FuseConfig, share: float = 0.01) -> None:
-    """Warn when the geometric filter kept under ``share`` of the photometric survivors, naming the
-    filter and the views that kept least."""
-    t = cloud.totals()
+def warn_if_sparse(stats: list[ViewStats], config: FuseConfig, share: float = 0.01) -> None:
+    """Warn when the geometric filter kept under ``share`` of the photometric survivors (``stats``:
+    one per fused view, e.g. FusedCloud.stats), naming the filter and the views that kept least."""
+    t = totals_of(stats)
     if t["photometric"] == 0:
         log.warning("the photometric filter (--prob %g) kept no pixel; lower --prob", config.prob)
         return
@@ -264,7 +264,7 @@ def warn_if_sparse(cloud: "FusedCloud", config: FuseConfig, share: float = 0.01)
         return
     rule = (f"--eta {config.eta}, --views {config.views}" if config.eta is not None
             else f"--rel-depth {config.rel_depth}, --views {config.views}")
-    worst = sorted((st for st in cloud.stats if st.photometric), key=lambda st: st.geometric / st.photometric)[:5]
+    worst = sorted((st for st in stats if st.photometric), key=lambda st: st.geometric / st.photometric)[:5]
     names = ", ".join(f"{st.stem} ({100 * st.geometric / st.photometric:.2g} %, {st.neighbours} neighbours)" for st in worst)
     log.warning("the geometric filter (%s) kept %.2g %% of the %d pixels that passed the photometric filter; "
                 "fewest in %s. Loosen it (a larger --rel-depth or --eta, fewer --views) or check those views' "

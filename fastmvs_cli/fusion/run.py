@@ -16,7 +16,7 @@ from fastmvs_cli import geometry
 from fastmvs_cli.config import FuseConfig, ViewConfig, to_dict
 from fastmvs_cli.depth_io import DepthCamera, read_cam_txt, stem_of
 from fastmvs_cli.errors import DepthFileError, FusionError
-from fastmvs_cli.fusion.cloud import FusedCloud, ViewStats
+from fastmvs_cli.fusion.cloud import FusedCloud, ViewStats, totals_of
 from fastmvs_cli.fusion.colour import ViewColour
 from fastmvs_cli.fusion.filters import check_config, fuse_views, warn_if_sparse
 from fastmvs_cli.fusion.inputs import FuseInput
@@ -52,7 +52,7 @@ def raise_if_empty(points: int, config: FuseConfig) -> None:
 def write_fused_json(path: Path, config: FuseConfig, view_config: ViewConfig, stats: list[ViewStats],
                      seconds: float, map_loads: int) -> Path:
     """``fused.json`` beside the PLY: the settings, the counts per filter and per view, seconds."""
-    totals = {k: int(sum(getattr(s, k) for s in stats)) for k in ("pixels", "with_depth", "photometric", "geometric")}
+    totals = totals_of(stats)
     write_json(path, {
         "config": to_dict(config), "view_config": to_dict(view_config), "points": totals["geometric"],
         "totals": totals, "seconds": seconds, "map_loads": map_loads, "views": [asdict(s) for s in stats],
@@ -179,7 +179,7 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
     check_config(config)
     ws, items, refs = prepare_fuse(scene, config, workspace, view_config, views, neighbours)
     cloud = fuse_views(items, config, device, refs=refs, progress=progress)
-    warn_if_sparse(cloud, config)
+    warn_if_sparse(cloud.stats, config)
     raise_if_empty(cloud.num_points, config)
     totals = cloud.totals()
     if not write:
