@@ -184,8 +184,8 @@ def _fuse_reference_kernel(ref: Maps, neighbours: list[Maps], config: FuseConfig
     rgb: [h, w, 3] uint8 -> (vertices [M] :data:`VERTEX`, flat pixel indices [M], photometric count)."""
     from fastmvs_cli.network import kernels
 
-    depth = ref.depth[0, 0].numpy()  # [h, w] float32, contiguous
-    n_photo = int(np.count_nonzero(depth))
+    depth = ref.depth[0, 0].numpy()  # [h, w] float32, contiguous, 0 where filtered out
+    n_photo = int(np.count_nonzero(depth > 0))
     cam_ref = ref.cam_from_world[0].numpy()
     proj = np.zeros((len(neighbours), 12), np.float32)
     centre = np.zeros((len(neighbours), 3), np.float32)

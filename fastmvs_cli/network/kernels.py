@@ -181,6 +181,9 @@ def fuse_reference(depth, kinv, inv_maps, proj, centre, paper: bool, rel_depth: 
             raise ValueError("fuse_reference: arguments must be C-contiguous arrays of the stated dtypes")
     if rgb.shape != (h, w, 3) or proj.shape != (n, 12) or centre.shape != (n, 3):
         raise ValueError("fuse_reference: shapes do not match")
+    survivors = int(np.count_nonzero(depth > 0))
+    if not rec.flags.c_contiguous or rec.nbytes < 27 * survivors or pix.size < survivors:
+        raise ValueError(f"fuse_reference: rec and pix must hold {survivors} points (27-byte records, int64)")
     ptrs = (ctypes.c_void_p * max(n, 1))(*[m.ctypes.data for m in inv_maps])
     hs = (ctypes.c_int * max(n, 1))(*[m.shape[0] for m in inv_maps])
     ws = (ctypes.c_int * max(n, 1))(*[m.shape[1] for m in inv_maps])
