@@ -35,11 +35,23 @@ def child(mode: str, project: Path, ws: Path, max_size: int, num_depth: int) -> 
 
     me, stage, peaks, done = psutil.Process(), ["scene"], {}, threading.Event()
 
-    def watch() -> None:     # the driver's peak RSS and USS (no shared pages) per stage, and USS at its start
+    def status_mb() -> dict:
+        """RssAnon (the process's own heap and arrays) and RssShmem (shared memory it has touched:
+        the object store's pages) from /proc/self/status, MiB."""
+        out = {}
+        for line in Path("/proc/self/status").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key in ("RssAnon", "RssShmem"):
+                out[key] = int(value.split()[0]) / 1024
+        return out
+
+    def watch() -> None:     # the driver's peak RSS, USS, RssAnon and RssShmem per stage, and USS / RssAnon at its start
         while not done.is_set():
-            m = me.memory_full_info()
-            p = peaks.setdefault(stage[0], {"rss": 0.0, "uss": 0.0, "uss_at_start": m.uss / 2**20})
+            m, st = me.memory_full_info(), status_mb()
+            p = peaks.setdefault(stage[0], {"rss": 0.0, "uss": 0.0, "anon": 0.0, "shmem": 0.0,
+                                            "uss_at_start": m.uss / 2**20, "anon_at_start": st.get("RssAnon", 0.0)})
             p["rss"], p["uss"] = max(p["rss"], m.rss / 2**20), max(p["uss"], m.uss / 2**20)
+            p["anon"], p["shmem"] = max(p["anon"], st.get("RssAnon", 0.0)), max(p["shmem"], st.get("RssShmem", 0.0))
             time.sleep(0.1)
 
     threading.Thread(target=watch, daemon=True).start()

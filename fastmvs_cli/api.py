@@ -23,7 +23,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from fastmvs_cli.config import AdaptConfig, FuseConfig, NetworkConfig, ReconstructConfig, SceneConfig, ViewConfig
+from fastmvs_cli.config import (AdaptConfig, FuseConfig, NetworkConfig, RayConfig, ReconstructConfig, SceneConfig,
+                                ViewConfig)
 
 __all__ = ["load_scene", "load_model", "estimate_depth", "compute_depth_maps", "adapt_model", "fuse", "reconstruct",
            "DepthEstimate", "FusedPoints"]
@@ -199,7 +200,8 @@ def reconstruct(project: str | Path, output: str | Path | None = None, *, model=
                 images: str | Path | None = None, scene_config: SceneConfig = SceneConfig(),
                 view_config: ViewConfig = ViewConfig(), fuse_config: FuseConfig = FuseConfig(),
                 config: ReconstructConfig = ReconstructConfig(), network: NetworkConfig = NetworkConfig(),
-                adapt: bool | AdaptConfig = False, progress=None, ray_address: str | None = None):
+                adapt: bool | AdaptConfig = False, progress=None, ray_address: str | None = None,
+                ray: RayConfig | None = None):
     """The whole job on a COLMAP project: depth for every registered view (resumable), fusion into
     ``OUTPUT/fused.ply`` (OUTPUT: default PROJECT/fastmvs), settings.json and reconstruct.json.
 
@@ -209,10 +211,12 @@ def reconstruct(project: str | Path, output: str | Path | None = None, *, model=
     fine-tuned on the project's own views (:func:`adapt_model`; the result's ``adapt`` says what
     was decided).
     ray_address: ``"local"``, ``"auto"`` or ``"ray://host:10001"`` runs the depth and fusion stages
-    on Ray (the ``[ray]`` extra; the same files as a local run).
+    on Ray (the ``[ray]`` extra; the same files as a local run); ``ray``: a RayConfig for the rest
+    (actors, views per call, ...), its address overridden by ``ray_address`` when given.
     -> :class:`fastmvs_cli.reconstruct.ReconstructResult` (counts, seconds per stage, the PLY)."""
     from fastmvs_cli.reconstruct import run_reconstruct
 
     return run_reconstruct(Path(project), images and Path(images), output and Path(output), scene_config,
                            view_config, network, fuse_config, config, progress=progress, estimator=model,
-                           adapt=AdaptConfig() if adapt is True else (adapt or None), ray_address=ray_address)
+                           adapt=AdaptConfig() if adapt is True else (adapt or None), ray_address=ray_address,
+                           ray_config=ray or RayConfig())

@@ -16,8 +16,8 @@ from rich.console import Console
 
 from fastmvs_cli import __version__
 from fastmvs_cli.errors import FastMVSError
-from fastmvs_cli.config import (DEFAULT_WORKSPACE_NAME, AdaptConfig, FuseConfig, NetworkConfig, SceneConfig, ViewConfig,
-                                replace_some)
+from fastmvs_cli.config import (DEFAULT_WORKSPACE_NAME, AdaptConfig, FuseConfig, NetworkConfig, RayConfig, SceneConfig,
+                                ViewConfig, replace_some)
 
 app = typer.Typer(
     name="fastmvs",
@@ -48,7 +48,9 @@ PAD_OPT = typer.Option(SceneConfig.pad, "--pad", help="How the network input rea
                        "(pad; every pixel of the resized image gets depth) or crop (centre crop, as the reference).")
 NUM_SRC_OPT = typer.Option(ViewConfig.num_src, "--num-src", help="Source views per reference view (best MVSNet scores).")
 SOURCES_OPT = typer.Option(None, "--sources", help="Explicit source views, comma-separated image ids or names (overrides --num-src).")
-NUM_DEPTH_OPT = typer.Option(ViewConfig.num_depth, "--num-depth", help="Depth hypotheses D (a multiple of 8).")
+NUM_DEPTH_OPT = typer.Option(ViewConfig.num_depth, "--num-depth", help="Depth hypotheses D (a multiple of 8).",
+                             show_default=f"{ViewConfig.planes_per_640} per 640 px of the image's longest side: "
+                                          f"{ViewConfig.planes_per_640} at 640, {2 * ViewConfig.planes_per_640} at 1280")
 DEPTH_MIN_OPT = typer.Option(None, "--depth-min", help="Fixed near depth (scene units); default: from the view's sparse points.")
 DEPTH_MAX_OPT = typer.Option(None, "--depth-max", help="Fixed far depth (scene units); default: from the view's sparse points.")
 DEPTH_INTERVAL_OPT = typer.Option(None, "--depth-interval", help="Fixed spacing of the hypotheses: depth_max = depth_min + (D-1) * interval.")
@@ -59,8 +61,13 @@ SECOND_PASS_OPT = typer.Option(ViewConfig.second_pass_ratio, "--second-pass",
                                help="Run views whose far/near depth ratio is at least this twice, the second time over "
                                     "the range of their confident first-pass depths; default: off.")
 RAY_OPT = typer.Option(None, "--ray", help="Run on Ray: local (start one on this machine, e.g. a multi-GPU box), "
-                       "auto (join the running cluster) or ray://HOST:10001; needs pip install \"fastmvs[ray]\".",
+                       "auto (join the running cluster) or ray://HOST:10001; needs pip install \"fastmvs\\[ray]\".",
                        show_default="no Ray")
+RAY_ACTORS_OPT = typer.Option(None, "--ray-actors", min=1, help="Depth actors on Ray (each loads the model once).",
+                              show_default="one per GPU of the cluster, or per CPU without GPUs")
+RAY_GROUP_OPT = typer.Option(RayConfig.group_views, "--ray-group", min=1,
+                             help="Reference views per actor call (neighbouring views, so an actor reuses their "
+                                  "shared images' features).")
 UPRIGHT_OPT = typer.Option(ViewConfig.upright, "--upright/--no-upright",
                            help="Turn views a quarter at a time so that up (from a ring of cameras) is at the top before the network.")
 
@@ -90,7 +97,7 @@ def recorded_scene_config(project: Path, images: Optional[Path], output: Optiona
     return recorded(workspace_of(project, images, output), max_size, upscale, pad)
 
 
-def view_config(num_src: int, num_depth: int, depth_min: Optional[float], depth_max: Optional[float],
+def view_config(num_src: int, num_depth: Optional[int], depth_min: Optional[float], depth_max: Optional[float],
                 depth_interval: Optional[float], upright: bool = ViewConfig.upright,
                 depth_sampling: Optional[str] = None, second_pass: Optional[float] = None) -> ViewConfig:
     """ViewConfig from the shared view options (None leaves the automatic value)."""
@@ -193,9 +200,8 @@ def fuse_cmd(
             res = run_fuse(scene, cfg, scene.workspace, device=device, view_config=vcfg)
         else:
             from fastmvs_cli import distributed
-            from fastmvs_cli.config import RayConfig
 
-            with distributed.connected(RayConfig(address=ray)) as rcfg:
+            with distributed.connected(ray_config(ray)) as rcfg:
                 res = distributed.run_fuse(scene, cfg, scene.workspace, device=device, view_config=vcfg, ray_config=rcfg)
     t = res.totals
     if per_view:
@@ -284,7 +290,7 @@ def info(
     pad: str = PAD_OPT,
     num_src: int = NUM_SRC_OPT,
     sources: Optional[str] = SOURCES_OPT,
-    num_depth: int = NUM_DEPTH_OPT,
+    num_depth: Optional[int] = NUM_DEPTH_OPT,
     depth_min: Optional[float] = DEPTH_MIN_OPT,
     depth_max: Optional[float] = DEPTH_MAX_OPT,
     depth_interval: Optional[float] = DEPTH_INTERVAL_OPT,
@@ -335,6 +341,18 @@ ADAPT_MINUTES_OPT = typer.Option(AdaptConfig.minutes, "--adapt-minutes",
                                  help="Budget of --adapt in minutes (0: no adaptation).")
 
 
+def ray_config(ray: Optional[str], actors: Optional[int] = None,
+               group: int = RayConfig.group_views) -> Optional[RayConfig]:
+    """The RayConfig of --ray/--ray-actors/--ray-group (None without --ray)."""
+    if ray is None:
+        if actors is not None or group != RayConfig.group_views:
+            from fastmvs_cli.errors import ConfigError
+
+            raise ConfigError("--ray-actors and --ray-group need --ray (local, auto or ray://HOST:10001)")
+        return None
+    return replace_some(RayConfig(), address=ray, actors=actors, group_views=group)
+
+
 def adapt_config(adapt: bool, minutes: float) -> Optional[AdaptConfig]:
     """The AdaptConfig of --adapt/--adapt-minutes (None without --adapt)."""
     return replace_some(AdaptConfig(), minutes=minutes) if adapt else None
@@ -356,7 +374,7 @@ def depth(
     pad: str = PAD_OPT,
     num_src: int = NUM_SRC_OPT,
     sources: Optional[str] = SOURCES_OPT,
-    num_depth: int = NUM_DEPTH_OPT,
+    num_depth: Optional[int] = NUM_DEPTH_OPT,
     depth_min: Optional[float] = DEPTH_MIN_OPT,
     depth_max: Optional[float] = DEPTH_MAX_OPT,
     depth_interval: Optional[float] = DEPTH_INTERVAL_OPT,
@@ -366,6 +384,8 @@ def depth(
     adapt: bool = ADAPT_OPT,
     adapt_minutes: float = ADAPT_MINUTES_OPT,
     ray: Optional[str] = RAY_OPT,
+    ray_actors: Optional[int] = RAY_ACTORS_OPT,
+    ray_group: int = RAY_GROUP_OPT,
 ) -> None:
     """Depth and confidence of one reference view into DIR/depth/ (<stem>.pfm, .conf.pfm, _cam.txt, .png)."""
     import time
@@ -389,6 +409,7 @@ def depth(
     if acfg is not None:
         check_adapt(acfg)
     keys = view_keys(view) or [view]
+    rcfg = ray_config(ray, ray_actors, ray_group)
     if ray is not None and acfg is not None:
         from fastmvs_cli.errors import AdaptError
 
@@ -396,7 +417,7 @@ def depth(
                          "or run `fastmvs reconstruct --adapt --ray`")
     if ray is not None:
         return _depth_on_ray(project, images, output, keys, view_keys(sources), weights, device, precision, save_stages,
-                             scfg, vcfg, ray)
+                             scfg, vcfg, rcfg)
     if len(keys) > 1:
         from fastmvs_cli.errors import ViewError
 
@@ -427,18 +448,17 @@ def depth(
 
 
 def _depth_on_ray(project, images, output, keys, sources, weights, device, precision, save_stages, scfg, vcfg,
-                  ray) -> None:
+                  rcfg) -> None:
     """`fastmvs depth --view A,B,... --ray ADDRESS`: those views' depth maps on a Ray actor pool (--sources
     only with one view)."""
     from fastmvs_cli import distributed
     from fastmvs_cli.api import load_model
-    from fastmvs_cli.config import RayConfig, ReconstructConfig
+    from fastmvs_cli.config import ReconstructConfig
     from fastmvs_cli.depth import load_scene_within_memory
     from fastmvs_cli.scene import verify_images, workspace_of
     from fastmvs_cli.views import plan_view
     from fastmvs_cli.workspace import session as workspace_session
 
-    rcfg = RayConfig(address=ray)
     distributed.import_ray()
     distributed.check_config(rcfg)
     ws = workspace_of(project, images, output)
@@ -516,7 +536,7 @@ def reconstruct(
     upscale: bool = UPSCALE_OPT,
     pad: str = PAD_OPT,
     num_src: int = NUM_SRC_OPT,
-    num_depth: int = NUM_DEPTH_OPT,
+    num_depth: Optional[int] = NUM_DEPTH_OPT,
     depth_min: Optional[float] = DEPTH_MIN_OPT,
     depth_max: Optional[float] = DEPTH_MAX_OPT,
     depth_interval: Optional[float] = DEPTH_INTERVAL_OPT,
@@ -531,6 +551,8 @@ def reconstruct(
     adapt: bool = ADAPT_OPT,
     adapt_minutes: float = ADAPT_MINUTES_OPT,
     ray: Optional[str] = RAY_OPT,
+    ray_actors: Optional[int] = RAY_ACTORS_OPT,
+    ray_group: int = RAY_GROUP_OPT,
 ) -> None:
     """Everything: depth for every registered image (resumable), fusion into DIR/fused.ply, and a summary."""
     from rich.table import Table
@@ -538,6 +560,7 @@ def reconstruct(
     from fastmvs_cli.api import reconstruct as run_reconstruct
     from fastmvs_cli.config import NetworkConfig, ReconstructConfig
 
+    rcfg = ray_config(ray, ray_actors, ray_group)
     bars, tell = _progress_bars()
     with bars:
         res = run_reconstruct(
@@ -548,7 +571,7 @@ def reconstruct(
                                  weights=str(weights) if weights else None),
             fuse_config=fuse_config(eta, views, prob, check_views, rel_depth),
             config=replace_some(ReconstructConfig(), overwrite=overwrite, save_stages=save_stages),
-            adapt=adapt_config(adapt, adapt_minutes) or False, progress=tell, ray_address=ray)
+            adapt=adapt_config(adapt, adapt_minutes) or False, progress=tell, ray=rcfg)
     table = Table(title=f"fastmvs reconstruct: {res.workspace}", title_justify="left")
     table.add_column("stage")
     table.add_column("seconds", justify="right")

@@ -167,8 +167,10 @@ def test_cli_ray_local_resumes_after_a_killed_driver(synthetic_scene, tmp_path):
 
 
 def test_cli_depth_list_and_fuse_on_ray(local_run, synthetic_scene, tmp_path):
-    """`fastmvs depth --view A,B --ray local` writes those views as the local run did; `fastmvs fuse
-    --ray local` on the local run's depth maps writes its PLY again, byte for byte."""
+    """`fastmvs depth --view A,B --ray local --ray-actors 2 --ray-group 1` writes those views as the
+    local run did, one per actor; `fastmvs fuse --ray local` on the local run's depth maps writes its
+    PLY again, byte for byte; `fuse --device cuda --ray local` on a cluster without GPUs says so in
+    one line instead of waiting for a GPU."""
     import shutil
 
     ws = tmp_path / "ws"
@@ -182,10 +184,18 @@ def test_cli_depth_list_and_fuse_on_ray(local_run, synthetic_scene, tmp_path):
     base = [sys.executable, "-m", "fastmvs_cli"]
     opts = ["--output", str(ws), "--max-size", "320", "--num-depth", "48", "--num-src", "3", "--device", "cpu"]
     dep = subprocess.run(base + ["depth", str(synthetic_scene.path), "--view", ",".join(names), *opts,
-                                 "--weights", str(any_weights()), "--ray", "local"],
+                                 "--weights", str(any_weights()), "--ray", "local", "--ray-actors", "2",
+                                 "--ray-group", "1"],
                          capture_output=True, text=True, timeout=600)
     assert dep.returncode == 0, dep.stderr
-    assert "2 views on 1 Ray actors" in dep.stdout
+    assert "2 views on 2 Ray actors" in dep.stdout
+    import torch
+
+    if not torch.cuda.is_available():
+        gpu = subprocess.run(base + ["fuse", str(synthetic_scene.path), "--output", str(ws), "--views", "2",
+                                     "--device", "cuda", "--ray", "local"], capture_output=True, text=True, timeout=600)
+        assert gpu.returncode == 2 and "has no GPU" in gpu.stderr, gpu.stderr
+        assert not (ws / "fused.ply").exists()
     fuse = subprocess.run(base + ["fuse", str(synthetic_scene.path), "--output", str(ws), "--views", "2",
                                   "--device", "cpu", "--ray", "local"], capture_output=True, text=True, timeout=600)
     assert fuse.returncode == 0, fuse.stderr
@@ -206,6 +216,10 @@ def test_without_ray_the_flag_says_how_to_install_it(synthetic_scene, tmp_path):
                           "--output", str(tmp_path / "ws"), "--device", "cpu"], capture_output=True, text=True,
                          timeout=300)
     assert res.returncode == 2 and "need --ray" in res.stderr, res.stderr
+    res = subprocess.run([sys.executable, "-m", "fastmvs_cli", "reconstruct", str(synthetic_scene.path),
+                          "--output", str(tmp_path / "ws"), "--device", "cpu", "--ray-actors", "2"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and "--ray-actors and --ray-group need --ray" in res.stderr, res.stderr
     assert not (tmp_path / "ws").exists() or not any((tmp_path / "ws").rglob("*.pfm"))
 
 
@@ -213,7 +227,7 @@ def test_bad_ray_settings_are_refused():
     from fastmvs_cli.distributed import RayError, check_config
 
     for bad in (RayConfig(address="local", images="nfs"), RayConfig(address="local", actors=0),
-                RayConfig(address=" ")):
+                RayConfig(address=" "), RayConfig(address="local", fuse_gpu_share=0)):
         with pytest.raises(RayError):
             check_config(bad)
     check_config(dataclasses.replace(RayConfig(), address="auto"))

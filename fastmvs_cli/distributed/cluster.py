@@ -40,6 +40,8 @@ def check_config(config: RayConfig) -> None:
             raise RayError(f"{name}={value}: must be at least 1 (or unset)")
     if config.group_views < 1 or config.fuse_window < 1 or config.retries < 0:
         raise RayError("group_views and fuse_window must be at least 1, retries at least 0")
+    if not 0 < config.fuse_gpu_share <= 1:
+        raise RayError(f"fuse_gpu_share={config.fuse_gpu_share}: a share of one GPU, above 0 and at most 1")
 
 
 @contextmanager

@@ -125,12 +125,14 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
              view_config: ViewConfig = ViewConfig(), neighbours: dict[str, list[str]] | None = None, progress=None,
              ray_config: RayConfig = RayConfig(address="local")):
     """fusion.run_fuse (all views with depth maps) as Ray tasks: the same fused.ply and fused.json
-    counts. Ray must be connected; ``device`` is accepted for run_fuse's signature (the tasks run on
-    the CPU). -> fusion.FuseResult, with ``transfer_bytes`` (through the object store)."""
+    counts. Ray must be connected. ``device``: --device ('auto', 'cpu', 'cuda'), as for the depth
+    actors: the tasks take ``RayConfig.fuse_gpu_share`` of a GPU each and fuse there when the
+    cluster has GPUs, unless it is 'cpu' (the CPU tasks write the local CPU run's bytes).
+    -> fusion.FuseResult, with ``transfer_bytes`` (through the object store)."""
     import torch
 
     from fastmvs_cli.depth_io import stem_of
-    from fastmvs_cli.distributed.cluster import import_ray
+    from fastmvs_cli.distributed.cluster import RayError, import_ray, use_gpus
     from fastmvs_cli.distributed.depth_actors import failed_as_one_line
     from fastmvs_cli.fusion import FuseResult, ViewColour, check_config, warn_if_sparse
     from fastmvs_cli.fusion.cloud import totals_of
@@ -142,8 +144,12 @@ def run_fuse(scene, config: FuseConfig = FuseConfig(), workspace: Path | None = 
     view_of = {stem_of(v.name): v for v in scene.views}
     ship = ray_config.images == "ship"
     threads = ray_config.threads or torch.get_num_threads()
-    dev = "cpu"  # tasks take no GPU (fusion is light elementwise work), so the PLY is the local CPU run's
-    task = ray.remote(fuse_one).options(num_cpus=1, max_retries=ray_config.retries)
+    gpus = use_gpus(str(device))
+    if str(device).startswith("cuda") and not gpus:
+        raise RayError(f"--device {device}: the Ray cluster has no GPU; use --device auto or cpu, or add GPU nodes")
+    dev = "cuda" if gpus else "cpu"  # in a task Ray makes its GPU cuda:0
+    task = ray.remote(fuse_one).options(num_cpus=1, num_gpus=ray_config.fuse_gpu_share if gpus else 0,
+                                        max_retries=ray_config.retries)
     needed = [[s] + [n for n in by_stem[s].neighbours if n != s] for s in order]
     last_use = {s: k for k, stems in enumerate(needed) for s in stems}
     refs: dict = {}                                  # stem -> ObjectRef of its FuseInput (while needed)
