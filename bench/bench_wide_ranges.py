@@ -5,7 +5,7 @@ the narrowed range, per scene and per view.
     python bench/bench_wide_ranges.py --scenes lund_door templeSparseRing --weights default official \
         --methods linear inverse second --out runs/wide --views all
 
-Every scene at max side 640 with D = 48 and 4 sources (the project's own view selection and
+Every scene at max side 640 with D = 48 (``--num-depth``) and 4 sources (the project's own view selection and
 ranges); each view's refined depth is scored against the sparse points it observes (share within
 1 % of their depth; on DTU also the median error in mm and the share beyond 10 mm) and, on
 synthetic scenes, against the exact GT depth (share of pixels within 1 %, where the GT lies in the
@@ -13,7 +13,8 @@ view's first range). Synthetic scenes: ``room`` (make_scene kind room, its range
 ``object_far`` (an object ring whose far ends are stretched 3x, as far background points do);
 ``NAME@farF``: any scene with the far ends stretched F times (``object@farF``: the object_far scene).
 Methods: ``linear`` (even planes), ``inverse`` (planes even in 1/d), ``second`` (linear, then a
-second pass over the narrowed range, ViewConfig.second_pass_*), ``inverse_second``. ``--views
+second pass over the narrowed range, ViewConfig.second_pass_*), ``inverse_second``; a suffix ``_xK``
+(``linear_x2``) takes K times the planes over the same range. ``--views
 wide`` runs the non-linear methods only on the views with far/near >= --ratio (the others are
 unchanged by 'auto' settings); per-view results are cached in OUT/<weights>/<scene>.json.
 """
@@ -57,9 +58,14 @@ def synthetic(root: Path, name: str) -> Path:
 
 
 def method_plan(plan, method: str):
+    """The plan with ``method``'s hypotheses; a suffix ``_xK`` takes K times the planes over the same range."""
+    method, _, times = method.partition("_x")
     r = plan.depth
     r = replace(r, sampling="inverse" if method.startswith("inverse") else "linear",
                 second_pass=SECOND if method.endswith("second") else None)
+    if times:
+        d = int(times) * r.num_depth
+        r = replace(r, num_depth=d, depth_interval=(r.depth_max - r.depth_min) / (d - 1))
     return replace(plan, depth=r)
 
 
@@ -85,7 +91,8 @@ def score(scene, plan, out, index, gt_dir: Path | None, first_range, dtu: bool) 
     return res
 
 
-def run_scene(name: str, wname: str, methods, views_mode: str, ratio: float, out: Path, root: Path) -> dict:
+def run_scene(name: str, wname: str, methods, views_mode: str, ratio: float, out: Path, root: Path,
+              num_depth: int = 48, max_size: int = 640) -> dict:
     f = out / wname / f"{name}.json"
     cache_res = json.loads(f.read_text()) if f.is_file() else {}
     far = 3.0 if name == "object_far" else 1.0
@@ -97,12 +104,13 @@ def run_scene(name: str, wname: str, methods, views_mode: str, ratio: float, out
     else:
         project = synthetic(root, name)
         gt_dir = project / "gt" / "depth"
-    ws = root / f"ws_{name}"
-    scene = load_scene(project, workspace=ws, config=SceneConfig(max_size=640))
-    plans = plan_views(scene, ViewConfig(num_src=4, num_depth=48))
+    ws = root / f"ws_{name}_{max_size}"
+    scene = load_scene(project, workspace=ws, config=SceneConfig(max_size=max_size))
+    plans = plan_views(scene, ViewConfig(num_src=4, num_depth=num_depth))
     if far != 1.0:  # far background: the far end of every range stretched
         plans = [replace(p, depth=replace(p.depth, depth_max=far * p.depth.depth_max,
-                                          depth_interval=(far * p.depth.depth_max - p.depth.depth_min) / 47))
+                                          depth_interval=(far * p.depth.depth_max - p.depth.depth_min)
+                                          / (num_depth - 1)))
                  for p in plans]
     index = {int(pid): i for i, pid in enumerate(scene.point_ids)}
     model = load_estimator(str(WEIGHTS[wname]), "cpu", "float32")
@@ -139,12 +147,14 @@ def main() -> None:
     ap.add_argument("--ratio", type=float, default=3.0, help="--views wide: far/near of the views run")
     ap.add_argument("--out", type=Path, default=Path("/tmp/fastmvs_wide"))
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--num-depth", type=int, default=48, help="D of every view (methods _xK: K times it)")
+    ap.add_argument("--max-size", type=int, default=640, help="longest side of the network images")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     root = a.out / "scenes"
     for w in a.weights:
         for s in a.scenes:
-            run_scene(s, w, a.methods, a.views, a.ratio, a.out, root)
+            run_scene(s, w, a.methods, a.views, a.ratio, a.out, root, a.num_depth, a.max_size)
 
 
 if __name__ == "__main__":

@@ -42,8 +42,15 @@ class ViewConfig:
 
     num_src: int = 4
     """Number of source views per reference view (MVSNet score, best first)."""
-    num_depth: int = 96
-    """Number D of depth hypotheses; must be a multiple of 8."""
+    num_depth: int | None = None
+    """Number D of depth hypotheses (a multiple of 8); None: ``planes_per_640`` per 640 pixels of the
+    view's longest side (48 at 640, 96 at 1280: the official network's training and test settings),
+    at least ``min_planes``. At a fixed D, finer planes on smaller images made every real scene
+    worse (docs/measurements.md, "Depth planes by image size")."""
+    planes_per_640: int = 48
+    """Depth hypotheses per 640 pixels of the network image's longest side when num_depth is None."""
+    min_planes: int = 16
+    """Fewest depth hypotheses of the automatic D."""
     depth_min: float | None = None
     """Fixed near depth (scene units); None: from the view's sparse points."""
     depth_max: float | None = None
@@ -309,9 +316,10 @@ class AdaptConfig:
     budget leaves time for it: one more candidate, kept only when its held-out loss is lower; 0: never."""
     seed: int = 0
     """Seed of the samples' order, sources and crops."""
-    cpu_threads: int = 1
-    """torch CPU threads while adapting on the CPU (0: leave torch's setting). One, as fusion: two
-    threads on two busy cores wait for each other (a step about 10x slower)."""
+    cpu_threads: int = 0
+    """torch CPU threads while adapting on the CPU; 0: torch's setting (every core, as the depth
+    stage). On the idle 2-core machine two threads took 86 steps in 90 s against 61 with one; on
+    cores other work keeps busy, one thread is far faster (2-thread steps 5-10x slower there)."""
 
 
 @dataclass(frozen=True)
@@ -348,6 +356,9 @@ class RayConfig:
     is this machine, else ship)."""
     fuse_window: int = 32
     """Fusion tasks in flight at once: bounds the maps and points the driver waits on."""
+    fuse_gpu_share: float = 0.25
+    """Share of a GPU each fusion task asks for where the cluster has GPUs (fusion is light
+    elementwise work: four tasks share one GPU)."""
     retries: int = 3
     """Restarts of a killed actor and retries of its calls and of a failed fusion task."""
     local_cpus: int | None = None

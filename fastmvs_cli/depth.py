@@ -446,11 +446,13 @@ def fit_to_memory(scene, scene_config, view_config, device: torch.device | str =
 
     budget, source = available_memory(device)
     allowed = MEMORY_SHARE * budget
-    D, S = view_config.num_depth, view_config.num_src
+    from fastmvs_cli.views import planes_for_size
+
+    S = view_config.num_src
 
     def need(config) -> tuple[int, tuple[int, int]]:
         size = network_input_sizes(scene, config)[0]
-        return depth_memory_bytes(*size, D, S), size
+        return depth_memory_bytes(*size, planes_for_size(max(size), view_config), S), size
 
     first, first_size = need(scene_config)
     if first <= allowed:
@@ -466,7 +468,8 @@ def fit_to_memory(scene, scene_config, view_config, device: torch.device | str =
             log.warning("--max-size %d: the depth stage would need about %.0f MiB (network input %dx%d, %d planes, "
                         "%d sources) but %s is %.4g MiB; lowered to --max-size %d (%dx%d, about %.0f MiB). Pass "
                         "--max-size (or a smaller --num-depth) to choose yourself", scene_config.max_size,
-                        first / 2**20, *first_size, D, S, source, budget / 2**20, max_size, *size, est / 2**20)
+                        first / 2**20, *first_size, planes_for_size(max(first_size), view_config), S, source,
+                        budget / 2**20, max_size, *size, est / 2**20)
             return config
     raise ViewError(f"--max-size {scene_config.max_size}: the depth stage would need about {first / 2**20:.0f} MiB but "
                     f"{source} is {budget / 2**20:.4g} MiB, and not even --max-size {scene_config.multiple} fits; "

@@ -399,6 +399,21 @@ def check_config(config: ViewConfig) -> None:
     _check_depth_options(config)
 
 
+def planes_for_size(long_side: int, config: ViewConfig = ViewConfig()) -> int:
+    """D for a network image whose longest side is ``long_side`` pixels: ``config.num_depth`` when
+    given, else planes_per_640 per 640 pixels rounded to a multiple of 8, at least min_planes
+    (the plane spacing in pixels of disparity, not in depth, stays what the network was trained on)."""
+    if config.num_depth is not None:
+        return config.num_depth
+    d = 8 * round(config.planes_per_640 * long_side / 640 / 8)
+    return max(config.min_planes, d)
+
+
+def planes_for(view: View, config: ViewConfig = ViewConfig()) -> int:
+    """D of a reference view (:func:`planes_for_size` of its network image)."""
+    return planes_for_size(max(view.camera.width, view.camera.height), config)
+
+
 def _check_depth_options(config: ViewConfig) -> None:
     D = config.num_depth
     if config.depth_sampling not in DEPTH_SAMPLINGS:
@@ -407,8 +422,11 @@ def _check_depth_options(config: ViewConfig) -> None:
         raise ViewError(f"inverse_ratio {config.inverse_ratio:g}: must be above 1 (far/near of a wide range)")
     if config.second_pass_ratio is not None and not config.second_pass_ratio >= 1:
         raise ViewError(f"--second-pass {config.second_pass_ratio:g}: must be a far/near ratio of at least 1")
-    if D < 8 or D % 8:
+    if D is not None and (D < 8 or D % 8):
         raise ViewError(f"--num-depth {D}: must be a positive multiple of 8 (e.g. 48 or 96)")
+    if config.planes_per_640 < 8 or config.min_planes < 8 or config.min_planes % 8:
+        raise ViewError(f"planes_per_640 {config.planes_per_640}, min_planes {config.min_planes}: at least 8, "
+                        "min_planes a multiple of 8")
     dmin, dmax, step = config.depth_min, config.depth_max, config.depth_interval
     for name, value in (("--depth-min", dmin), ("--depth-max", dmax), ("--depth-interval", step)):
         if value is not None and not (np.isfinite(value) and value > 0):
@@ -458,7 +476,7 @@ def depth_range(scene: Scene, view: View, config: ViewConfig = ViewConfig(),
     reach its image; with fewer than 3 of those, the span of its sources' ranges (``sources``, or
     the chosen ones); else NoDepthRange (a ViewError)."""
     _check_depth_options(config)
-    D = config.num_depth
+    D = planes_for(view, config)
     dmin, dmax, step = config.depth_min, config.depth_max, config.depth_interval
     origin, npts = "fixed", 0
     need_auto = not ((dmin is not None and (dmax is not None or step is not None))
@@ -572,4 +590,4 @@ def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources
 
 __all__ = ["DepthRange", "DEPTH_SAMPLINGS", "sampling_for", "narrowed_range", "ViewPlan", "NoDepthRange", "check_config", "need_two_views", "mvsnet_score", "view_scores", "geometric_scores",
            "select_sources", "view_depths", "trim_tails",
-           "robust_range", "depth_range", "plan_view", "plan_views"]
+           "robust_range", "planes_for_size", "planes_for", "depth_range", "plan_view", "plan_views"]

@@ -47,7 +47,7 @@ def test_info_json_shape_matches_library(tmp_path):
     assert v0["camera"]["model"] == "PINHOLE" and (v0["camera"]["width"], v0["camera"]["height"]) == (640, 480)  # the whole resized frame
     assert len(v0["camera"]["params"]) == 4
     assert all({"image_id", "name", "score", "turn_deg"} == set(s) for s in v0["sources"]) and len(v0["sources"]) == 3
-    assert v0["num_depth"] == 96 and v0["depth_min"] < v0["depth_max"]
+    assert v0["num_depth"] == 48 and v0["depth_min"] < v0["depth_max"]  # 48 planes at 640 px
     # the same numbers as the library gives
     from fastmvs_cli.config import SceneConfig
 

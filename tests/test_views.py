@@ -13,7 +13,8 @@ from colmap_builder import CameraSpec, ImageSpec, look_at, ring_poses, ring_proj
 from fastmvs_cli.config import ViewConfig
 from fastmvs_cli.errors import ViewError
 from fastmvs_cli.scene import load_scene
-from fastmvs_cli.views import depth_range, plan_view, plan_views, trim_tails, view_depths, view_scores
+from fastmvs_cli.views import (check_config, depth_range, plan_view, plan_views, planes_for, planes_for_size, trim_tails,
+                              view_depths, view_scores)
 from shared_data import DTU, need
 
 
@@ -205,15 +206,16 @@ def test_depth_overrides(tmp_path):
     scene = load_scene(tmp_path)
     v = scene.views[0]
     auto = depth_range(scene, v)
-    assert auto.num_depth == 96 and auto.origin == "points"
-    assert np.isclose(auto.values()[-1], auto.depth_max) and len(auto.values()) == 96
+    D = planes_for(v)
+    assert auto.num_depth == D and auto.origin == "points"
+    assert np.isclose(auto.values()[-1], auto.depth_max) and len(auto.values()) == D
     r = depth_range(scene, v, ViewConfig(depth_min=2.0, depth_max=6.0, num_depth=48))
     assert (r.depth_min, r.depth_max, r.num_depth, r.origin) == (2.0, 6.0, 48, "fixed")
     assert np.isclose(r.depth_interval, 4.0 / 47)
     r = depth_range(scene, v, ViewConfig(depth_min=2.0, depth_interval=0.05, num_depth=32))
     assert np.isclose(r.depth_max, 2.0 + 31 * 0.05)
     r = depth_range(scene, v, ViewConfig(depth_interval=0.01))
-    assert r.depth_min == auto.depth_min and np.isclose(r.depth_max, auto.depth_min + 95 * 0.01)
+    assert r.depth_min == auto.depth_min and np.isclose(r.depth_max, auto.depth_min + (D - 1) * 0.01)
     r = depth_range(scene, v, ViewConfig(depth_max=9.0))
     assert r.depth_min == auto.depth_min and r.depth_max == 9.0
     for bad in (ViewConfig(num_depth=50), ViewConfig(num_depth=0), ViewConfig(depth_min=5.0, depth_max=4.0),
@@ -329,3 +331,13 @@ def test_a_poor_view_does_not_stop_the_project(tmp_path, caplog):
     assert plans["three.png"].depth.depth_min <= z_true.min() and plans["three.png"].depth.depth_max >= z_true.max()
     # one view alone in info (its plan is asked for): the same fallbacks, never a crash
     assert plan_view(scene, "edge.png", ViewConfig(num_depth=48)).depth.origin == "sources"
+
+
+def test_planes_follow_the_image_size():
+    """Without --num-depth, D is 48 per 640 pixels of the longest side (the network's training and
+    test settings: 48 at 640, 96 at 1280), a multiple of 8, at least 16; --num-depth wins."""
+    assert [planes_for_size(n) for n in (1280, 960, 640, 320, 100)] == [96, 72, 48, 24, 16]
+    assert planes_for_size(1000) == 72 and planes_for_size(1600) == 120
+    assert planes_for_size(320, ViewConfig(num_depth=96)) == 96
+    with pytest.raises(ViewError):
+        check_config(ViewConfig(min_planes=12))

@@ -1,0 +1,143 @@
+"""Scene adaptation benchmark (not a test): ``fastmvs reconstruct --adapt`` against the base weights on
+every real scene in ../shared/data, the table of issue 20.
+
+    python bench/bench_adapt.py --out runs/bench_adapt                      # both weights, every scene
+    python bench/bench_adapt.py --scenes lund_door --weights ours --minutes 4
+
+For each scene and weights (ours: the shipped weights/; official: ../shared's checkpoint) it runs
+what a user runs, the installed ``fastmvs`` as a subprocess: ``reconstruct SCENE -o WS --max-size
+640 --device cpu`` with and without ``--adapt`` (every other setting at its default), then ``fastmvs
+eval`` (DTU with ``--thresholds 1,2,10``, in mm, inside its masks). Columns: the share of sparse
+points (track >= 3) whose depth is within 1 %, DTU also the median error and the share beyond 10
+mm; the fused cloud by bench_cloud's real-scene score (share of sparse points with a cloud point
+within 0.5 % of their depth, DTU mask recall at 1 mm); the adapt stage's seconds, steps and decision
+(WS/adapt/adapt.json). Workspaces are kept under --out: a rerun only scores (reconstruct skips
+finished work, adapt reuses its record). Writes OUT/results.json and OUT/table.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench_cloud import OFFICIAL, SCENES, SHARED, Truth
+from fastmvs_cli.eval.cloud import read_points
+from fastmvs_cli.json_io import write_json
+from fastmvs_cli.scene import load_scene
+from fastmvs_cli.config import SceneConfig
+
+REAL = [s for s in SCENES if not s.synthetic]
+FASTMVS = shutil.which("fastmvs") or str(Path(sys.executable).with_name("fastmvs"))
+
+
+def run(cmd: list[str]) -> float:
+    """Run a fastmvs command (output kept out of the table), seconds; a failure stops the bench."""
+    t = time.perf_counter()
+    p = subprocess.run([FASTMVS, *cmd], capture_output=True, text=True)
+    if p.returncode:
+        sys.exit(f"{' '.join(cmd)} failed ({p.returncode}):\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}")
+    return time.perf_counter() - t
+
+
+def one(spec, label: str, weights: Path | None, adapt: bool, a) -> dict:
+    project = SHARED / "data" / spec.project
+    ws = a.out / label / ("adapt" if adapt else "base") / spec.name
+    cmd = ["reconstruct", str(project), "-o", str(ws), "--max-size", str(a.max_size), "--device", "cpu"]
+    if weights is not None:
+        cmd += ["--weights", str(weights)]
+    if adapt:
+        cmd += ["--adapt", "--adapt-minutes", str(a.minutes)]
+    seconds = run(cmd)
+    ev = ["eval", str(project), "-o", str(ws)]
+    if spec.name == "dtu_scan65":
+        ev += ["--thresholds", "1,2,10"]
+    run(ev)
+    report = json.loads((ws / "eval.json").read_text())
+    s = report["depth_vs_sparse"]
+    row = {"within_1%": 100 * s["within_rel"]["0.01"], "median_abs": s["median_abs"],
+           "beyond_abs": 100 * s["beyond_abs"] if s["within_abs"] else None, "reconstruct_s": seconds}
+    scene = load_scene(project, workspace=ws, config=SceneConfig())
+    row.update(Truth(spec, scene, project).score(read_points(ws / "fused.ply")))
+    record = ws / "adapt" / "adapt.json"
+    if adapt and record.is_file():
+        r = json.loads(record.read_text())
+        row.update(adapt_s=r.get("seconds"), steps=r.get("steps"), result=r.get("result"),
+                   held_out=r.get("held_out"))
+    return row
+
+
+def cell(r: dict | None, dtu: bool) -> str:
+    if not r:
+        return "-"
+    s = f"{r['within_1%']:.1f} %"
+    if dtu:
+        s += f" ({r['median_abs']:.3f} mm, {r['beyond_abs']:.2f} %)"
+    return s
+
+
+def cloud_cell(r: dict | None, dtu: bool) -> str:
+    if not r:
+        return "-"
+    s = f"{r['cover@0.5%']:.1f} %"
+    if dtu and "mask_R@1mm" in r:
+        s += f" / R@1mm {r['mask_R@1mm']:.1f} %"
+    return s
+
+
+def adapt_cell(r: dict | None) -> str:
+    if not r or r.get("steps") is None:
+        return "-"
+    kept = "adapted" if r.get("result") == "adapted" else "base kept"
+    return f"{r['adapt_s'] / 60:.1f} min, {r['steps']} steps, {kept}"
+
+
+def table(results: dict) -> str:
+    cols = [("ours", "base"), ("ours", "adapt"), ("official", "base"), ("official", "adapt")]
+    head = "| scene | " + " | ".join(f"{w} {'--adapt' if m == 'adapt' else ''}".strip() for w, m in cols)
+    lines = [head + " | adapt stage (ours / official) |", "|" + " --- |" * 6]
+    for part, fn in (("depth within 1 %", cell), ("cloud cover@0.5 %", cloud_cell)):
+        for spec in REAL:
+            rs = [results.get(w, {}).get(m, {}).get(spec.name) for w, m in cols]
+            if not any(rs):
+                continue
+            dtu = spec.name == "dtu_scan65"
+            extra = (f"{adapt_cell(rs[1])} / {adapt_cell(rs[3])}" if fn is cell else "")
+            lines.append(f"| {spec.name}, {part} | " + " | ".join(fn(r, dtu) for r in rs) + f" | {extra} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scenes", nargs="*", default=[s.name for s in REAL])
+    ap.add_argument("--weights", nargs="*", default=["ours", "official"])
+    ap.add_argument("--modes", nargs="*", default=["base", "adapt"])
+    ap.add_argument("--minutes", type=float, default=4.0, help="--adapt-minutes")
+    ap.add_argument("--max-size", type=int, default=640)
+    ap.add_argument("--out", type=Path, default=Path("runs/bench_adapt"))
+    a = ap.parse_args(argv)
+    results_path = a.out / "results.json"
+    results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    for label in a.weights:
+        weights = None if label == "ours" else (OFFICIAL if label == "official" else Path(label))
+        for spec in [s for s in REAL if s.name in a.scenes]:
+            for mode in a.modes:
+                row = one(spec, label, weights, mode == "adapt", a)
+                results.setdefault(label, {}).setdefault(mode, {})[spec.name] = row
+                print(label, mode, spec.name, json.dumps({k: (round(v, 4) if isinstance(v, float) else v)
+                                                          for k, v in row.items()}), flush=True)
+                a.out.mkdir(parents=True, exist_ok=True)
+                write_json(results_path, results)
+    (a.out / "table.md").write_text(table(results))
+    print(table(results))
+
+
+if __name__ == "__main__":
+    np.seterr(all="ignore")
+    main()
