@@ -89,6 +89,8 @@ def check_config(config: AdaptConfig) -> None:
         raise AdaptError(f"adapt num_depth {config.num_depth}: must be a positive multiple of 8")
     if config.num_views < 2:
         raise AdaptError(f"adapt num_views {config.num_views}: a sample needs the reference and a source")
+    if not config.prior_weight >= 0:
+        raise AdaptError(f"adapt prior_weight {config.prior_weight}: give 0 (none) or more")
     if not 0 < config.holdout < 1 or config.max_holdout < 1 or config.check_every < 1 or config.patience < 1:
         raise AdaptError("adapt holdout must be in (0, 1), max_holdout, check_every and patience at least 1")
 
@@ -234,6 +236,27 @@ def _reuse(rec: dict, base, folder: Path) -> AdaptResult | None:
     return AdaptResult(_adapted_estimator(base, path), adapted=True, reused=True, record=rec)
 
 
+def _prior_term(base, weight: float, config: TrainConfig, run):
+    """Trainer.extra_loss: ``weight`` x train.selfsup.prior_loss of both depth stages against a
+    frozen copy of the base weights (eval mode, as the depth stage runs them) on the same batch."""
+    from fastmvs_cli.train.selfsup import prior_loss
+
+    frozen = copy.deepcopy(base.model).float().eval()
+    for p in frozen.parameters():
+        p.requires_grad_(False)
+
+    def term(out: dict, batch: dict):
+        with torch.no_grad():
+            ref = frozen(batch["images"], batch["K"], batch["cam_from_world"], batch["depth_values"], run=run)
+        image = batch["images"][:, 0]
+        loss = prior_loss(out["propagated_depth"], ref["propagated_depth"], image)
+        if "refined_depth" in out and "refined_depth" in ref:
+            loss = loss + config.loss_lambda * prior_loss(out["refined_depth"], ref["refined_depth"], image)
+        return weight * loss, {"prior": float(loss.detach())}
+
+    return term
+
+
 def _write_record(folder: Path, record: dict) -> None:
     from fastmvs_cli.json_io import write_json
 
@@ -257,6 +280,8 @@ def _train(scene, plans, train, held, base, folder: Path, config: AdaptConfig, r
     model = copy.deepcopy(base.model).float()
     (folder / LOG_NAME).unlink(missing_ok=True)  # one adaptation per log
     trainer = Trainer(model, train_set, tcfg, folder, base.device)
+    if config.prior_weight > 0:
+        trainer.extra_loss = _prior_term(base, config.prior_weight, tcfg, trainer.network_run)
     trainer.log_event("start", train_views=len(train), held_out_views=len(held), config=to_dict(tcfg))
     run = trainer.network_run
     samples = list(_batches(held_set, base.device))

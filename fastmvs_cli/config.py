@@ -316,6 +316,10 @@ class AdaptConfig:
     budget leaves time for it: one more candidate, kept only when its held-out loss is lower; 0: never."""
     seed: int = 0
     """Seed of the samples' order, sources and crops."""
+    prior_weight: float = 0.0
+    """Weight of a prior term that keeps the adapted depth near the base weights' depth where the
+    reference image is flat (train.selfsup.prior_loss; costs one more forward pass per sample);
+    0: none (only TrainConfig.self_smooth guards untextured regions)."""
     cpu_threads: int = 0
     """torch CPU threads while adapting on the CPU; 0: torch's setting (every core, as the depth
     stage). On the idle 2-core machine two threads took 86 steps in 90 s against 61 with one; on

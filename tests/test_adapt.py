@@ -158,3 +158,33 @@ def test_depth_adapt_records_its_decision(project, tmp_path):
                "--adapt", "--adapt-minutes", "-1")
     assert bad.returncode == 2 and "--adapt-minutes" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "bad").exists()
+
+
+def test_prior_keeps_flat_regions_near_the_base_depth(runs, project, model, tmp_path):
+    """AdaptConfig.prior_weight: the adapted depth of the flat pixels moves less from the base
+    weights' depth with a strong prior than without (the same 20 steps otherwise)."""
+    import torch
+
+    from fastmvs_cli.train.selfsup import prior_loss
+
+    d = torch.rand(1, 1, 8, 8) + 1.0
+    img = torch.zeros(1, 3, 16, 16)
+    img[..., 8:] = 255.0                              # flat left and right halves, one edge between
+    assert float(prior_loss(d, d, img)) == 0.0 and float(prior_loss(1.1 * d, d, img)) == pytest.approx(0.1, rel=1e-5)
+    base, adapted = runs
+    ws = tmp_path / "prior"
+    scene = fm.load_scene(project.path, workspace=ws, config=SCENE)
+    res = fm.adapt_model(scene, model, ws, view_config=VIEWS, config=replace(ADAPT, prior_weight=50.0, min_gain=0.0))
+    assert res.adapted, res.message
+    fm.compute_depth_maps(scene, res.estimator, ws, view_config=VIEWS)
+
+    def change(other: Path) -> float:
+        rel = []
+        for name in project.names:
+            stem = depth_io.stem_of(name)
+            b = depth_io.read_pfm(base.workspace / "depth" / f"{stem}.pfm")
+            o = depth_io.read_pfm(other / "depth" / f"{stem}.pfm")
+            rel.append((np.abs(o - b) / b).ravel())
+        return float(np.mean(np.concatenate(rel)))
+
+    assert change(ws) < 0.5 * change(adapted.workspace), (change(ws), change(adapted.workspace))

@@ -155,6 +155,25 @@ def smoothness(depth: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
     return (dx * torch.exp(-10 * ix)).mean() + (dy * torch.exp(-10 * iy)).mean()
 
 
+def texture_weight(image: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """[B, 1, h, w] in (0, 1]: 1 where the reference image (``image`` [B, 3, H, W], 0..255) is flat
+    at the depth's size (h, w), falling with its local gradient as smoothness's edge weight does."""
+    small = torch.nn.functional.interpolate(image / 255.0, size=size, mode="bilinear", align_corners=False)
+    grey = small.mean(1, keepdim=True)
+    gx = torch.nn.functional.pad((grey[..., :, 1:] - grey[..., :, :-1]).abs(), (0, 1, 0, 0))
+    gy = torch.nn.functional.pad((grey[..., 1:, :] - grey[..., :-1, :]).abs(), (0, 0, 0, 1))
+    return torch.exp(-10 * torch.maximum(gx, gy))
+
+
+def prior_loss(depth: torch.Tensor, base_depth: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """Mean relative change of ``depth`` [B, 1, h, w] from the base weights' ``base_depth`` (same
+    shape, no gradient), weighted by :func:`texture_weight` of the reference ``image`` [B, 3, H, W]:
+    where the photometric loss sees no texture, the adapted depth stays near the base depth."""
+    w = texture_weight(image, depth.shape[-2:])
+    rel = (depth.float() - base_depth.float()).abs() / base_depth.float().clamp(min=1e-6)
+    return (w * rel).sum() / w.sum().clamp(min=1e-6)
+
+
 def _term(images, K, T, depth, config: TrainConfig) -> tuple[torch.Tensor, float]:
     err, ok, ref_small = _photometric(images, K, T, depth.float(), config.self_ssim)
     n = int(ok.sum())

@@ -138,6 +138,8 @@ class Trainer:
         self._batches = None
         self._stop = False
         self._last_ckpt = time.monotonic()
+        #: Optional term added to every pass's loss: extra_loss(outputs, batch) -> (loss, parts).
+        self.extra_loss = None
 
     # -- schedule ----------------------------------------------------------------------------------
     @property
@@ -193,6 +195,10 @@ class Trainer:
             out = self.model(batch["images"], batch["K"], batch["cam_from_world"], batch["depth_values"],
                              run=self.network_run)
             loss, parts = batch_loss(out, batch, cfg, stage)
+            if self.extra_loss is not None:
+                extra, extra_parts = self.extra_loss(out, batch)
+                loss = loss + extra
+                parts = {**parts, **extra_parts, "loss": float(loss.detach())}
             if not torch.isfinite(loss):
                 finite = False
                 continue
