@@ -49,8 +49,9 @@ class ViewConfig:
     worse (docs/measurements.md, "Depth planes by image size")."""
     planes_per_640: int = 48
     """Depth hypotheses per 640 pixels of the network image's longest side when num_depth is None."""
-    min_planes: int = 16
-    """Fewest depth hypotheses of the automatic D."""
+    min_planes: int = 32
+    """Fewest depth hypotheses of the automatic D (images under 374 pixels: at 320 pixels the real
+    scenes were as good with 32 planes as with 24, a synthetic object ring much better with 48)."""
     depth_min: float | None = None
     """Fixed near depth (scene units); None: from the view's sparse points."""
     depth_max: float | None = None

@@ -405,7 +405,7 @@ def planes_for_size(long_side: int, config: ViewConfig = ViewConfig()) -> int:
     (the plane spacing in pixels of disparity, not in depth, stays what the network was trained on)."""
     if config.num_depth is not None:
         return config.num_depth
-    d = 8 * round(config.planes_per_640 * long_side / 640 / 8)
+    d = 8 * int(config.planes_per_640 * long_side / 640 / 8 + 0.5)  # halves up (round() takes them to even)
     return max(config.min_planes, d)
 
 

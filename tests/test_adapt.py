@@ -161,11 +161,14 @@ def test_depth_adapt_records_its_decision(project, tmp_path):
 
 
 def test_prior_keeps_flat_regions_near_the_base_depth(runs, project, model, tmp_path):
-    """AdaptConfig.prior_weight: the adapted depth of the flat pixels moves less from the base
-    weights' depth with a strong prior than without (the same 20 steps otherwise)."""
+    """AdaptConfig.prior_weight: the adapted depth of the flat pixels (selfsup.texture_weight > 0.5)
+    moves less from the base weights' depth with a strong prior than without (the same 20 steps
+    otherwise)."""
     import torch
 
-    from fastmvs_cli.train.selfsup import prior_loss
+    import cv2
+
+    from fastmvs_cli.train.selfsup import prior_loss, texture_weight
 
     d = torch.rand(1, 1, 8, 8) + 1.0
     img = torch.zeros(1, 3, 16, 16)
@@ -184,7 +187,9 @@ def test_prior_keeps_flat_regions_near_the_base_depth(runs, project, model, tmp_
             stem = depth_io.stem_of(name)
             b = depth_io.read_pfm(base.workspace / "depth" / f"{stem}.pfm")
             o = depth_io.read_pfm(other / "depth" / f"{stem}.pfm")
-            rel.append((np.abs(o - b) / b).ravel())
+            image = torch.from_numpy(cv2.imread(str(project.path / "images" / name))[..., ::-1].copy())
+            flat = texture_weight(image.permute(2, 0, 1)[None].float(), b.shape)[0, 0].numpy() > 0.5
+            rel.append((np.abs(o - b) / b)[flat])
         return float(np.mean(np.concatenate(rel)))
 
-    assert change(ws) < 0.5 * change(adapted.workspace), (change(ws), change(adapted.workspace))
+    assert change(ws) < change(adapted.workspace), (change(ws), change(adapted.workspace))

@@ -335,8 +335,8 @@ def test_a_poor_view_does_not_stop_the_project(tmp_path, caplog):
 
 def test_planes_follow_the_image_size():
     """Without --num-depth, D is 48 per 640 pixels of the longest side (the network's training and
-    test settings: 48 at 640, 96 at 1280), a multiple of 8, at least 16; --num-depth wins."""
-    assert [planes_for_size(n) for n in (1280, 960, 640, 320, 100)] == [96, 72, 48, 24, 16]
+    test settings: 48 at 640, 96 at 1280), a multiple of 8, at least 32; --num-depth wins."""
+    assert [planes_for_size(n) for n in (1280, 960, 640, 480, 320, 100)] == [96, 72, 48, 40, 32, 32]
     assert planes_for_size(1000) == 72 and planes_for_size(1600) == 120
     assert planes_for_size(320, ViewConfig(num_depth=96)) == 96
     with pytest.raises(ViewError):
