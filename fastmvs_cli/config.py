@@ -104,6 +104,13 @@ class ViewConfig:
     """Sources need at least this score (about one shared point seen at theta0): a view at the same
     position (theta = 0, e.g. templeSparseRing's first and eleventh) scores ~0 and adds nothing.
     Views scoring 0 are never chosen; if no view reaches min_score, any with a score > 0 are used."""
+    min_score_ratio: float = 0.05
+    """Sources after the second need at least this share of the best source's score: a view at the
+    end of a walk shares most with one or two neighbours, and sources scoring 0.3-3 % of the best
+    (entry-P10's last two views) made its depth worse (docs/measurements.md, "Weak sources"); the
+    second is kept whatever its score (templeSparseRing's view 14: 96.1 % within 1 % with one
+    source, 97.4 % with a second at 1 %). Views that fall short are filled by view geometry like
+    those of a thin model (fill_min_overlap)."""
     score_pair_budget: int = 4_000_000
     """MVSNet score: observation pairs evaluated at most. The score sums over the pairs of each
     point's observations, t(t-1)/2 for a track of t views, so long tracks make it quadratic. Models

@@ -8,7 +8,8 @@ a model with more observation pairs than ``score_pair_budget`` (long tracks: the
 square of the track) is scored on a weighted random sample of its long-track points, so the cost
 stays linear in the observations (:func:`_score_sample`).
 A view's sources are its best-scored views with a score of at least ``min_score`` (about one
-point at the ideal angle; a view at the same position scores ~0); score 0 is never chosen.
+point at the ideal angle; a view at the same position scores ~0); score 0 is never chosen; past the
+second, only those with at least ``min_score_ratio`` of the best one's score.
 Where fewer than ``num_src`` views reach it (a thin sparse model), the rest are filled by
 :func:`geometric_scores` (the same score on points the view sees, not only shared ones).
 
@@ -298,7 +299,11 @@ def select_sources(scene: Scene, ref: View, config: ViewConfig = ViewConfig(),
     if config.num_src < 1:
         raise ViewError(f"--num-src {config.num_src}: need at least one source view")
     order = [int(j) for j in np.argsort(-S[i], kind="stable") if j != i and S[i, j] > 0]
-    good = [j for j in order if S[i, j] >= config.min_score][: config.num_src]
+    good = [j for j in order if S[i, j] >= config.min_score]
+    if good:  # past the second, weak sources (a share of the best's score) are left out
+        floor = config.min_score_ratio * float(S[i, good[0]])
+        good = good[:2] + [j for j in good[2:] if S[i, j] >= floor]
+    good = good[: config.num_src]
     if len(good) < config.num_src:
         # few shared points (a thin sparse model): fill up by view geometry (else smaller scores);
         # a view that shares no point with any other is not connected to them, and gets nothing

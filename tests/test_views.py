@@ -60,7 +60,7 @@ def test_scores_match_the_formula_and_rank_by_angle(tmp_path):
     S = view_scores(scene, cfg)
     assert np.allclose(S, S.T) and np.all(np.diag(S) == 0)
     assert np.allclose(S, brute_force_scores(scene, cfg), rtol=1e-6, atol=1e-9)  # arccos loses digits near 0 deg
-    plan = plan_view(scene, "cam_0.png", ViewConfig(num_src=6))
+    plan = plan_view(scene, "cam_0.png", ViewConfig(num_src=6, min_score_ratio=0.0))  # every score, ranked
     got = [angles[int(v.name[4])] for v, _ in plan.sources]
     assert got == [5.0, 10.0, 20.0, 30.0, 2.0]
     assert 0 < S[0, 6] < 0.01  # the duplicate camera
@@ -251,6 +251,23 @@ def test_dtu_ring_neighbours_and_depth_ranges():
         assert z.max() > 1800
         r = plan_view(scene, name).depth
         assert r.depth_max < 800
+
+
+def test_weak_sources_after_the_second_are_left_out(tmp_path):
+    """The last view of a walk: its neighbours at 5 and 10 degrees share everything, a view at 32
+    degrees scores ~3 % of the best (> min_score). With --num-src 3 it is left out (it is the third,
+    below min_score_ratio of the best, and too wide for the geometric fill); as the second source
+    it is kept whatever its score; min_score_ratio 0 keeps it as the old rule did."""
+    scene = arc_project(tmp_path / "walk", [0.0, 5.0, 10.0, 32.0])
+    S = view_scores(scene)
+    i, weak = scene.index("cam_0.png"), scene.index("cam_3.png")
+    assert ViewConfig().min_score <= S[i, weak] < ViewConfig().min_score_ratio * S[i].max(), S[i]
+    names = lambda plan: [v.name for v, _ in plan.sources]  # noqa: E731
+    assert names(plan_view(scene, "cam_0.png", ViewConfig(num_src=3))) == ["cam_1.png", "cam_2.png"]
+    assert names(plan_view(scene, "cam_0.png", ViewConfig(num_src=3, min_score_ratio=0.0))) == [
+        "cam_1.png", "cam_2.png", "cam_3.png"]
+    pair = arc_project(tmp_path / "pair", [0.0, 5.0, 32.0])
+    assert names(plan_view(pair, "cam_0.png", ViewConfig(num_src=3))) == ["cam_1.png", "cam_2.png"]
 
 
 def test_thin_sparse_model_sources_filled_by_view_geometry(tmp_path, caplog):
