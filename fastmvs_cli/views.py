@@ -588,8 +588,9 @@ def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources
     short = [p for p in plans if len(p.sources) < config.num_src]
     if short and config.num_src > 0:
         log.warning("%d of %d views have fewer than --num-src %d source views (e.g. %s: %d): no further view "
-                    "sees them at a triangulation angle of %g-%g degrees", len(short), len(plans), config.num_src,
-                    short[0].ref.name, len(short[0].sources), *config.fill_angles)
+                    "scores %g %% of their best source or sees them at a triangulation angle of %g-%g degrees",
+                    len(short), len(plans), config.num_src, short[0].ref.name, len(short[0].sources),
+                    100 * config.min_score_ratio, *config.fill_angles)
     return plans
 
 
