@@ -2,13 +2,15 @@
 ground truth of a synthetic scene with flat materials, split by pixel texture, for the base
 weights and for adaptations with each prior weight (AdaptConfig.prior_weight).
 
-    python bench/bench_adapt_drift.py --out runs/drift --priors 0 1 4 [--steps 80] [--seed 5]
+    python bench/bench_adapt_drift.py --out runs/drift --priors 0 1 4 [--smooth 0 0.2] [--steps 80] [--seed 5]
 
 Scene: make_scene(kind="object", 10 views 320x256, ``untextured_fraction`` 0.6, --seed). Pixels of
 each depth map (half resolution) are "untextured" where the 7x7 standard deviation of the grey
 reference image is below 3 levels, else "textured"; only pixels with GT depth count. Reported per
 class: share within 1 % of the GT depth and the median relative error; and the held-out loss the
 adaptation ended with. Each run adapts for exactly --steps steps (no time budget, patience off).
+--smooth: more runs without a prior, with TrainConfig.self_smooth (the edge-aware smoothness
+weight, default 0.05) set to each value instead.
 """
 
 from __future__ import annotations
@@ -61,6 +63,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, default=Path("runs/drift"))
     ap.add_argument("--priors", type=float, nargs="+", default=[0.0, 1.0, 4.0])
+    ap.add_argument("--smooth", type=float, nargs="*", default=[])
     ap.add_argument("--steps", type=int, default=80)
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--weights", default=None)
@@ -77,18 +80,27 @@ def main() -> None:
     compute_depth_maps(scene, model, ws)
     rows["base"] = score(scene, project, ws / "depth")
     print("base", json.dumps(rows["base"]), flush=True)
-    for prior in a.priors:
-        ws = a.out / f"prior_{prior:g}"
+    import fastmvs_cli.adapt as adapt_module
+
+    recipe = adapt_module.train_config
+    runs = [(f"prior {p:g}", f"prior_{p:g}", p, None) for p in a.priors]
+    runs += [(f"smooth {w:g}", f"smooth_{w:g}", 0.0, w) for w in a.smooth]
+    for label, folder, prior, smooth in runs:
+        ws = a.out / folder
         scene = load_scene(project, workspace=ws, config=SceneConfig(max_size=320))
         cfg = replace(AdaptConfig(), minutes=60.0, max_steps=a.steps, patience=10**6, min_gain=0.0,
                       prior_weight=prior)
+        # the smoothness weight is TrainConfig's (not an AdaptConfig field): set it in the recipe
+        adapt_module.train_config = (recipe if smooth is None else
+                                     lambda *args, _w=smooth, **kw: replace(recipe(*args, **kw), self_smooth=_w))
         res = adapt_model(scene, model, ws, config=cfg)
+        adapt_module.train_config = recipe
         compute_depth_maps(scene, res.estimator, ws)
         held = res.record.get("held_out", {})
-        rows[f"prior {prior:g}"] = {**score(scene, project, ws / "depth"), "adapted": res.adapted,
-                                    "held_out": [held.get("base"), held.get("best")], "steps": res.record.get("steps"),
-                                    "seconds": res.record.get("seconds")}
-        print(f"prior {prior:g}", json.dumps(rows[f"prior {prior:g}"]), flush=True)
+        rows[label] = {**score(scene, project, ws / "depth"), "adapted": res.adapted,
+                       "held_out": [held.get("base"), held.get("best")], "steps": res.record.get("steps"),
+                       "seconds": res.record.get("seconds")}
+        print(label, json.dumps(rows[label]), flush=True)
     (a.out / "drift.json").write_text(json.dumps(rows, indent=1))
 
 
