@@ -61,13 +61,10 @@ def lean_view(view):
     return dataclasses.replace(view, point3D_ids=np.zeros(0, np.int64), keypoints_uv=np.zeros((0, 2)))
 
 
-def lean_plan(plan, views: dict):
-    """``plan`` with lean views (``views``: image id -> lean view, filled as needed)."""
-    def lean(v):
-        if v.image_id not in views:
-            views[v.image_id] = lean_view(v)
-        return views[v.image_id]
-    return dataclasses.replace(plan, ref=lean(plan.ref), sources=[(lean(v), s) for v, s in plan.sources])
+def lean_plan(plan):
+    """``plan`` with lean views, made afresh for each group sent (not kept on the driver: a cache of
+    them grew with the views)."""
+    return dataclasses.replace(plan, ref=lean_view(plan.ref), sources=[(lean_view(v), s) for v, s in plan.sources])
 
 
 def lean_scene(scene):
@@ -215,7 +212,6 @@ def compute_depth_maps(scene, plans: list, estimator, workspace: Path, device, c
     if not todo:
         return run
     todo = feature_cache_order(todo, config.feature_cache)
-    settings = {p.ref.name: made_with(p, estimator, scene.config.pad) for p in todo}
     gpus = use_gpus(str(device))
     if str(device).startswith("cuda") and not gpus:
         raise RayError(f"--device {device}: the Ray cluster has no GPU; use --device auto or cpu, or add GPU nodes")
@@ -229,7 +225,7 @@ def compute_depth_maps(scene, plans: list, estimator, workspace: Path, device, c
     actors = [worker.remote("cuda" if gpus else "cpu", threads, config.feature_cache)
               for _ in range(n_actors)]
     run.actors = n_actors
-    views: dict = {}
+    by_name = {p.ref.name: p for p in todo}  # the driver's own plans: nothing per view is kept from the results
     groups = (todo[i:i + ray_config.group_views] for i in range(0, len(todo), ray_config.group_views))
     ship = ray_config.images == "ship"
     cache = PoolCache()
@@ -243,7 +239,7 @@ def compute_depth_maps(scene, plans: list, estimator, workspace: Path, device, c
             ids = {v.image_id: v for p in group for v in p.views}
             files = {i: Path(v.path).read_bytes() for i, v in ids.items()}
             run.image_bytes += sum(len(b) for b in files.values())
-        lean = [lean_plan(p, views) for p in group]
+        lean = [lean_plan(p) for p in group]
         pool.submit(lambda a, g: a.run.remote(shared, *g), (lean, files, config.save_stages))
         return True
 
@@ -261,8 +257,10 @@ def compute_depth_maps(scene, plans: list, estimator, workspace: Path, device, c
             run.seconds["actors"] = run.seconds.get("actors", 0.0) + res["seconds"]
             for plan, maps, png in res["views"]:
                 run.result_bytes += sum(m.nbytes for m in maps.values()) + len(png)
-                write_view_outputs(out_dir, plan, maps, config.save_stages, settings[plan.ref.name], preview=png)
-                run.computed.append(plan)
+                mine = by_name[plan.ref.name]  # written with the actor's plan (a second pass narrows its range), as locally
+                write_view_outputs(out_dir, plan, maps, config.save_stages, made_with(mine, estimator, scene.config.pad),
+                                   preview=png)
+                run.computed.append(mine)
                 done += 1
                 rate = done / max(time.perf_counter() - t0, 1e-9)
                 tell("depth", done, len(todo), f"{plan.ref.name}  {rate:.2f} views/s on {n_actors} actors")
