@@ -93,8 +93,10 @@ def main() -> None:
         # the smoothness weight is TrainConfig's (not an AdaptConfig field): set it in the recipe
         adapt_module.train_config = (recipe if smooth is None else
                                      lambda *args, _w=smooth, **kw: replace(recipe(*args, **kw), self_smooth=_w))
-        res = adapt_model(scene, model, ws, config=cfg)
-        adapt_module.train_config = recipe
+        try:
+            res = adapt_model(scene, model, ws, config=cfg)
+        finally:
+            adapt_module.train_config = recipe
         compute_depth_maps(scene, res.estimator, ws)
         held = res.record.get("held_out", {})
         rows[label] = {**score(scene, project, ws / "depth"), "adapted": res.adapted,

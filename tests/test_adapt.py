@@ -166,8 +166,7 @@ def test_prior_keeps_flat_regions_near_the_base_depth(runs, project, model, tmp_
     otherwise)."""
     import torch
 
-    import cv2
-
+    from fastmvs_cli.images import imread
     from fastmvs_cli.train.selfsup import prior_loss, texture_weight
 
     d = torch.rand(1, 1, 8, 8) + 1.0
@@ -181,15 +180,17 @@ def test_prior_keeps_flat_regions_near_the_base_depth(runs, project, model, tmp_
     assert res.adapted, res.message
     fm.compute_depth_maps(scene, res.estimator, ws, view_config=VIEWS)
 
+    stems = [depth_io.stem_of(name) for name in project.names]
+    base_depth = [depth_io.read_pfm(base.workspace / "depth" / f"{stem}.pfm") for stem in stems]
+    flat = []  # per view: [h, w] bool, the flat pixels at the depth's size
+    for name, b in zip(project.names, base_depth):
+        image = torch.from_numpy(imread(project.path / "images" / name)[..., ::-1].copy())
+        flat.append(texture_weight(image.permute(2, 0, 1)[None].float(), b.shape)[0, 0].numpy() > 0.5)
+
     def change(other: Path) -> float:
-        rel = []
-        for name in project.names:
-            stem = depth_io.stem_of(name)
-            b = depth_io.read_pfm(base.workspace / "depth" / f"{stem}.pfm")
-            o = depth_io.read_pfm(other / "depth" / f"{stem}.pfm")
-            image = torch.from_numpy(cv2.imread(str(project.path / "images" / name))[..., ::-1].copy())
-            flat = texture_weight(image.permute(2, 0, 1)[None].float(), b.shape)[0, 0].numpy() > 0.5
-            rel.append((np.abs(o - b) / b)[flat])
+        rel = [(np.abs(depth_io.read_pfm(other / "depth" / f"{stem}.pfm") - b) / b)[f]
+               for stem, b, f in zip(stems, base_depth, flat)]
         return float(np.mean(np.concatenate(rel)))
 
-    assert change(ws) < change(adapted.workspace), (change(ws), change(adapted.workspace))
+    with_prior, without = change(ws), change(adapted.workspace)
+    assert with_prior < without, (with_prior, without)
