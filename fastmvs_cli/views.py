@@ -11,7 +11,10 @@ A view's sources are its best-scored views with a score of at least ``min_score`
 point at the ideal angle; a view at the same position scores ~0); score 0 is never chosen; past the
 second, only those with at least ``min_score_ratio`` of the best one's score.
 Where fewer than ``num_src`` views reach it (a thin sparse model), the rest are filled by
-:func:`geometric_scores` (the same score on points the view sees, not only shared ones).
+:func:`geometric_scores` (the same score on points the view sees, not only shared ones). A view
+left out by ``min_score_ratio`` can come back there: the fill takes it when it sees the reference's
+surface within ``fill_angles`` (its score was low for lack of shared points, not of geometry);
+views that are weak by both, as entry-P10's last views' far sources, stay out.
 
 Depth range (the rule, with defaults from :class:`~fastmvs_cli.config.ViewConfig`):
 1. z of the sparse points the view observes (z > 0), sorted.

@@ -270,6 +270,32 @@ def test_weak_sources_after_the_second_are_left_out(tmp_path):
     assert names(plan_view(pair, "cam_0.png", ViewConfig(num_src=3))) == ["cam_1.png", "cam_2.png"]
 
 
+def test_a_source_weak_only_for_lack_of_shared_points_comes_back_by_view_geometry(tmp_path, caplog):
+    """The weak-source rule judges scores; the geometric fill judges what the views see. A view at
+    20 degrees that keeps only 4 of its observations (a thin model there) scores under
+    min_score_ratio of the best and is left out by the score rule, but it sees the reference's
+    surface at a good angle, so the fill (which runs where sources are short) brings it back,
+    and says so. Entry-P10's weak sources, by contrast, fail the fill's own test as well."""
+    import pycolmap
+
+    arc_project(tmp_path, [0.0, 5.0, 10.0, 20.0])
+    model = tmp_path / "sparse" / "0"
+    rec = pycolmap.Reconstruction(str(model))
+    img = next(im for im in rec.images.values() if im.name == "cam_3.png")
+    seen = [k for k, p in enumerate(img.points2D) if p.has_point3D()]
+    for k in seen[4:]:
+        rec.delete_observation(img.image_id, k)
+    rec.write_binary(str(model))
+    scene = load_scene(tmp_path)
+    S = view_scores(scene)
+    i, thin = scene.index("cam_0.png"), scene.index("cam_3.png")
+    assert ViewConfig().min_score <= S[i, thin] < ViewConfig().min_score_ratio * S[i].max(), S[i]
+    with caplog.at_level(logging.INFO, logger="fastmvs"):
+        plan = plan_view(scene, "cam_0.png", ViewConfig(num_src=3))
+    assert [v.name for v, _ in plan.sources] == ["cam_1.png", "cam_2.png", "cam_3.png"]
+    assert "1 more by view geometry (cam_3.png)" in caplog.text
+
+
 def test_thin_sparse_model_sources_filled_by_view_geometry(tmp_path, caplog):
     """A 16-view ring (10 degree steps) whose sparse model is thin (2 points sampled per view, 30 in all): the
     shared-point score alone gives some views fewer than --num-src sources; view geometry fills them
