@@ -141,6 +141,17 @@ def sphere_points(n: int, radius: float = 1.0, seed: int = 0) -> np.ndarray:
     return p * radius * rng.uniform(0.3, 1.0, size=(n, 1))
 
 
+def keep_observations(model_dir: Path, image_name: str, keep: int) -> pycolmap.Reconstruction:
+    """Delete all but the first ``keep`` observations of one image of a written model (a thin
+    model there) and write it back. -> the model."""
+    rec = pycolmap.Reconstruction(str(model_dir))
+    im = next(i for i in rec.images.values() if i.name == image_name)
+    for idx in im.get_observation_point2D_idxs()[keep:]:
+        rec.delete_observation(im.image_id, int(idx))
+    rec.write_binary(str(model_dir))
+    return rec
+
+
 def ring_project(root: Path, n_views: int = 8, n_points: int = 400, camera: CameraSpec | None = None,
                  names: list[str] | None = None, ids: list[int] | None = None, **kw) -> pycolmap.Reconstruction:
     """The standard test project: n_views cameras on a ring of radius 4 around a ball of points."""

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from colmap_builder import CameraSpec, ImageSpec, look_at, ring_poses, ring_project, sphere_points, write_project
+from colmap_builder import CameraSpec, ImageSpec, keep_observations, look_at, ring_poses, ring_project, sphere_points, write_project
 from fastmvs_cli.config import ViewConfig
 from fastmvs_cli.errors import ViewError
 from fastmvs_cli.scene import load_scene
@@ -182,15 +182,7 @@ def test_far_background_points_do_not_stretch_the_range(tmp_path):
 def test_few_points_take_the_range_from_neighbours(tmp_path, caplog):
     cam = CameraSpec("PINHOLE", 320, 240, [300, 300, 160, 120])
     ring_project(tmp_path, n_views=8, camera=cam)
-    import pycolmap
-
-    rec = pycolmap.Reconstruction(str(tmp_path / "sparse" / "0"))
-    # strip all but 4 observations of one image
-    im = rec.images[3]
-    obs = im.get_observation_point2D_idxs()
-    for idx in obs[4:]:
-        rec.delete_observation(3, idx)
-    rec.write_binary(str(tmp_path / "sparse" / "0"))
+    keep_observations(tmp_path / "sparse" / "0", "view_02.png", 4)  # image_id 3
     scene = load_scene(tmp_path)
     v = scene.view(3)
     assert len(v.point3D_ids) == 4
@@ -276,16 +268,8 @@ def test_a_source_weak_only_for_lack_of_shared_points_comes_back_by_view_geometr
     min_score_ratio of the best and is left out by the score rule, but it sees the reference's
     surface at a good angle, so the fill (which runs where sources are short) brings it back,
     and says so. Entry-P10's weak sources, by contrast, fail the fill's own test as well."""
-    import pycolmap
-
     arc_project(tmp_path, [0.0, 5.0, 10.0, 20.0])
-    model = tmp_path / "sparse" / "0"
-    rec = pycolmap.Reconstruction(str(model))
-    img = next(im for im in rec.images.values() if im.name == "cam_3.png")
-    seen = [k for k, p in enumerate(img.points2D) if p.has_point3D()]
-    for k in seen[4:]:
-        rec.delete_observation(img.image_id, k)
-    rec.write_binary(str(model))
+    keep_observations(tmp_path / "sparse" / "0", "cam_3.png", 4)
     scene = load_scene(tmp_path)
     S = view_scores(scene)
     i, thin = scene.index("cam_0.png"), scene.index("cam_3.png")
@@ -328,8 +312,6 @@ def poor_view_project(root: Path) -> dict[str, int]:
     """A ring of 8 around a ball of points plus three poor views (issue 16.6): ``sky.png`` looks away
     from everything (0 points), ``three.png`` looks at the ball but keeps only 3 of its observations,
     ``edge.png`` (narrow lens) sees 2 points at the ball's edge and nothing else. -> name: points seen."""
-    import pycolmap
-
     pts = sphere_points(400)
     poses = ring_poses(8)
     narrow = CameraSpec("PINHOLE", 320, 240, [4000.0, 4000.0, 160.0, 120.0])
@@ -347,11 +329,7 @@ def poor_view_project(root: Path) -> dict[str, int]:
     imgs = [ImageSpec(f"r{k}.png", 0, poses[k]) for k in range(8)] + [
         ImageSpec("sky.png", 0, sky), ImageSpec("three.png", 0, ring_poses(16)[3]), ImageSpec("edge.png", 1, edge)]
     write_project(root, [CameraSpec(), narrow], imgs, pts)
-    rec = pycolmap.Reconstruction(str(root / "sparse" / "0"))
-    im = next(i for i in rec.images.values() if i.name == "three.png")
-    for idx in im.get_observation_point2D_idxs()[3:]:
-        rec.delete_observation(im.image_id, int(idx))
-    rec.write_binary(str(root / "sparse" / "0"))
+    rec = keep_observations(root / "sparse" / "0", "three.png", 3)
     return {i.name: int(i.num_points3D) for i in rec.images.values()}
 
 
