@@ -11,7 +11,9 @@ ranges); each view's refined depth is scored against the sparse points it observ
 synthetic scenes, against the exact GT depth (share of pixels within 1 %, where the GT lies in the
 view's first range). Synthetic scenes: ``room`` (make_scene kind room, its ranges as they come) and
 ``object_far`` (an object ring whose far ends are stretched 3x, as far background points do);
-``NAME@farF``: any scene with the far ends stretched F times (``object@farF``: the object_far scene).
+``NAME@farF``: any scene with the far ends stretched F times (``object@farF``: the object_far scene);
+``backdrop_a`` / ``backdrop_b``: object rings seen from 5-15 degrees up with a textured wall and floor
+4 camera distances out behind them (SyntheticConfig.backdrop), ranges about 4-25 as they come.
 Methods: ``linear`` (even planes), ``inverse`` (planes even in 1/d), ``second`` (linear, then a
 second pass over the narrowed range, ViewConfig.second_pass_*), ``inverse_second``; a suffix ``_xK``
 (``linear_x2``) takes K times the planes over the same range. ``--views
@@ -52,8 +54,11 @@ def synthetic(root: Path, name: str) -> Path:
 
     path = root / name
     if not (path / "gt" / "scene.json").is_file():
-        kind, seed = {"room": ("room", 9_100_001), "object_far": ("object", 9_100_002)}[name]
-        make_scene(path, kind=kind, num_views=8, size=(640, 512), seed=seed, dense_points=False)
+        backdrop = {"backdrop": 4.0, "elevation_deg": (5.0, 15.0)}  # a far wall behind the object, seen low
+        kind, seed, opts = {"room": ("room", 9_100_001, {}), "object_far": ("object", 9_100_002, {}),
+                            "backdrop_a": ("object", 9_100_002, backdrop),
+                            "backdrop_b": ("object", 9_100_003, backdrop)}[name]
+        make_scene(path, kind=kind, num_views=8, size=(640, 512), seed=seed, dense_points=False, **opts)
     return path
 
 

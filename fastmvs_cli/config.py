@@ -84,6 +84,10 @@ class ViewConfig:
     stretched by far background and not narrow ones (docs/measurements.md, "Wide depth ranges (issue 16.2)")."""
     inverse_ratio: float = 4.0
     """'auto' sampling: a view's range is sampled in inverse depth when far/near reaches this."""
+    inverse_end_margin: float = 0.1
+    """A range sampled in inverse depth reaches at least this share of its inverse-depth span
+    beyond the sparse points' percentiles at each end (about 5 of 48 planes; the margins above give
+    a far wall less than one): a surface on the volume's last planes gets no depth. 0: off."""
     second_pass_ratio: float | None = None
     """Second pass for wide ranges: views whose far/near is at least this are run twice, the second
     time over the range narrowed to their confident first-pass depths (see the second_pass_*

@@ -25,6 +25,10 @@ Depth range (the rule, with defaults from :class:`~fastmvs_cli.config.ViewConfig
 3. ``depth_min = P(percentile_low) * margin_low`` and ``depth_max = P(percentile_high) *
    margin_high`` of what is left (COLMAP: 1st/99th percentile x 0.75 / x 1.25; we use 1/99 and
    0.9 / 1.1, which brackets DTU's objects like DTU's usual 425-935 mm).
+   A range sampled in inverse depth ('auto' where far/near >= ``inverse_ratio``) keeps at least
+   ``inverse_end_margin`` of its inverse-depth span beyond each end: x 1.1 on a far wall at 7x the
+   nearest depth is under one plane of the 48, and the network finds no surface on the last planes
+   of its volume (a rendered far backdrop: 4 % of the wall within 1 %, 34 % with the margin).
 4. Views observing fewer than ``min_points`` points take the rule over the points of their best
    neighbours (or, failing that, all points) that project into their image, with a warning; where
    fewer than 3 reach their image (a view of the sky), the span of their sources' ranges; with no
@@ -378,8 +382,14 @@ def trim_tails(z: np.ndarray, config: ViewConfig = ViewConfig()) -> np.ndarray:
 def robust_range(z: np.ndarray, config: ViewConfig = ViewConfig()) -> tuple[float, float]:
     """(near, far) of a view from the depths of its sparse points (the module's rule, steps 2-3)."""
     kept = trim_tails(z, config)
-    lo, hi = np.percentile(kept, [config.percentile_low, config.percentile_high])
-    return float(lo) * config.margin_low, float(hi) * config.margin_high
+    lo, hi = (float(x) for x in np.percentile(kept, [config.percentile_low, config.percentile_high]))
+    near, far = lo * config.margin_low, hi * config.margin_high
+    if hi > lo and config.inverse_end_margin > 0 and sampling_for(near, far, config) == "inverse":
+        a, b = 1.0 / lo, 1.0 / hi  # inverse depths of the nearest and farthest points
+        room = config.inverse_end_margin * (a - b)
+        # the far end at most 20x the farthest points: beyond that the planes are all at "infinity"
+        near, far = min(near, 1.0 / (a + room)), max(far, 1.0 / max(b - room, b / 20.0))
+    return near, far
 
 
 def _neighbour_depths(scene: Scene, view: View, config: ViewConfig) -> np.ndarray:
@@ -428,6 +438,8 @@ def _check_depth_options(config: ViewConfig) -> None:
         raise ViewError(f"--depth-sampling {config.depth_sampling}: must be one of {', '.join(DEPTH_SAMPLINGS)}")
     if not config.inverse_ratio > 1:
         raise ViewError(f"inverse_ratio {config.inverse_ratio:g}: must be above 1 (far/near of a wide range)")
+    if not 0 <= config.inverse_end_margin < 1:
+        raise ViewError(f"inverse_end_margin {config.inverse_end_margin:g}: must be in 0 .. 1 (share of the inverse-depth span)")
     if config.second_pass_ratio is not None and not config.second_pass_ratio >= 1:
         raise ViewError(f"--second-pass {config.second_pass_ratio:g}: must be a far/near ratio of at least 1")
     if D is not None and (D < 8 or D % 8):

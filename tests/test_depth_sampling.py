@@ -4,6 +4,7 @@ uneven planes, the second pass over a narrowed range, and what made_with records
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ import torch
 from fastmvs_cli.config import SceneConfig, ViewConfig
 from fastmvs_cli.errors import ViewError
 from fastmvs_cli.network.propagation import soft_argmax, two_bin_confidence
-from fastmvs_cli.views import DepthRange, depth_range, narrowed_range, plan_view, sampling_for
+from fastmvs_cli.views import DepthRange, depth_range, narrowed_range, plan_view, robust_range, sampling_for
 from shared_data import any_weights
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -76,6 +77,57 @@ def test_two_bin_confidence_finds_the_bins_of_uneven_planes(synthetic_scene):
     lin = DepthRange(r.depth_min, (r.depth_max - r.depth_min) / 47, 48, r.depth_max).values()
     conf_lin = two_bin_confidence(_hat_volume(gt, lin), torch.from_numpy(gt)[None, None], torch.from_numpy(lin)[None])
     assert torch.all(conf_lin > 1 - 1e-6)
+
+
+def test_inverse_ranges_keep_planes_beyond_a_far_wall():
+    """An object at 4-6 and a far wall at 24-25 (a fifth of the points): the range is sampled in
+    inverse depth and its far end leaves several of the 48 planes beyond the wall
+    (inverse_end_margin); x margin_high alone left under one, where the network finds no surface.
+    Narrow ranges sampled linearly are not changed by the option."""
+    rng = np.random.default_rng(0)
+    z = np.concatenate([rng.uniform(4.0, 6.0, 800), rng.uniform(24.0, 25.0, 200)])
+    cfg = ViewConfig()
+
+    def planes_beyond(config):
+        near, far = robust_range(z, config)
+        r = DepthRange(near, (far - near) / 47, 48, far, sampling=sampling_for(near, far, config))
+        return r.sampling, int((r.values() > np.percentile(z, cfg.percentile_high)).sum()), near
+
+    sampling, beyond, near = planes_beyond(cfg)
+    assert sampling == "inverse" and beyond >= 4
+    assert near == pytest.approx(np.percentile(z, 1) * cfg.margin_low)  # the near end had room already
+    assert planes_beyond(replace(cfg, inverse_end_margin=0.0))[1] <= 1
+    narrow = rng.uniform(4.0, 7.0, 500)
+    assert robust_range(narrow, cfg) == robust_range(narrow, replace(cfg, inverse_end_margin=0.0))
+    with pytest.raises(ViewError, match="inverse_end_margin"):
+        depth_range(None, None, replace(cfg, inverse_end_margin=-0.1))
+
+
+def test_fastmvs_depth_finds_a_far_wall_in_an_inverse_range(tmp_path):
+    """The installed CLI on a rendered object with a textured wall 4 camera distances behind it
+    (5 views, 320x256): view 000002's sparse points span 3.4-25, so its planes are even in inverse
+    depth and its range reaches past the wall; the network finds the wall. Measured: 27 % of the
+    wall's pixels within 5 % of the exact depth (ours), 0 % with the far end at x 1.1
+    (inverse_end_margin 0), where the wall sat on the volume's last plane."""
+    from fastmvs_cli.depth_io import read_pfm
+    from fastmvs_cli.synthetic import make_scene
+    from test_bad_inputs import fastmvs
+
+    proj, ws = tmp_path / "proj", tmp_path / "ws"
+    make_scene(proj, kind="object", num_views=5, size=(320, 256), seed=9_100_003, dense_points=False,
+               backdrop=4.0, elevation_deg=(5.0, 15.0), texture_size=256)
+    res = fastmvs("depth", proj, "--view", "000002.png", "-o", ws, "--max-size", "320", "--device", "cpu",
+                  "--weights", any_weights(), timeout=300)
+    assert res.returncode == 0, (res.stdout[-2000:], res.stderr[-2000:])
+    made = json.loads((ws / "depth" / "000002.made_with.json").read_text())
+    assert made["sampling"] == "inverse", made
+    pred = read_pfm(ws / "depth" / "000002.pfm")  # [128, 160]: half the network's 320x256
+    gt = read_pfm(proj / "gt" / "depth" / "000002.pfm")[1::2, 1::2]
+    wall, obj = gt >= 12.0, (gt > 0) & (gt < 12.0)
+    assert wall.mean() > 0.15  # the wall is a good part of the picture
+    rel = np.abs(pred - gt) / np.maximum(gt, 1e-6)
+    assert np.mean(rel[wall] < 0.05) > 0.12, np.median(rel[wall])
+    assert np.median(rel[obj]) < 0.04  # and the object in front is not lost to it
 
 
 def test_narrowed_range_brackets_the_confident_depths():

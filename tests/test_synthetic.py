@@ -151,6 +151,24 @@ def test_deterministic_and_options(tmp_path):
         make_scene(tmp_path / "e", kind="moon", **kw)
 
 
+def test_backdrop_adds_a_far_wall_behind_the_same_scene(tmp_path):
+    """backdrop=4: a wall and floor 4 camera distances out fill what was background colour, the scene
+    in front stays that of the seed (same depth where it was hit), and the sparse model reaches the
+    wall: the far background of a hand-held capture, with exact depth."""
+    kw = dict(num_views=3, size=(160, 128), texture_size=64, dense_points=False, seed=5, elevation_deg=(5.0, 15.0))
+    plain = make_scene(tmp_path / "plain", **kw)
+    far = make_scene(tmp_path / "far", backdrop=4.0, **kw)
+    d0, d1 = plain.depth(plain.names[0]), far.depth(far.names[0])
+    assert (d0 == 0).mean() > 0.1 and (d1 > 0).mean() > 0.99  # the wall fills the picture's background
+    assert np.allclose(d1[d0 > 0], d0[d0 > 0], rtol=1e-6)
+    assert np.median(d1[d0 == 0]) > 3.0 * np.median(d0[d0 > 0])
+    rec = pycolmap.Reconstruction(str(far.sparse_dir))
+    img = rec.image(1)
+    T = img.cam_from_world().matrix()  # [3, 4] world -> camera
+    z = [T[2, :3] @ rec.point3D(p.point3D_id).xyz + T[2, 3] for p in img.points2D if p.has_point3D()]
+    assert max(z) / min(z) > 4 and np.mean(np.array(z) > 12) > 0.05
+
+
 @pytest.mark.parametrize("kind", ["facade", "room"])
 def test_other_kinds(tmp_path, kind):
     s = make_scene(tmp_path / kind, kind=kind, num_views=4, size=(160, 128), texture_size=128, dense_points=False)

@@ -84,6 +84,14 @@ class SyntheticConfig:
     colonnade_fraction: float = 0.0
     """Object scenes: chance that an object is a temple-like colonnade (stepped base, fluted columns,
     roof) instead of a blob, box, cylinder, ..."""
+    backdrop: float = 0.0
+    """Object scenes: a textured wall round the scene at this many times the camera distance from the
+    centre, on a textured floor out to it: the far background of a hand-held capture (issue 16.2),
+    whose views span far/near of about 4-8 at 4; 0: none (beyond the table is the background colour)."""
+    elevation_deg: tuple[float, float] | None = None
+    """Object scenes: range of the camera elevations (degrees above the horizon of the target);
+    None: the view layout's own (rings 22-48, hemisphere 15-70). Low elevations (5-15) look past the
+    object at the backdrop."""
 
 
 __all__ = ["SyntheticConfig"]

@@ -177,6 +177,18 @@ def cylinder(radius: float, height: float, material: int, tile: float, n_seg: in
     return merge([side] + caps)
 
 
+def wall_ring(radius: float, height: float, material: int, tile: float, n_seg: int = 256) -> Mesh:
+    """The inside of an upright open cylinder (no caps), base at z = 0: a wall round the scene, its
+    normals pointing in (towards the axis)."""
+    phi = np.linspace(0.0, 2 * np.pi, n_seg + 1)
+    ph, zz = np.meshgrid(phi, np.array([height, 0.0]), indexing="xy")  # rows top, bottom: du x dv points in
+    d = np.stack([np.cos(ph), np.sin(ph), np.zeros_like(ph)], -1)
+    pts = d * radius + np.stack([np.zeros_like(zz), np.zeros_like(zz), zz], -1)
+    pts[:, -1] = pts[:, 0]
+    uv = np.stack([ph * radius, zz], -1) / tile
+    return grid_surface(pts, uv, material, 1.0 / tile, normals=-d)
+
+
 def column(radius: float, height: float, material: int, tile: float, flutes: int = 0, flute_depth: float = 0.0,
            n_seg: int = 192, n_rows: int = 2) -> Mesh:
     """Upright column, base at z = 0, with caps: a cylinder whose radius is cut by ``flutes`` grooves

@@ -109,13 +109,28 @@ def _object(rng, cam_rng, mats: _Materials, num_views: int, cfg: SyntheticConfig
         part = part.transformed(M.rotation_z(rng.uniform(0, 2 * np.pi)), np.array([xy[0], xy[1], -zmin - 0.02 * size]))
         tops.append(part.vertices[:, 2].max())
         parts.append(part)
-    mesh = M.merge(parts)
     dist = cfg.distance if cfg.distance is not None else 5.0
+    if cfg.backdrop > 0:  # drawn after everything else, so the scene in front stays that of the seed
+        parts += _backdrop(rng, mats, cfg.backdrop * dist, floor_z=-0.2 if cfg.table else -0.01)
+    mesh = M.merge(parts)
     target = np.array([0.0, 0.0, 0.45 * tops[0]])
     pos_fn = hemisphere_positions if cfg.hemisphere else ring_positions
-    centres = pos_fn(num_views, dist, cfg.view_step_deg, cam_rng) + target
+    elev = {} if cfg.elevation_deg is None else {"elevations_deg": tuple(cfg.elevation_deg)}
+    centres = pos_fn(num_views, dist, cfg.view_step_deg, cam_rng, **elev) + target
     poses = np.stack([look_at(c, target + cam_rng.normal(scale=0.05, size=3), cam_rng.uniform(-2, 2)) for c in centres])
     return mesh, poses
+
+
+def _backdrop(rng, mats: _Materials, radius: float, floor_z: float) -> list[M.Mesh]:
+    """A textured wall of ``radius`` round the origin (0.3 x radius high) standing on a textured floor
+    at ``floor_z`` that reaches it. Textures tile about every 0.15-0.3 radius, so at that distance they
+    are as fine in the image as the table's are near."""
+    floor, wall = mats.new(), mats.new()
+    parts = [M.quad(np.array([-radius, -radius, floor_z]), np.array([2 * radius, 0.0, 0.0]),
+                    np.array([0.0, 2 * radius, 0.0]), floor, radius * rng.uniform(0.1, 0.2))]
+    parts.append(M.wall_ring(radius, 0.3 * radius, wall, radius * rng.uniform(0.15, 0.3)).transformed(
+        np.eye(3), np.array([0.0, 0.0, floor_z])))
+    return parts
 
 
 def _random_object(rng, mats: _Materials, size: float, cfg: SyntheticConfig) -> M.Mesh:
