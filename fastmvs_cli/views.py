@@ -28,7 +28,7 @@ Depth range (the rule, with defaults from :class:`~fastmvs_cli.config.ViewConfig
    A range sampled in inverse depth ('auto' where far/near >= ``inverse_ratio``) keeps at least
    ``inverse_end_margin`` of its inverse-depth span beyond each end: x 1.1 on a far wall at 7x the
    nearest depth is under one plane of the 48, and the network finds no surface on the last planes
-   of its volume (a rendered far backdrop: 4 % of the wall within 1 %, 34 % with the margin).
+   of its volume (a rendered far wall behind an object: 2 -> 26 % of its pixels within 1 %).
 4. Views observing fewer than ``min_points`` points take the rule over the points of their best
    neighbours (or, failing that, all points) that project into their image, with a warning; where
    fewer than 3 reach their image (a view of the sky), the span of their sources' ranges; with no
