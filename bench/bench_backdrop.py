@@ -21,14 +21,12 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_wide_ranges import WEIGHTS, synthetic  # noqa: E402
+from bench_wide_ranges import WEIGHTS, score, synthetic  # noqa: E402
 
 from fastmvs_cli.config import SceneConfig, ViewConfig  # noqa: E402
 from fastmvs_cli.depth import FeatureCache, infer_view  # noqa: E402
 from fastmvs_cli.depth_io import read_pfm, stem_of  # noqa: E402
-from fastmvs_cli.eval.metrics import sparse_pairs  # noqa: E402
 from fastmvs_cli.estimator import load_estimator  # noqa: E402
-from fastmvs_cli.geometry import scale_intrinsics  # noqa: E402
 from fastmvs_cli.json_io import write_json  # noqa: E402
 from fastmvs_cli.scene import load_scene  # noqa: E402
 from fastmvs_cli.views import plan_views  # noqa: E402
@@ -47,12 +45,9 @@ def score_view(scene, plan, out, gt_full: np.ndarray, index: dict) -> np.ndarray
     ok = gt > 0
     good = ok & (np.abs(pred - gt) <= 0.01 * np.maximum(gt, 1e-9))
     obj, far = ok & (gt < FAR), ok & (gt >= FAR)
-    ids = [int(i) for i in np.unique(plan.ref.point3D_ids) if int(i) in index]
-    pairs, _ = sparse_pairs(pred, scale_intrinsics(plan.ref.camera.K, 0.5), plan.ref.cam_from_world,
-                            scene.points_xyz[[index[i] for i in ids]])
-    sp_good = np.abs(pairs.pred - pairs.true) <= 0.01 * pairs.true
+    sparse = score(scene, plan, out, index, None, None, False)  # the view's own sparse points
     return np.array([obj.sum(), (good & obj).sum(), far.sum(), (good & far).sum(), ok.sum(), good.sum(),
-                     sp_good.size, sp_good.sum()], np.float64)
+                     sparse["n"], sparse["w1"]], np.float64)
 
 
 def main() -> None:

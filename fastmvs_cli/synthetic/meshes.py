@@ -165,28 +165,22 @@ def _seam_normals(vertices: np.ndarray, triangles: np.ndarray, rows: int, cols: 
 
 def cylinder(radius: float, height: float, material: int, tile: float, n_seg: int = 64) -> Mesh:
     """Upright cylinder, base at z = 0, with caps; smooth side normals, flat caps."""
-    phi = np.linspace(0.0, 2 * np.pi, n_seg + 1)
-    z = np.array([height, 0.0])
-    ph, zz = np.meshgrid(phi, z, indexing="xy")  # rows: top, bottom; reversed below so du x dv points outward
-    d = np.stack([np.cos(ph), np.sin(ph), np.zeros_like(ph)], -1)
-    pts = d * radius + np.stack([np.zeros_like(zz), np.zeros_like(zz), zz], -1)
-    pts[:, -1] = pts[:, 0]
-    uv = np.stack([ph * radius, zz], -1) / tile
-    side = grid_surface(pts[::-1], uv[::-1], material, 1.0 / tile, normals=d[::-1].copy())
     caps = [_disc(radius, height, +1.0, material, tile, n_seg), _disc(radius, 0.0, -1.0, material, tile, n_seg)]
-    return merge([side] + caps)
+    return merge([cylinder_side(radius, height, material, tile, n_seg)] + caps)
 
 
-def wall_ring(radius: float, height: float, material: int, tile: float, n_seg: int = 256) -> Mesh:
-    """The inside of an upright open cylinder (no caps), base at z = 0: a wall round the scene, its
-    normals pointing in (towards the axis)."""
+def cylinder_side(radius: float, height: float, material: int, tile: float, n_seg: int = 64,
+                  inward: bool = False) -> Mesh:
+    """The side of an upright cylinder, base at z = 0, no caps; smooth normals pointing out, or in
+    (``inward``: the inside of a wall round the scene)."""
     phi = np.linspace(0.0, 2 * np.pi, n_seg + 1)
-    ph, zz = np.meshgrid(phi, np.array([height, 0.0]), indexing="xy")  # rows top, bottom: du x dv points in
+    z = np.array([height, 0.0] if inward else [0.0, height])  # rows in the order that makes du x dv point in / out
+    ph, zz = np.meshgrid(phi, z, indexing="xy")
     d = np.stack([np.cos(ph), np.sin(ph), np.zeros_like(ph)], -1)
     pts = d * radius + np.stack([np.zeros_like(zz), np.zeros_like(zz), zz], -1)
     pts[:, -1] = pts[:, 0]
     uv = np.stack([ph * radius, zz], -1) / tile
-    return grid_surface(pts, uv, material, 1.0 / tile, normals=-d)
+    return grid_surface(pts, uv, material, 1.0 / tile, normals=-d if inward else d)
 
 
 def column(radius: float, height: float, material: int, tile: float, flutes: int = 0, flute_depth: float = 0.0,

@@ -128,8 +128,8 @@ def _backdrop(rng, mats: _Materials, radius: float, floor_z: float) -> list[M.Me
     floor, wall = mats.new(), mats.new()
     parts = [M.quad(np.array([-radius, -radius, floor_z]), np.array([2 * radius, 0.0, 0.0]),
                     np.array([0.0, 2 * radius, 0.0]), floor, radius * rng.uniform(0.1, 0.2))]
-    parts.append(M.wall_ring(radius, 0.3 * radius, wall, radius * rng.uniform(0.15, 0.3)).transformed(
-        np.eye(3), np.array([0.0, 0.0, floor_z])))
+    side = M.cylinder_side(radius, 0.3 * radius, wall, radius * rng.uniform(0.15, 0.3), 256, inward=True)
+    parts.append(side.transformed(np.eye(3), np.array([0.0, 0.0, floor_z])))
     return parts
 
 
