@@ -167,6 +167,23 @@ def test_cloud_shifted_by_offset_scores_the_offset():
     assert abs(s["recall"][0.01] - 0.5) < 0.03 and s["precision"][0.01] == 1.0
 
 
+def test_relative_cloud_scores_judge_a_far_wall_by_its_distance():
+    # camera at the origin, a wall at z = 1 and one at z = 4; the estimate is the GT pushed 0.4 % out
+    # along every ray, as depth errors grow with distance: an absolute 0.01 passes the near wall only
+    v1, f1 = _square()
+    v = np.concatenate([v1 + [0, 0, 1], v1 * [1, 1, 0] + [0, 0, 4]])
+    f = np.concatenate([f1, f1 + 4])
+    gt = sample_mesh(v, f, 20000, seed=1)
+    pred = sample_mesh(v, f, 20000, seed=2) * 1.004
+    s = evaluate_cloud(pred, gt, thresholds=(0.01,), gt_mesh=(v, f), centres=np.zeros((1, 3)),
+                       rel_thresholds=(0.002, 0.005, 0.02))
+    assert abs(s["precision"][0.01] - 0.5) < 0.02  # the far wall is 0.016 off
+    r = s["relative"]  # off by 0.004 z / |p|: 0.23-0.4 % of the distance on both walls
+    assert r["precision"][0.005] == 1.0 and r["precision"][0.002] == 0.0
+    assert r["recall"][0.02] > 0.99 and r["fscore"][0.02] > 0.99  # recall: samples ~0.01 apart
+    assert "relative" not in evaluate_cloud(pred, gt, thresholds=(0.01,), gt_mesh=(v, f))
+
+
 def test_mesh_distance_is_precise_far_from_the_origin():
     v, f = _square(10.0)
     far = np.array([5000.0, -3000.0, 800.0])
@@ -319,12 +336,15 @@ def test_run_eval_true_estimates_score_perfectly(sphere_project, tmp_path):
     assert c["accuracy_median"] < 5e-4 and c["precision"][0.005] == 1.0 and c["completeness_median"] < 0.02
     assert c["fscore"][0.05] > 0.99
     assert rep["cloud_vs_sparse"]["recall"][0.05] == 1.0
+    assert c["relative"]["precision"][0.005] == 1.0 and c["relative"]["fscore"][0.02] > 0.99
+    assert rep["cloud_vs_sparse"]["recall_rel"][0.01] == 1.0
     out = write_report(rep, ws / "eval.json")
     import json
 
     back = json.loads(out.read_text())
     assert back["depth_vs_gt"]["within_rel"]["0.005"] == 1.0 and back["thresholds"] == [0.005, 0.05]
     assert any(r[1] == "completeness" and r[2] == "100.0 %" for r in report_rows(rep))
+    assert any(r[1] == "recall @ 1 % of the camera distance" and r[2] == "100.0 %" for r in report_rows(rep))
 
 
 def test_run_eval_sparse_and_dense_agree_on_a_known_error(sphere_project, tmp_path):

@@ -4,6 +4,11 @@ accuracy: distance of every estimated point to the ground truth (the mesh surfac
 one, else the nearest GT point); completeness: distance of every GT point to the nearest
 estimated point. precision@t / recall@t are the shares of those distances <= t (scene units);
 F = 2 P R / (P + R). Distances come from open3d (KD-tree nearest neighbour; Embree for meshes).
+
+Relative scores (``relative``, given the camera centres): the same shares with each distance
+divided by that point's distance to the nearest camera centre, so t = 0.01 asks for 1 % of how far
+the point was seen from. Depth errors grow with distance; absolute thresholds set from the median
+depth judge a far background (a wall 4x farther than the object) by the object's tolerance.
 """
 
 from __future__ import annotations
@@ -95,6 +100,19 @@ def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, count: int, seed: i
     return w[:, :1] * a[tri] + w[:, 1:2] * b[tri] + w[:, 2:3] * c[tri]
 
 
+def shares(accuracy: np.ndarray, completeness: np.ndarray, thresholds: Sequence[float]) -> dict:
+    """{precision, recall, fscore}: {t: share} of accuracy [N] and completeness [M] distances <= t."""
+    nan = math.nan
+    out: dict = {"precision": {}, "recall": {}, "fscore": {}}
+    for t in thresholds:
+        p = float(np.mean(accuracy <= t)) if accuracy.size else nan
+        r = float(np.mean(completeness <= t)) if completeness.size else nan
+        out["precision"][float(t)] = p
+        out["recall"][float(t)] = r
+        out["fscore"][float(t)] = 2 * p * r / (p + r) if (p + r) > 0 else (0.0 if p == p and r == r else nan)
+    return out
+
+
 def cloud_scores(accuracy: np.ndarray, completeness: np.ndarray, thresholds: Sequence[float]) -> dict:
     """Scores from distances (JSON-ready; NaN where empty).
 
@@ -116,19 +134,25 @@ def cloud_scores(accuracy: np.ndarray, completeness: np.ndarray, thresholds: Seq
         "completeness_mean": mean(completeness), "completeness_median": median(completeness),
     }
     out["overall"] = (out["accuracy_mean"] + out["completeness_mean"]) / 2
-    out["precision"], out["recall"], out["fscore"] = {}, {}, {}
-    for t in thresholds:
-        p = float(np.mean(accuracy <= t)) if accuracy.size else nan
-        r = float(np.mean(completeness <= t)) if completeness.size else nan
-        out["precision"][float(t)] = p
-        out["recall"][float(t)] = r
-        out["fscore"][float(t)] = 2 * p * r / (p + r) if (p + r) > 0 else (0.0 if p == p and r == r else nan)
+    out.update(shares(accuracy, completeness, thresholds))
     return out
 
 
 def evaluate_cloud(pred_xyz: np.ndarray, gt_xyz: np.ndarray, thresholds: Sequence[float],
-                   gt_mesh: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
-    """Scores of an estimated cloud [N, 3] against GT points [M, 3] (and the GT mesh for accuracy)."""
+                   gt_mesh: tuple[np.ndarray, np.ndarray] | None = None, centres: np.ndarray | None = None,
+                   rel_thresholds: Sequence[float] = ()) -> dict:
+    """Scores of an estimated cloud [N, 3] against GT points [M, 3] (and the GT mesh for accuracy);
+    with camera centres [V, 3], also ``relative`` shares at rel_thresholds (fractions of each point's
+    distance to the nearest camera)."""
     acc = mesh_distances(pred_xyz, *gt_mesh) if gt_mesh is not None else nearest_distances(pred_xyz, gt_xyz)
     comp = nearest_distances(gt_xyz, pred_xyz)
-    return cloud_scores(acc, comp, thresholds)
+    out = cloud_scores(acc, comp, thresholds)
+    if centres is not None and len(rel_thresholds):
+        out["relative"] = shares(acc / camera_distances(pred_xyz, centres),
+                                 comp / camera_distances(gt_xyz, centres), rel_thresholds)
+    return out
+
+
+def camera_distances(xyz: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Distance of each point [N, 3] to the nearest camera centre [V, 3] -> [N] (at least 1e-12)."""
+    return np.maximum(nearest_distances(xyz, centres), 1e-12)

@@ -51,6 +51,10 @@ def report_rows(report: dict[str, Any]) -> list[tuple[str, str, str]]:
         for th in c["fscore"]:
             rows.append((t, f"P / R / F @ {th:g}",
                          f"{_pct(c['precision'][th])} / {_pct(c['recall'][th])} / {_pct(c['fscore'][th])}"))
+        r = c.get("relative", {})
+        for th in r.get("fscore", {}):
+            rows.append((t, f"P / R / F @ {100 * th:g} % of the camera distance",
+                         f"{_pct(r['precision'][th])} / {_pct(r['recall'][th])} / {_pct(r['fscore'][th])}"))
     c = report.get("cloud_vs_sparse")
     if c:
         t = "cloud vs sparse points"
@@ -58,6 +62,8 @@ def report_rows(report: dict[str, Any]) -> list[tuple[str, str, str]]:
         rows.append((t, "distance mean / median", f"{_num(c['mean'])} / {_num(c['median'])}"))
         for th, v in c["recall"].items():
             rows.append((t, f"recall @ {th:g}", _pct(v)))
+        for th, v in c.get("recall_rel", {}).items():
+            rows.append((t, f"recall @ {100 * th:g} % of the camera distance", _pct(v)))
     return rows
 
 

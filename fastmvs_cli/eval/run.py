@@ -14,7 +14,9 @@ Inputs found automatically (each section is skipped when its inputs are absent):
 
 Sections of the report: ``depth_vs_gt``, ``depth_vs_sparse`` (:func:`~.metrics.summarize` dicts
 pooled over views, with ``per_view``), ``cloud_vs_gt`` (:func:`~.cloud.cloud_scores`) and
-``cloud_vs_sparse`` (distances of the sparse points to the fused cloud: recall only).
+``cloud_vs_sparse`` (distances of the sparse points to the fused cloud: recall only); both cloud
+sections also score every distance relative to that point's distance to the nearest camera
+(``relative`` / ``recall_rel``, at ``rel_thresholds``), fair to far background.
 
 Ground truth and masks live in the frame of the user's original images, depth maps in their own
 pinhole camera (``_cam.txt``) with the same pose; a depth-map pixel centre is mapped through its
@@ -103,7 +105,8 @@ def run_eval(project: Path = Path("."), workspace: Path | None = None, gt: Path 
     if sparse_parts:
         report["depth_vs_sparse"] = pooled(sparse_parts, config.rel_thresholds, thresholds)
     if fused.is_file():
-        report.update(cloud_sections(fused, gt_paths, scene.points_xyz[good], objects, thresholds, config))
+        centres = np.stack([v.centre for v in scene.views])  # [V, 3]
+        report.update(cloud_sections(fused, gt_paths, scene.points_xyz[good], objects, thresholds, config, centres))
     return report
 
 
@@ -199,9 +202,11 @@ def pooled(parts: dict[str, DepthPairs], rel_thresholds, thresholds) -> dict:
 
 
 def cloud_sections(fused: Path, gt_paths: dict, truth_xyz: np.ndarray, objects: ObjectMasks, thresholds,
-                   config: EvalConfig) -> dict:
+                   config: EvalConfig, centres: np.ndarray | None = None) -> dict:
     """``cloud_vs_gt`` (when there is a GT cloud or mesh) and ``cloud_vs_sparse`` of the fused cloud,
-    both clouds cut to the masks' visual hull when there are masks. truth_xyz: [N, 3] truth points."""
+    both clouds cut to the masks' visual hull when there are masks. truth_xyz: [N, 3] truth points;
+    centres: [V, 3] camera centres for the scores relative to the distance from the cameras
+    (``relative``, ``recall_rel``, at config.rel_thresholds)."""
     out = {}
     pred = cloud_mod.read_points(fused)
     if objects.hull_views:
@@ -212,13 +217,17 @@ def cloud_sections(fused: Path, gt_paths: dict, truth_xyz: np.ndarray, objects: 
                   else cloud_mod.sample_mesh(*mesh, config.mesh_samples))
         if objects.hull_views:
             gt_xyz = gt_xyz[visual_hull(gt_xyz, objects.hull_views, config.mask_vote)]
-        out["cloud_vs_gt"] = cloud_mod.evaluate_cloud(pred, gt_xyz, thresholds, mesh)
+        out["cloud_vs_gt"] = cloud_mod.evaluate_cloud(pred, gt_xyz, thresholds, mesh, centres, config.rel_thresholds)
     d = cloud_mod.nearest_distances(truth_xyz, pred)
     out["cloud_vs_sparse"] = {
         "sparse_points": int(d.size), "pred_points": int(len(pred)),
         "mean": float(d.mean()) if d.size else math.nan, "median": float(np.median(d)) if d.size else math.nan,
         "recall": {float(t): (float(np.mean(d <= t)) if d.size else math.nan) for t in thresholds},
     }
+    if centres is not None:
+        rel = d / cloud_mod.camera_distances(truth_xyz, centres)
+        out["cloud_vs_sparse"]["recall_rel"] = {float(t): (float(np.mean(rel <= t)) if d.size else math.nan)
+                                                for t in config.rel_thresholds}
     return out
 
 
