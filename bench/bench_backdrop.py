@@ -8,7 +8,14 @@ Every view at 640x512 with the project's own plans under each ViewConfig variant
 refined depth against the exact GT depth over the whole image (share of pixels within 1 %, split
 into the object and table, GT < 12, and the far wall and floor, GT >= 12) and against its own sparse
 points (share within 1 %). Variants: ``default``; ``no_end_margin`` (inverse_end_margin 0, the rule
-before it); ``keep_tails`` (tail_fraction 0: no view drops its far points); ``keep_tails_no_end_margin``.
+before it); ``trim_tails`` (tail_keep_area 2: every separated tail trimmed, whatever its image area, the
+rule before ViewConfig.tail_keep_area); ``keep_tails`` (tail_fraction 0: no view drops its far points);
+``keep_tails_no_end_margin``.
+
+``--cloud``: also `reconstruct` each (weights, scene, variant) at 640 px with the default fusion and
+score the fused cloud relative to each point's distance from the nearest camera (1 %): precision
+against the GT mesh, recall of the GT surface the views see (every 4th pixel of each GT depth map,
+back-projected), near (< 12 units) and far apart.
 """
 
 from __future__ import annotations
@@ -31,7 +38,8 @@ from fastmvs_cli.json_io import write_json  # noqa: E402
 from fastmvs_cli.scene import load_scene  # noqa: E402
 from fastmvs_cli.views import plan_views  # noqa: E402
 
-VARIANTS = {"default": {}, "no_end_margin": {"inverse_end_margin": 0.0}, "keep_tails": {"tail_fraction": 0.0},
+VARIANTS = {"default": {}, "no_end_margin": {"inverse_end_margin": 0.0}, "trim_tails": {"tail_keep_area": 2.0},
+            "keep_tails": {"tail_fraction": 0.0},
             "keep_tails_no_end_margin": {"tail_fraction": 0.0, "inverse_end_margin": 0.0}}
 FAR = 12.0  # GT depth between the object (< 7) and the wall and floor behind it (> 14)
 
@@ -50,6 +58,59 @@ def score_view(scene, plan, out, gt_full: np.ndarray, index: dict) -> np.ndarray
                      sparse["n"], sparse["w1"]], np.float64)
 
 
+def visible_gt(project: Path, scene, step: int = 4) -> np.ndarray:
+    """GT surface points the views see: every ``step``-th pixel of each GT depth map, back-projected. -> [M, 3]"""
+    pts = []
+    for v in scene.views:
+        gt = read_pfm(project / "gt" / "depth" / f"{stem_of(v.name)}.pfm")
+        K = v.image_camera.K if v.image_camera is not None else v.camera.K  # the GT is at the image's size
+        rows, cols = np.mgrid[step // 2:gt.shape[0]:step, step // 2:gt.shape[1]:step]
+        z = gt[rows, cols]
+        ok = z > 0
+        rays = np.c_[cols[ok] + 0.5, rows[ok] + 0.5, np.ones(ok.sum())] @ np.linalg.inv(K).T * z[ok, None]
+        T = v.cam_from_world
+        pts.append((rays - T[:3, 3]) @ T[:3, :3])  # camera -> world
+    return np.concatenate(pts)
+
+
+def score_cloud(project: Path, scene, ply: Path) -> dict:
+    """Cloud scores at 1 % of the camera distance, near / far / all (see the module docstring)."""
+    from fastmvs_cli.eval import cloud
+
+    centres = np.stack([v.centre for v in scene.views])
+    pred, gt = cloud.read_points(ply), visible_gt(project, scene)
+    dp, dg = cloud.camera_distances(pred, centres), cloud.camera_distances(gt, centres)
+    acc = cloud.mesh_distances(pred, *cloud.read_mesh(project / "gt" / "mesh.ply")) / dp
+    comp = cloud.nearest_distances(gt, pred) / dg
+    out = {}
+    for part, mp, mg in (("near", dp < FAR, dg < FAR), ("far", dp >= FAR, dg >= FAR), ("all", dp > 0, dg > 0)):
+        p = float(np.mean(acc[mp] <= 0.01)) if mp.any() else float("nan")
+        r = float(np.mean(comp[mg] <= 0.01)) if mg.any() else float("nan")
+        out[part] = {"points": int(mp.sum()), "precision": p, "recall": r,
+                     "fscore": 2 * p * r / (p + r) if p + r > 0 else 0.0}
+    return out
+
+
+def run_clouds(a, results: dict) -> None:
+    from fastmvs_cli import api
+
+    for wname in a.weights:
+        model = api.load_model(str(WEIGHTS[wname]), "cpu", "float32")
+        for name in a.scenes:
+            project = synthetic(a.out / "scenes", name)
+            for variant in a.variants:
+                ws = a.out / f"cloud_{wname}_{name}_{variant}"
+                api.reconstruct(project, ws, model=model, scene_config=SceneConfig(max_size=640),
+                                view_config=ViewConfig(**VARIANTS[variant]))
+                scene = load_scene(project, workspace=ws, config=SceneConfig(max_size=640))
+                row = score_cloud(project, scene, ws / "fused.ply")
+                results[f"cloud/{wname}/{name}/{variant}"] = row
+                print(f"cloud {wname} {name} {variant}: " + "; ".join(
+                    f"{k} {v['points']:,} points P/R/F {100 * v['precision']:.1f} / {100 * v['recall']:.1f} / "
+                    f"{100 * v['fscore']:.1f}" for k, v in row.items()), flush=True)
+                write_json(a.out / "results.json", results)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", nargs="+", default=["backdrop_a", "backdrop_b"])
@@ -57,6 +118,7 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--out", type=Path, default=Path("/tmp/fastmvs_backdrop"))
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--cloud", action="store_true", help="also reconstruct and score the fused clouds")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     results = {}
@@ -85,6 +147,8 @@ def main() -> None:
                       f"{100 * row['far']:.1f}, all {100 * row['all']:.1f}; sparse {100 * row['sparse']:.1f}; "
                       f"{row['inverse_views']} inverse views", flush=True)
                 write_json(a.out / "results.json", results)
+    if a.cloud:
+        run_clouds(a, results)
 
 
 if __name__ == "__main__":

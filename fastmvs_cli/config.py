@@ -75,6 +75,12 @@ class ViewConfig:
     central 80 % of the view's points (scale-free: wide scenes tolerate wider gaps) ..."""
     tail_min_ratio: float = 1.2
     """... and the far/near depth ratio across the gap exceeds this."""
+    tail_keep_area: float = 0.125
+    """A separated tail is kept when its points fall in at least this share of the cells of a
+    tail_grid x tail_grid grid over the image: spread over an eighth of the picture it is a surface
+    (a far wall behind the object), not a few strays. Above 1: trim every separated tail."""
+    tail_grid: int = 8
+    """Cells per image side for tail_keep_area."""
     min_points: int = 10
     """Views observing fewer sparse points get their range from their neighbours (with a warning)."""
     depth_sampling: str = "auto"

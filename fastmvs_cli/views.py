@@ -21,7 +21,10 @@ Depth range (the rule, with defaults from :class:`~fastmvs_cli.config.ViewConfig
 2. Separated tails are dropped: if the farthest (or nearest) points, at most ``tail_fraction``
    of them, are separated from the rest by a gap in log-depth wider than both
    ``log(tail_min_ratio)`` and ``tail_gap`` times the log-depth span of the central 80 %, they
-   are left out (a few far background points must not stretch a fixed set of D planes).
+   are left out (a few far background points must not stretch a fixed set of D planes), unless
+   they fall in at least ``tail_keep_area`` of the cells of a ``tail_grid`` x ``tail_grid`` grid over
+   the image: a tail spread over an eighth of the picture is a surface the user photographed (a far
+   wall), not strays (DTU's background points cover at most 5 of 64 cells, a rendered wall 9-18).
 3. ``depth_min = P(percentile_low) * margin_low`` and ``depth_max = P(percentile_high) *
    margin_high`` of what is left (COLMAP: 1st/99th percentile x 0.75 / x 1.25; we use 1/99 and
    0.9 / 1.1, which brackets DTU's objects like DTU's usual 425-935 mm).
@@ -343,6 +346,13 @@ def view_depths(scene: Scene, view: View, point_index: np.ndarray | None = None,
 
     in_image: keep only points that project inside the view's network image.
     """
+    return view_samples(scene, view, point_index, in_image)[0]
+
+
+def view_samples(scene: Scene, view: View, point_index: np.ndarray | None = None, in_image: bool = False,
+                 grid: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """(z [K'], cell [K']) of the points of :func:`view_depths`: each one's cell of a ``grid`` x ``grid``
+    partition of the network image (row-major; -1 where it projects outside)."""
     if point_index is None:
         point_index = np.searchsorted(scene.point_ids, view.point3D_ids)
         point_index = point_index[point_index < len(scene.point_ids)]
@@ -350,19 +360,27 @@ def view_depths(scene: Scene, view: View, point_index: np.ndarray | None = None,
     T = view.cam_from_world
     xc = X @ T[:3, :3].T + T[:3, 3]  # [K, 3]
     z = xc[:, 2]
-    ok = z > 0
-    if in_image:
-        K = view.camera.K
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = K[0, 0] * xc[:, 0] / z + K[0, 1] * xc[:, 1] / z + K[0, 2]
-            v = K[1, 1] * xc[:, 1] / z + K[1, 2]
-        ok &= (u >= 0) & (u < view.camera.width) & (v >= 0) & (v < view.camera.height)
-    return z[ok]
+    K = view.camera.K
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * xc[:, 0] / z + K[0, 1] * xc[:, 1] / z + K[0, 2]
+        v = K[1, 1] * xc[:, 1] / z + K[1, 2]
+    inside = (u >= 0) & (u < view.camera.width) & (v >= 0) & (v < view.camera.height)
+    ok = (z > 0) & inside if in_image else z > 0
+    cell = np.full(len(z), -1, np.int64)
+    cu = np.floor(u[inside] * grid / view.camera.width).astype(np.int64)
+    cv = np.floor(v[inside] * grid / view.camera.height).astype(np.int64)
+    cell[inside] = cv * grid + cu
+    return z[ok], cell[ok]
 
 
-def trim_tails(z: np.ndarray, config: ViewConfig = ViewConfig()) -> np.ndarray:
-    """Sorted depths with separated near/far tails (at most tail_fraction each) removed. z: [K] -> [K']."""
-    z = np.sort(np.asarray(z, dtype=np.float64))
+def trim_tails(z: np.ndarray, config: ViewConfig = ViewConfig(), cells: np.ndarray | None = None) -> np.ndarray:
+    """Sorted depths with separated near/far tails (at most tail_fraction each) removed. z: [K] -> [K'].
+
+    cells: [K] each depth's image cell (:func:`view_samples`, grid ``config.tail_grid``); a tail whose
+    points fall in at least ``tail_keep_area`` of the cells is a surface, kept."""
+    z = np.asarray(z, dtype=np.float64)
+    order = np.argsort(z, kind="stable")
+    z = z[order]
     n = len(z)
     max_tail = int(np.floor(config.tail_fraction * n))
     if n < 4 or max_tail < 1:
@@ -376,12 +394,21 @@ def trim_tails(z: np.ndarray, config: ViewConfig = ViewConfig()) -> np.ndarray:
     near = np.flatnonzero((gaps > thr) & (k + 1 <= max_tail))  # points below gap k: k+1
     hi = int(far[0]) + 1 if len(far) else n
     lo = int(near[-1]) + 1 if len(near) else 0
+    if cells is not None:
+        c = np.asarray(cells)[order]
+
+        def spread(part: np.ndarray) -> float:  # share of the image's cells the tail's points fall in
+            return len(np.unique(part[part >= 0])) / config.tail_grid ** 2
+
+        hi = n if hi < n and spread(c[hi:]) >= config.tail_keep_area else hi
+        lo = 0 if lo > 0 and spread(c[:lo]) >= config.tail_keep_area else lo
     return z[lo:hi]
 
 
-def robust_range(z: np.ndarray, config: ViewConfig = ViewConfig()) -> tuple[float, float]:
-    """(near, far) of a view from the depths of its sparse points (the module's rule, steps 2-3)."""
-    kept = trim_tails(z, config)
+def robust_range(z: np.ndarray, config: ViewConfig = ViewConfig(), cells: np.ndarray | None = None) -> tuple[float, float]:
+    """(near, far) of a view from the depths of its sparse points (the module's rule, steps 2-3;
+    cells: the points' image cells, for trim_tails)."""
+    kept = trim_tails(z, config, cells)
     lo, hi = (float(x) for x in np.percentile(kept, [config.percentile_low, config.percentile_high]))
     near, far = lo * config.margin_low, hi * config.margin_high
     if hi > lo and config.inverse_end_margin > 0 and sampling_for(near, far, config) == "inverse":
@@ -392,8 +419,8 @@ def robust_range(z: np.ndarray, config: ViewConfig = ViewConfig()) -> tuple[floa
     return near, far
 
 
-def _neighbour_depths(scene: Scene, view: View, config: ViewConfig) -> np.ndarray:
-    """Depths in ``view`` of the points its best neighbours observe (projecting into its image)."""
+def _neighbour_depths(scene: Scene, view: View, config: ViewConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(z, cell) in ``view`` of the points its best neighbours observe (projecting into its image)."""
     S = view_scores(scene, config)
     i = scene.index(view)
     order = [int(j) for j in np.argsort(-S[i], kind="stable") if S[i, j] > 0 and j != i]
@@ -404,10 +431,10 @@ def _neighbour_depths(scene: Scene, view: View, config: ViewConfig) -> np.ndarra
     ids = np.unique(np.concatenate([scene.views[j].point3D_ids for j in nb])) if nb else np.zeros(0, np.int64)
     idx = np.searchsorted(scene.point_ids, ids)
     idx = idx[idx < len(scene.point_ids)]
-    z = view_depths(scene, view, idx, in_image=True)
+    z, cells = view_samples(scene, view, idx, in_image=True, grid=config.tail_grid)
     if len(z) < config.min_points:
-        z = view_depths(scene, view, np.arange(len(scene.point_ids)), in_image=True)
-    return z
+        z, cells = view_samples(scene, view, np.arange(len(scene.point_ids)), in_image=True, grid=config.tail_grid)
+    return z, cells
 
 
 def check_config(config: ViewConfig) -> None:
@@ -438,6 +465,9 @@ def _check_depth_options(config: ViewConfig) -> None:
         raise ViewError(f"--depth-sampling {config.depth_sampling}: must be one of {', '.join(DEPTH_SAMPLINGS)}")
     if not config.inverse_ratio > 1:
         raise ViewError(f"inverse_ratio {config.inverse_ratio:g}: must be above 1 (far/near of a wide range)")
+    if not config.tail_keep_area > 0 or config.tail_grid < 1:
+        raise ViewError(f"tail_keep_area {config.tail_keep_area:g}, tail_grid {config.tail_grid}: the share must be "
+                        "above 0 (above 1: trim every separated tail), the grid at least 1 cell")
     if not 0 <= config.inverse_end_margin < 1:
         raise ViewError(f"inverse_end_margin {config.inverse_end_margin:g}: must be in 0 .. 1 (share of the inverse-depth span)")
     if config.second_pass_ratio is not None and not config.second_pass_ratio >= 1:
@@ -481,7 +511,7 @@ def _source_range(scene: Scene, view: View, config: ViewConfig,
     1-3), the last fallback of a view that sees almost nothing; None when no source has one."""
     if sources is None:
         sources = select_sources(scene, view, config)
-    ranges = [robust_range(z, config) for z in (view_depths(scene, v) for v, _ in sources)
+    ranges = [robust_range(z, config, c) for z, c in (view_samples(scene, v, grid=config.tail_grid) for v, _ in sources)
               if len(z) >= max(config.min_points, _MIN_RANGE_POINTS)]
     if not ranges:
         return None
@@ -502,15 +532,15 @@ def depth_range(scene: Scene, view: View, config: ViewConfig = ViewConfig(),
     need_auto = not ((dmin is not None and (dmax is not None or step is not None))
                      or (dmax is not None and step is not None))
     if need_auto:
-        z = view_depths(scene, view)
+        z, cells = view_samples(scene, view, grid=config.tail_grid)
         origin = "points"
         auto = None
         if len(z) < config.min_points:
-            z_nb = _neighbour_depths(scene, view, config)
+            z_nb, cells_nb = _neighbour_depths(scene, view, config)
             if len(z_nb) >= _MIN_RANGE_POINTS:
                 log.warning("view %s observes only %d sparse points; taking its depth range from its neighbours",
                             view.name, len(z))
-                z, origin = z_nb, "neighbours"
+                z, cells, origin = z_nb, cells_nb, "neighbours"
             else:
                 auto = _source_range(scene, view, config, sources)
                 if auto is None:
@@ -521,7 +551,7 @@ def depth_range(scene: Scene, view: View, config: ViewConfig = ViewConfig(),
                             "taking its depth range from its sources' ranges", view.name, len(z))
                 origin = "sources"
         npts = len(z)
-        auto_min, auto_max = auto if auto is not None else robust_range(z, config)
+        auto_min, auto_max = auto if auto is not None else robust_range(z, config, cells)
     if step is not None:
         if dmin is None and dmax is not None:
             dmin = dmax - (D - 1) * step
@@ -610,5 +640,5 @@ def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources
 
 
 __all__ = ["DepthRange", "DEPTH_SAMPLINGS", "sampling_for", "narrowed_range", "ViewPlan", "NoDepthRange", "check_config", "need_two_views", "mvsnet_score", "view_scores", "geometric_scores",
-           "select_sources", "view_depths", "trim_tails",
+           "select_sources", "view_depths", "view_samples", "trim_tails",
            "robust_range", "planes_for_size", "planes_for", "depth_range", "plan_view", "plan_views"]

@@ -130,6 +130,43 @@ def test_fastmvs_depth_finds_a_far_wall_in_an_inverse_range(tmp_path):
     assert np.median(rel[obj]) < 0.04  # and the object in front is not lost to it
 
 
+def test_fastmvs_reconstruct_keeps_a_far_wall_that_few_points_see(tmp_path):
+    """The installed CLI on an 8-view rendered object with a textured wall behind it (320x256):
+    in views 000000, 000001 and 000007 the wall holds only 5-9 % of the sparse points, a separated
+    far tail, but they spread over a fifth of the picture, so the range keeps it. Measured (ours):
+    view 000001's wall 0 -> 27 % of its pixels within 5 %; the cloud's points 12+ units from the
+    cameras 293 -> 1,101, within 2 % of their distance 46 -> 71 % (with every tail trimmed, the rule
+    before)."""
+    import pycolmap
+
+    from fastmvs_cli.depth_io import read_pfm
+    from fastmvs_cli.eval import cloud
+    from fastmvs_cli.synthetic import make_scene
+    from test_bad_inputs import fastmvs
+
+    proj, ws = tmp_path / "proj", tmp_path / "ws"
+    make_scene(proj, kind="object", num_views=8, size=(320, 256), seed=9_100_003, dense_points=False,
+               backdrop=4.0, elevation_deg=(5.0, 15.0), texture_size=256)
+    res = fastmvs("reconstruct", proj, "-o", ws, "--max-size", "320", "--device", "cpu", "--weights", any_weights(),
+                  timeout=300)
+    assert res.returncode == 0, (res.stdout[-2000:], res.stderr[-2000:])
+    made = json.loads((ws / "depth" / "000001.made_with.json").read_text())
+    assert made["sampling"] == "inverse", made
+    pred = read_pfm(ws / "depth" / "000001.pfm")  # [128, 160]
+    gt = read_pfm(proj / "gt" / "depth" / "000001.pfm")[1::2, 1::2]
+    wall, obj = gt >= 12.0, (gt > 0) & (gt < 12.0)
+    rel = np.abs(pred - gt) / np.maximum(gt, 1e-6)
+    assert np.mean(rel[wall] < 0.05) > 0.12, np.median(rel[wall])
+    assert np.median(rel[obj]) < 0.04
+    rec = pycolmap.Reconstruction(str(proj / "sparse" / "0"))
+    centres = np.array([im.projection_center() for im in rec.images.values()])  # [8, 3]
+    pts = cloud.read_points(ws / "fused.ply")
+    dist = cloud.camera_distances(pts, centres)
+    far = dist >= 12.0
+    off = cloud.mesh_distances(pts[far], *cloud.read_mesh(proj / "gt" / "mesh.ply")) / dist[far]
+    assert far.sum() > 600 and np.mean(off <= 0.02) > 0.6, (far.sum(), np.mean(off <= 0.02))
+
+
 def test_narrowed_range_brackets_the_confident_depths():
     r = DepthRange(1.0, 9.0 / 47, 48, 10.0, second_pass=(2.0, 98.0, 0.1, 0.3))
     depth = np.full((20, 20), 4.0)

@@ -14,7 +14,7 @@ from fastmvs_cli.config import ViewConfig
 from fastmvs_cli.errors import ViewError
 from fastmvs_cli.scene import load_scene
 from fastmvs_cli.views import (check_config, depth_range, plan_view, plan_views, planes_for, planes_for_size, trim_tails,
-                              view_depths, view_scores)
+                              view_depths, view_samples, view_scores)
 from shared_data import DTU, need
 
 
@@ -177,6 +177,31 @@ def test_far_background_points_do_not_stretch_the_range(tmp_path):
     # a wide but continuous spread is not trimmed
     spread = np.linspace(2.0, 30.0, 500)
     assert len(trim_tails(spread)) == 500
+
+
+def test_a_far_wall_spread_over_the_picture_keeps_its_depth(tmp_path):
+    # the same share of far points as above (5 %), but spread over view 0's picture as a wall
+    # behind the object is, not bunched as a few strays: the range reaches the wall
+    poses = ring_poses(5, arc_deg=40)
+    near = sphere_points(380, radius=0.4, seed=1)
+    K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
+    rng = np.random.default_rng(2)
+    px = np.c_[rng.uniform(20, 300, 20), rng.uniform(20, 220, 20), np.ones(20)]  # [20, 3] over the image
+    T = poses[0]
+    far = (px @ np.linalg.inv(K).T * 20.0 - T[:3, 3]) @ T[:3, :3]  # back-projected to depth 20
+    imgs = [ImageSpec(f"v{k}.png", 0, poses[k]) for k in range(5)]
+    write_project(tmp_path, [CameraSpec("PINHOLE", 320, 240, [300, 300, 160, 120])], imgs, np.vstack([near, far]))
+    scene = load_scene(tmp_path)
+    v = scene.view("v0.png")
+    z, cells = view_samples(scene, v)
+    assert np.mean(z > 15) < 0.1 and len(np.unique(cells[z > 15])) >= 8  # a tail of the points, over 1/8 of the image
+    r = depth_range(scene, v)
+    assert r.depth_max > 20 and r.depth_min > 3.0 and r.sampling == "inverse", r
+    assert trim_tails(z, ViewConfig(), cells).max() > 19  # kept ...
+    assert trim_tails(z).max() < 5  # ... where the image positions are not given
+    assert depth_range(scene, v, ViewConfig(tail_keep_area=1.5)).depth_max < 5.0  # above 1: trimmed as before
+    with pytest.raises(ViewError, match="tail_keep_area"):
+        check_config(ViewConfig(tail_keep_area=0.0))
 
 
 def test_few_points_take_the_range_from_neighbours(tmp_path, caplog):
