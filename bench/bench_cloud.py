@@ -11,10 +11,13 @@ Scenes (each reconstructed with the default view planning and network settings, 
   eval_weights 900-905), 640x512, exact GT: ``syn_table`` an object on a table (16 views, 10 degree
   steps, DTU-like), ``syn_ring`` objects on a dark background from a sparse ring (16 views 22.5
   degrees apart, no table), ``syn_ring_thin`` the same with a thin sparse model (about 40 points a
-  view), ``syn_facade`` a facade walk, ``syn_room`` a room, ``syn_lowtex`` a low-texture object.
-  Scores: precision (estimated points within t of the GT mesh), recall (GT visible-surface points,
-  ``gt/points.ply``, within t of an estimated point) and F-score at t = 0.25 / 0.5 / 1 % of the
-  median GT depth;
+  view), ``syn_facade`` a facade walk, ``syn_room`` a room, ``syn_lowtex`` a low-texture object,
+  ``syn_backdrop`` an object with a textured wall and floor 4 camera distances behind it, seen from
+  5-15 degrees up (12 views; its views' points span about 4-25 units, as a hand-held capture with
+  far background). Scores: precision (estimated points within t of the GT mesh), recall (GT
+  visible-surface points, ``gt/points.ply``, within t of an estimated point) and F-score at t = 0.25
+  / 0.5 / 1 % of the median GT depth; for syn_backdrop 0.25 / 0.5 / 1 % of each point's distance
+  to the nearest camera (the median depth would judge the wall by the object's tolerance);
 - real, ../shared/data: templeSparseRing, dtu_scan65 (1280x960, D=96), lund_door, castle-P30,
   entry-P10. Scores against the sparse points observed in >= 3 images: the share with a cloud point
   within 0.5 % of their depth (the median z over the views observing them), the median relative
@@ -60,6 +63,7 @@ class Scene:
     seed: int = 0
     views: int = 16
     options: tuple[tuple[str, object], ...] = ()
+    relative: bool = False  # synthetic: thresholds as fractions of each point's distance to the nearest camera
 
     @property
     def synthetic(self) -> bool:
@@ -75,6 +79,8 @@ SCENES = [
     Scene("syn_facade", kind="facade", seed=9_100_004, views=12),
     Scene("syn_room", kind="room", seed=9_100_005, views=12),
     Scene("syn_lowtex", kind="object", seed=9_100_006, views=12, options=LOW_TEXTURE),
+    Scene("syn_backdrop", kind="object", seed=9_100_009, views=12,
+          options=(("backdrop", 4.0), ("elevation_deg", (5.0, 15.0))), relative=True),
     Scene("templeSparseRing", project="templeSparseRing"),
     Scene("dtu_scan65", project="dtu_scan65"),
     Scene("lund_door", project="lund_door"),
@@ -160,6 +166,7 @@ class Truth:
             depths = [read_pfm(p)[::4, ::4] for p in sorted((project / "gt" / "depth").glob("*.pfm"))]
             d = np.concatenate([x[x > 0] for x in depths])
             self.thresholds = tuple(f * float(np.median(d)) for f in GT_FRACTIONS)
+            self.centres = np.stack([v.centre for v in scene.views]) if spec.relative else None  # [V, 3]
             return
         track = scene.track_length
         good = track >= 3
@@ -185,6 +192,13 @@ class Truth:
 
     def score(self, xyz: np.ndarray) -> dict:
         out: dict = {"points": int(len(xyz))}
+        if self.spec.synthetic and self.centres is not None:
+            s = cloud_mod.evaluate_cloud(xyz, self.gt_points, (), self.mesh, self.centres, GT_FRACTIONS)["relative"]
+            for f in GT_FRACTIONS:
+                key = f"{100 * f:g}%"
+                out[f"P@{key}"], out[f"R@{key}"], out[f"F@{key}"] = (
+                    100 * s["precision"][f], 100 * s["recall"][f], 100 * s["fscore"][f])
+            return out
         if self.spec.synthetic:
             s = cloud_mod.evaluate_cloud(xyz, self.gt_points, self.thresholds, self.mesh)
             for f, t in zip(GT_FRACTIONS, self.thresholds):
