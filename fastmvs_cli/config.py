@@ -75,10 +75,12 @@ class ViewConfig:
     central 80 % of the view's points (scale-free: wide scenes tolerate wider gaps) ..."""
     tail_min_ratio: float = 1.2
     """... and the far/near depth ratio across the gap exceeds this."""
-    tail_keep_area: float = 0.125
-    """A separated tail is kept when its points fall in at least this share of the cells of a
-    tail_grid x tail_grid grid over the image: spread over an eighth of the picture it is a surface
-    (a far wall behind the object), not a few strays. Above 1: trim every separated tail."""
+    tail_keep_area: float = 0.075
+    """A separated tail is kept when the cells of a tail_grid x tail_grid grid over the image that
+    hold its points and no other point of the view make up at least this share of the picture (5 of
+    64 cells): trimmed, that part of the picture would get no surface in range. A far wall behind
+    the object: 6-16 cells; DTU's stray background points: at most 4; far outliers scattered among
+    the other points: none. Above 1: trim every separated tail."""
     tail_grid: int = 8
     """Cells per image side for tail_keep_area."""
     min_points: int = 10

@@ -22,9 +22,11 @@ Depth range (the rule, with defaults from :class:`~fastmvs_cli.config.ViewConfig
    of them, are separated from the rest by a gap in log-depth wider than both
    ``log(tail_min_ratio)`` and ``tail_gap`` times the log-depth span of the central 80 %, they
    are left out (a few far background points must not stretch a fixed set of D planes), unless
-   they fall in at least ``tail_keep_area`` of the cells of a ``tail_grid`` x ``tail_grid`` grid over
-   the image: a tail spread over an eighth of the picture is a surface the user photographed (a far
-   wall), not strays (DTU's background points cover at most 5 of 64 cells, a rendered wall 9-18).
+   the cells of a ``tail_grid`` x ``tail_grid`` grid over the image that hold its points and no
+   other point of the view make up ``tail_keep_area`` of the picture: trimmed, that part of the
+   picture would have no surface in range (a rendered far wall behind an object: 6-16 of 64 cells);
+   a few strays (DTU's background: at most 4 cells) and outliers scattered among the other points
+   (none) are still trimmed.
 3. ``depth_min = P(percentile_low) * margin_low`` and ``depth_max = P(percentile_high) *
    margin_high`` of what is left (COLMAP: 1st/99th percentile x 0.75 / x 1.25; we use 1/99 and
    0.9 / 1.1, which brackets DTU's objects like DTU's usual 425-935 mm).
@@ -376,8 +378,8 @@ def view_samples(scene: Scene, view: View, point_index: np.ndarray | None = None
 def trim_tails(z: np.ndarray, config: ViewConfig = ViewConfig(), cells: np.ndarray | None = None) -> np.ndarray:
     """Sorted depths with separated near/far tails (at most tail_fraction each) removed. z: [K] -> [K'].
 
-    cells: [K] each depth's image cell (:func:`view_samples`, grid ``config.tail_grid``); a tail whose
-    points fall in at least ``tail_keep_area`` of the cells is a surface, kept."""
+    cells: [K] each depth's image cell (:func:`view_samples`, grid ``config.tail_grid``); a tail that
+    alone has points in at least ``tail_keep_area`` of the cells is what the view sees there, kept."""
     z = np.asarray(z, dtype=np.float64)
     order = np.argsort(z, kind="stable")
     z = z[order]
@@ -397,11 +399,12 @@ def trim_tails(z: np.ndarray, config: ViewConfig = ViewConfig(), cells: np.ndarr
     if cells is not None:
         c = np.asarray(cells)[order]
 
-        def spread(part: np.ndarray) -> float:  # share of the image's cells the tail's points fall in
-            return len(np.unique(part[part >= 0])) / config.tail_grid ** 2
+        def alone(tail: np.ndarray, rest: np.ndarray) -> float:
+            """Share of the image's cells holding points of the tail and none of the rest."""
+            return len(np.setdiff1d(tail[tail >= 0], rest)) / config.tail_grid ** 2
 
-        hi = n if hi < n and spread(c[hi:]) >= config.tail_keep_area else hi
-        lo = 0 if lo > 0 and spread(c[:lo]) >= config.tail_keep_area else lo
+        hi = n if hi < n and alone(c[hi:], c[:hi]) >= config.tail_keep_area else hi
+        lo = 0 if lo > 0 and alone(c[:lo], c[lo:]) >= config.tail_keep_area else lo
     return z[lo:hi]
 
 

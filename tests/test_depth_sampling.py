@@ -133,7 +133,7 @@ def test_fastmvs_depth_finds_a_far_wall_in_an_inverse_range(tmp_path):
 def test_fastmvs_reconstruct_keeps_a_far_wall_that_few_points_see(tmp_path):
     """The installed CLI on an 8-view rendered object with a textured wall behind it (320x256):
     in views 000000, 000001 and 000007 the wall holds only 5-9 % of the sparse points, a separated
-    far tail, but they spread over a fifth of the picture, so the range keeps it. Measured (ours):
+    far tail, but in a seventh of the picture or more no other point falls, so the range keeps it. Measured (ours):
     view 000001's wall 0 -> 27 % of its pixels within 5 %; the cloud's points 12+ units from the
     cameras 293 -> 1,101, within 2 % of their distance 46 -> 71 % (with every tail trimmed, the rule
     before)."""

@@ -179,22 +179,28 @@ def test_far_background_points_do_not_stretch_the_range(tmp_path):
     assert len(trim_tails(spread)) == 500
 
 
-def test_a_far_wall_spread_over_the_picture_keeps_its_depth(tmp_path):
+def test_a_far_wall_the_other_points_leave_bare_keeps_its_depth(tmp_path):
     # the same share of far points as above (5 %), but spread over view 0's picture as a wall
-    # behind the object is, not bunched as a few strays: the range reaches the wall
+    # behind the object is, where no object point falls: the range reaches the wall. The same
+    # points put among the object's (scattered outliers) are trimmed.
     poses = ring_poses(5, arc_deg=40)
     near = sphere_points(380, radius=0.4, seed=1)
     K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
+    T = poses[0]
     rng = np.random.default_rng(2)
     px = np.c_[rng.uniform(20, 300, 20), rng.uniform(20, 220, 20), np.ones(20)]  # [20, 3] over the image
-    T = poses[0]
-    far = (px @ np.linalg.inv(K).T * 20.0 - T[:3, 3]) @ T[:3, :3]  # back-projected to depth 20
+
+    def behind(pixels: np.ndarray) -> np.ndarray:  # view 0's pixels back-projected to depth 20 -> [n, 3] world
+        return (pixels @ np.linalg.inv(K).T * 20.0 - T[:3, 3]) @ T[:3, :3]
+
     imgs = [ImageSpec(f"v{k}.png", 0, poses[k]) for k in range(5)]
-    write_project(tmp_path, [CameraSpec("PINHOLE", 320, 240, [300, 300, 160, 120])], imgs, np.vstack([near, far]))
-    scene = load_scene(tmp_path)
+    write_project(tmp_path / "wall", [CameraSpec("PINHOLE", 320, 240, [300, 300, 160, 120])], imgs,
+                  np.vstack([near, behind(px)]))
+    scene = load_scene(tmp_path / "wall")
     v = scene.view("v0.png")
     z, cells = view_samples(scene, v)
-    assert np.mean(z > 15) < 0.1 and len(np.unique(cells[z > 15])) >= 8  # a tail of the points, over 1/8 of the image
+    bare = np.setdiff1d(cells[z > 15], cells[z < 15])
+    assert np.mean(z > 15) < 0.1 and len(bare) >= 5, len(bare)  # a tail of the points, alone in 5+ of 64 cells
     r = depth_range(scene, v)
     assert r.depth_max > 20 and r.depth_min > 3.0 and r.sampling == "inverse", r
     assert trim_tails(z, ViewConfig(), cells).max() > 19  # kept ...
@@ -202,6 +208,15 @@ def test_a_far_wall_spread_over_the_picture_keeps_its_depth(tmp_path):
     assert depth_range(scene, v, ViewConfig(tail_keep_area=1.5)).depth_max < 5.0  # above 1: trimmed as before
     with pytest.raises(ViewError, match="tail_keep_area"):
         check_config(ViewConfig(tail_keep_area=0.0))
+
+    # outliers: 20 far points, each at the pixel of an object point in view 0
+    xc = near @ T[:3, :3].T + T[:3, 3]
+    on_object = np.c_[xc[:20, :2] / xc[:20, 2:] @ K[:2, :2].T + K[:2, 2], np.ones(20)]
+    write_project(tmp_path / "outliers", [CameraSpec("PINHOLE", 320, 240, [300, 300, 160, 120])], imgs,
+                  np.vstack([near, behind(on_object)]))
+    scene = load_scene(tmp_path / "outliers")
+    v = scene.view("v0.png")
+    assert view_depths(scene, v).max() > 15 and depth_range(scene, v).depth_max < 5.0
 
 
 def test_few_points_take_the_range_from_neighbours(tmp_path, caplog):
