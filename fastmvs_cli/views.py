@@ -352,7 +352,7 @@ def view_depths(scene: Scene, view: View, point_index: np.ndarray | None = None,
 
 
 def view_samples(scene: Scene, view: View, point_index: np.ndarray | None = None, in_image: bool = False,
-                 grid: int = 8) -> tuple[np.ndarray, np.ndarray]:
+                 grid: int = ViewConfig.tail_grid) -> tuple[np.ndarray, np.ndarray]:
     """(z [K'], cell [K']) of the points of :func:`view_depths`: each one's cell of a ``grid`` x ``grid``
     partition of the network image (row-major; -1 where it projects outside)."""
     if point_index is None:
