@@ -514,6 +514,21 @@ def summary_views(res) -> str:
     return text
 
 
+def summary_ranges(r: dict) -> str:
+    """The summary's depth-range line from reconstruct.range_counts."""
+    if not r:
+        return ""
+    parts = [f"{r['inverse']} of {r['views']} views in inverse depth (far/near >= {ViewConfig.inverse_ratio:g})"
+             if r["inverse"] else "every view in linear depth"]
+    if r["left_out_views"]:
+        parts.append(f"{r['left_out_views']} leave out {r['left_out_points']:,} sparse points far apart from the rest "
+                     "(strays)")
+    if r["kept_views"]:
+        parts.append(f"{r['kept_views']} keep {r['kept_points']:,} points far apart from the rest (the only ones in a "
+                     "part of the picture)")
+    return "; ".join(parts)
+
+
 def summary_turns(turns: dict) -> str:
     """How many reference views were turned by 0/90/180/270 degrees before the network."""
     turned = {q: n for q, n in turns.items() if q and n}
@@ -585,6 +600,7 @@ def reconstruct(
                   f"{res.skipped} already done; feature maps computed {res.feature_cache[1]} times "
                   f"(cache misses; {res.feature_cache[0]} reused)")
     table.add_row("turns", "", summary_turns(res.turns))
+    table.add_row("ranges", "", summary_ranges(res.ranges))
     t = res.fuse_totals
     table.add_row("fuse", f"{s['fuse']:.1f}", f"{t.get('with_depth', 0):,} px -> photometric {t.get('photometric', 0):,}"
                   f" -> geometric {t.get('geometric', 0):,}")

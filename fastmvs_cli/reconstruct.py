@@ -54,6 +54,7 @@ class ReconstructResult:
     turns: dict[int, int] = field(default_factory=dict)  # quarter turns (0-3) -> reference views turned so
     adapt: dict = field(default_factory=dict)  # --adapt: result, message, weights, reused ({} when off)
     ray: dict = field(default_factory=dict)  # on Ray: actors, images, bytes through the object store (depth, fusion)
+    ranges: dict = field(default_factory=dict)  # range_counts of the plans
 
 
 def feature_cache_order(plans: list, capacity: int) -> list:
@@ -92,6 +93,15 @@ def turn_counts(plans: list) -> dict[int, int]:
     for p in plans:
         out[p.quarters % 4] += 1
     return out
+
+
+def range_counts(plans: list) -> dict[str, int]:
+    """The depth ranges planned: views sampled in inverse depth, and the views (and sparse points) whose
+    separated tails were left out of the range or kept in it (views.DepthRange.tails)."""
+    tails = [p.depth.tails for p in plans]
+    return {"views": len(plans), "inverse": sum(p.depth.sampling == "inverse" for p in plans),
+            "left_out_views": sum(t[0] + t[1] > 0 for t in tails), "left_out_points": sum(t[0] + t[1] for t in tails),
+            "kept_views": sum(t[2] + t[3] > 0 for t in tails), "kept_points": sum(t[2] + t[3] for t in tails)}
 
 
 @dataclass
@@ -298,7 +308,7 @@ def _reconstruct(project: Path, images: Path | None, workspace: Path, scene_conf
                             (cache.hits, cache.misses) if cache else (0, 0), scene.undistorted,
                             len(scene.views), skipped_views,
                             {p.ref.name: p.depth.origin for p in plans if p.depth.origin in ("neighbours", "sources")},
-                            turn_counts(plans), adapted)
+                            turn_counts(plans), adapted, ranges=range_counts(plans))
     if ray_config is not None:
         res.ray = {"address": ray_config.address, "images": ray_config.images, "actors": depth_run.actors,
                    "depth_image_bytes": depth_run.image_bytes, "depth_result_bytes": depth_run.result_bytes,

@@ -77,6 +77,9 @@ class DepthRange:
     second_pass: tuple[float, float, float, float] | None = None
     """(low percentile, high percentile, margin, min confidence) when this view gets a second pass
     over its narrowed range (ViewConfig.second_pass_ratio; narrowed_range), else None."""
+    tails: tuple[int, int, int, int] = (0, 0, 0, 0)
+    """Sparse points of separated tails (trim_tails): (near, far) left out of the automatic range,
+    then (near, far) kept in it as the surface the view sees where no other point falls."""
 
     def values(self) -> np.ndarray:
         """[D] float64 hypotheses, increasing."""
@@ -116,7 +119,7 @@ def narrowed_range(r: DepthRange, depth: np.ndarray, conf: np.ndarray) -> DepthR
     if hi <= lo or (hi - lo) >= 0.9 * (r.depth_max - r.depth_min):
         return None
     D = r.num_depth
-    return DepthRange(lo, (hi - lo) / (D - 1), D, hi, r.origin, r.num_points, "linear", None)
+    return DepthRange(lo, (hi - lo) / (D - 1), D, hi, r.origin, r.num_points, "linear", None, r.tails)
 
 
 @dataclass(frozen=True)
@@ -375,18 +378,16 @@ def view_samples(scene: Scene, view: View, point_index: np.ndarray | None = None
     return z[ok], cell[ok]
 
 
-def trim_tails(z: np.ndarray, config: ViewConfig = ViewConfig(), cells: np.ndarray | None = None) -> np.ndarray:
-    """Sorted depths with separated near/far tails (at most tail_fraction each) removed. z: [K] -> [K'].
-
-    cells: [K] each depth's image cell (:func:`view_samples`, grid ``config.tail_grid``); a tail that
-    alone has points in at least ``tail_keep_area`` of the cells is what the view sees there, kept."""
+def _tail_cut(z: np.ndarray, config: ViewConfig, cells: np.ndarray | None) -> tuple[np.ndarray, int, int, int, int]:
+    """(sorted z, lo, hi, lo_gap, hi_gap): z[lo:hi] is what trim_tails keeps, z[lo_gap:hi_gap] what is
+    left without the separated tails."""
     z = np.asarray(z, dtype=np.float64)
     order = np.argsort(z, kind="stable")
     z = z[order]
     n = len(z)
     max_tail = int(np.floor(config.tail_fraction * n))
     if n < 4 or max_tail < 1:
-        return z
+        return z, 0, n, 0, n
     lz = np.log(z)
     core = float(np.percentile(lz, 90) - np.percentile(lz, 10))
     thr = max(config.tail_gap * core, float(np.log(config.tail_min_ratio)))
@@ -394,8 +395,9 @@ def trim_tails(z: np.ndarray, config: ViewConfig = ViewConfig(), cells: np.ndarr
     k = np.arange(n - 1)
     far = np.flatnonzero((gaps > thr) & (n - 1 - k <= max_tail))  # points above gap k: n-1-k
     near = np.flatnonzero((gaps > thr) & (k + 1 <= max_tail))  # points below gap k: k+1
-    hi = int(far[0]) + 1 if len(far) else n
-    lo = int(near[-1]) + 1 if len(near) else 0
+    hi_gap = int(far[0]) + 1 if len(far) else n
+    lo_gap = int(near[-1]) + 1 if len(near) else 0
+    lo, hi = lo_gap, hi_gap
     if cells is not None:
         c = np.asarray(cells)[order]
 
@@ -405,7 +407,24 @@ def trim_tails(z: np.ndarray, config: ViewConfig = ViewConfig(), cells: np.ndarr
 
         hi = n if hi < n and alone(c[hi:], c[:hi]) >= config.tail_keep_area else hi
         lo = 0 if lo > 0 and alone(c[:lo], c[lo:]) >= config.tail_keep_area else lo
+    return z, lo, hi, lo_gap, hi_gap
+
+
+def trim_tails(z: np.ndarray, config: ViewConfig = ViewConfig(), cells: np.ndarray | None = None) -> np.ndarray:
+    """Sorted depths with separated near/far tails (at most tail_fraction each) removed. z: [K] -> [K'].
+
+    cells: [K] each depth's image cell (:func:`view_samples`, grid ``config.tail_grid``); a tail that
+    alone has points in at least ``tail_keep_area`` of the cells is what the view sees there, kept."""
+    z, lo, hi, _, _ = _tail_cut(z, config, cells)
     return z[lo:hi]
+
+
+def tail_counts(z: np.ndarray, config: ViewConfig = ViewConfig(),
+                cells: np.ndarray | None = None) -> tuple[int, int, int, int]:
+    """(near, far) points trim_tails leaves out, then (near, far) points of separated tails it keeps."""
+    z, lo, hi, lo_gap, hi_gap = _tail_cut(z, config, cells)
+    n = len(z)
+    return lo, n - hi, lo_gap - lo, hi - hi_gap
 
 
 def robust_range(z: np.ndarray, config: ViewConfig = ViewConfig(), cells: np.ndarray | None = None) -> tuple[float, float]:
@@ -531,7 +550,7 @@ def depth_range(scene: Scene, view: View, config: ViewConfig = ViewConfig(),
     _check_depth_options(config)
     D = planes_for(view, config)
     dmin, dmax, step = config.depth_min, config.depth_max, config.depth_interval
-    origin, npts = "fixed", 0
+    origin, npts, tails = "fixed", 0, (0, 0, 0, 0)
     need_auto = not ((dmin is not None and (dmax is not None or step is not None))
                      or (dmax is not None and step is not None))
     if need_auto:
@@ -555,6 +574,7 @@ def depth_range(scene: Scene, view: View, config: ViewConfig = ViewConfig(),
                 origin = "sources"
         npts = len(z)
         auto_min, auto_max = auto if auto is not None else robust_range(z, config, cells)
+        tails = tail_counts(z, config, cells) if auto is None else (0, 0, 0, 0)
     if step is not None:
         if dmin is None and dmax is not None:
             dmin = dmax - (D - 1) * step
@@ -577,7 +597,7 @@ def depth_range(scene: Scene, view: View, config: ViewConfig = ViewConfig(),
               (*map(float, config.second_pass_percentiles), float(config.second_pass_margin),
                float(config.second_pass_min_confidence)))
     return DepthRange(float(dmin), float(step), int(D), float(dmax), origin, npts,
-                      sampling_for(dmin, dmax, config), second)
+                      sampling_for(dmin, dmax, config), second, tuple(int(t) for t in tails))
 
 
 # --- plans ---------------------------------------------------------------------------------------
@@ -643,5 +663,5 @@ def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources
 
 
 __all__ = ["DepthRange", "DEPTH_SAMPLINGS", "sampling_for", "narrowed_range", "ViewPlan", "NoDepthRange", "check_config", "need_two_views", "mvsnet_score", "view_scores", "geometric_scores",
-           "select_sources", "view_depths", "view_samples", "trim_tails",
+           "select_sources", "view_depths", "view_samples", "trim_tails", "tail_counts",
            "robust_range", "planes_for_size", "planes_for", "depth_range", "plan_view", "plan_views"]

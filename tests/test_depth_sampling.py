@@ -152,6 +152,9 @@ def test_fastmvs_reconstruct_keeps_a_far_wall_that_few_points_see(tmp_path):
     assert res.returncode == 0, (res.stdout[-2000:], res.stderr[-2000:])
     made = json.loads((ws / "depth" / "000001.made_with.json").read_text())
     assert made["sampling"] == "inverse", made
+    ranges = json.loads((ws / "reconstruct.json").read_text())["ranges"]
+    assert ranges["kept_views"] == 3 and ranges["left_out_views"] == 0, ranges  # 000000, 000001, 000007
+    assert "3 keep" in res.stdout, res.stdout[-3000:]  # said in the summary
     pred = read_pfm(ws / "depth" / "000001.pfm")  # [128, 160]
     gt = read_pfm(proj / "gt" / "depth" / "000001.pfm")[1::2, 1::2]
     wall, obj = gt >= 12.0, (gt > 0) & (gt < 12.0)

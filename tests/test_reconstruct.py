@@ -180,7 +180,7 @@ def test_cache_friendly_order_and_eviction_need_fewer_feature_computations():
 def test_poor_views_are_counted_not_fatal(tmp_path):
     """Issue 16.6/16.8: one view without points does not stop reconstruct; the summary counts the
     skipped and poor views, the feature computations and the turns."""
-    from fastmvs_cli.cli import summary_turns, summary_views
+    from fastmvs_cli.cli import summary_ranges, summary_turns, summary_views
     from test_views import poor_view_project
 
     poor_view_project(tmp_path / "p")
@@ -194,4 +194,11 @@ def test_poor_views_are_counted_not_fatal(tmp_path):
     assert "1 from their neighbours, 1 from their sources" in text
     assert summary_turns({0: 3, 1: 0, 2: 5, 3: 2}) == "5 turned by 180°, 2 turned by 270°, 3 not turned"
     assert summary_turns(res.turns).endswith(("not turned", "no view turned"))
+    r = res.ranges  # every view's range from its own points, nothing apart from the rest on this ring
+    assert r["views"] == res.views and r["left_out_views"] == r["kept_views"] == 0, r
+    assert summary_ranges(r).startswith(("every view in linear depth", f"{r['inverse']} of {r['views']} views"))
+    assert summary_ranges({"views": 49, "inverse": 3, "left_out_views": 11, "left_out_points": 87, "kept_views": 2,
+                           "kept_points": 190}) == (
+        "3 of 49 views in inverse depth (far/near >= 4); 11 leave out 87 sparse points far apart from the rest "
+        "(strays); 2 keep 190 points far apart from the rest (the only ones in a part of the picture)")
     assert res.feature_cache[1] >= 10  # every view's features at least once

@@ -172,6 +172,7 @@ def test_far_background_points_do_not_stretch_the_range(tmp_path):
     assert z.max() > 15  # the far points are observed
     r = depth_range(scene, v)
     assert r.depth_max < 5.0 and r.depth_min > 3.0
+    assert r.tails[1] == np.sum(z > 15) and r.tails[3] == 0, r.tails  # the far points: left out, counted
     kept = trim_tails(z)
     assert kept.max() < 5 and len(kept) >= 0.9 * len(z)
     # a wide but continuous spread is not trimmed
@@ -203,6 +204,7 @@ def test_a_far_wall_the_other_points_leave_bare_keeps_its_depth(tmp_path):
     assert np.mean(z > 15) < 0.1 and len(bare) >= 5, len(bare)  # a tail of the points, alone in 5+ of 64 cells
     r = depth_range(scene, v)
     assert r.depth_max > 20 and r.depth_min > 3.0 and r.sampling == "inverse", r
+    assert r.tails[1] == 0 and r.tails[3] == np.sum(z > 15), r.tails  # kept, counted
     assert trim_tails(z, ViewConfig(), cells).max() > 19  # kept ...
     assert trim_tails(z).max() < 5  # ... where the image positions are not given
     assert depth_range(scene, v, ViewConfig(tail_keep_area=1.5)).depth_max < 5.0  # above 1: trimmed as before
