@@ -53,6 +53,8 @@ def plan_dict(plan: ViewPlan) -> dict:
         "depth_interval": float(d.depth_interval),
         "depth_origin": d.origin,
         "depth_sampling": d.sampling,  # 'linear' or 'inverse' (planes even in 1/depth; ViewConfig.depth_sampling)
+        # sparse points far apart from the rest (views.trim_tails): [near, far] left out of the range or kept in it
+        "depth_tails": {"left_out": [int(d.tails[0]), int(d.tails[1])], "kept": [int(d.tails[2]), int(d.tails[3])]},
         "turn_deg": 90 * (plan.quarters % 4),  # clockwise, before the network (fastmvs_cli.orientation)
         "num_points": int(len(v.point3D_ids)),
         "camera_id": v.camera_id,
@@ -150,12 +152,22 @@ def render(report: dict) -> list:
                         for s in v["sources"]) or "[red]none[/]"
         origin = "" if v["depth_origin"] == "points" else f" [yellow]{v['depth_origin']}[/]"
         origin += " 1/d" if v.get("depth_sampling") == "inverse" else ""
+        origin += _tails_note(v.get("depth_tails"))
         views.add_row(str(v["image_id"]), v["name"], f"{cam['width']}x{cam['height']}",
                       str(v["num_points"]), src,
                       f"{v['depth_min']:.4g}..{v['depth_max']:.4g} /{v['num_depth']}{origin}",
                       f"{v['turn_deg']}°" if v["turn_deg"] else "")
     out.append(views)
     return out
+
+
+def _tails_note(t: dict | None) -> str:
+    """' (22 far left out)', ' (97 far kept)', ... for the depth-range column; '' when there are none."""
+    if not t:
+        return ""
+    notes = [f"{n} {end} {what}" for what, key in (("left out", "left_out"), ("kept", "kept"))
+             for end, n in zip(("near", "far"), t[key]) if n]
+    return f" ({', '.join(notes)})" if notes else ""
 
 
 __all__ = ["run_info", "scene_report", "plan_dict", "render"]

@@ -168,7 +168,7 @@ def test_bad_input_one_line_errors_console_script(tmp_path):
 @need(DTU)
 def test_info_dtu(tmp_path):
     out = tmp_path / "dtu.json"
-    res = runner.invoke(app, ["info", str(DTU), "--json", str(out)])
+    res = runner.invoke(app, ["info", str(DTU), "--json", str(out)], env={"COLUMNS": "200"})
     assert res.exit_code == 0, res.output
     rep = json.loads(out.read_text())
     assert len(rep["views"]) == 49 and rep["views"][0]["name"] == "000000.jpg" and rep["views"][0]["image_id"] == 2
@@ -176,4 +176,8 @@ def test_info_dtu(tmp_path):
     v10 = next(v for v in rep["views"] if v["name"] == "000010.jpg")
     assert {s["name"] for s in v10["sources"]} == {"000012.jpg", "000009.jpg", "000000.jpg", "000013.jpg"}
     assert all(350 < v["depth_min"] < v["depth_max"] < 1100 for v in rep["views"])
+    tails = {v["name"]: v["depth_tails"] for v in rep["views"] if v["depth_tails"] != {"left_out": [0, 0], "kept": [0, 0]}}
+    assert tails["000037.jpg"] == {"left_out": [0, 22], "kept": [0, 0]}, tails  # its far background points
+    assert len(tails) == 11 and all(t["kept"] == [0, 0] for t in tails.values())
+    assert "(22 far left out)" in res.output
     assert not (DTU / "fastmvs").exists()  # info on a pinhole project writes nothing
