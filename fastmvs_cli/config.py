@@ -77,10 +77,13 @@ class ViewConfig:
     """... and the far/near depth ratio across the gap exceeds this."""
     tail_keep_area: float = 0.075
     """A separated tail is kept when the cells of a tail_grid x tail_grid grid over the image that
-    hold its points and no other point of the view make up at least this share of the picture (5 of
-    64 cells): trimmed, that part of the picture would get no surface in range. A far wall behind
-    the object: 6-16 cells; DTU's stray background points: at most 4; far outliers scattered among
-    the other points: none. Above 1: trim every separated tail."""
+    hold no other point of the view and two or more of its own at like depths (tail_cell_agree) make
+    up at least this share of the picture (5 of 64 cells): trimmed, that part of the picture would
+    get no surface in range. A far wall behind the object: 6-15 cells; DTU's stray background
+    points: at most 4; 2 % far outliers (random pixels, 3-10x the median depth) on the real scenes: at
+    most 3. Above 1: trim every separated tail."""
+    tail_cell_agree: float = 1.2
+    """Depth ratio within which two of a tail's points in one cell count as a surface there."""
     tail_grid: int = 8
     """Cells per image side for tail_keep_area."""
     min_points: int = 10

@@ -22,11 +22,12 @@ Depth range (the rule, with defaults from :class:`~fastmvs_cli.config.ViewConfig
    of them, are separated from the rest by a gap in log-depth wider than both
    ``log(tail_min_ratio)`` and ``tail_gap`` times the log-depth span of the central 80 %, they
    are left out (a few far background points must not stretch a fixed set of D planes), unless
-   the cells of a ``tail_grid`` x ``tail_grid`` grid over the image that hold its points and no
-   other point of the view make up ``tail_keep_area`` of the picture: trimmed, that part of the
-   picture would have no surface in range (a rendered far wall behind an object: 6-16 of 64 cells);
-   a few strays (DTU's background: at most 4 cells) and outliers scattered among the other points
-   (none) are still trimmed.
+   the cells of a ``tail_grid`` x ``tail_grid`` grid over the image that hold no other point of the
+   view and two or more of its points at like depths (within ``tail_cell_agree``) make up
+   ``tail_keep_area`` of the picture: trimmed, that part of the picture would have no surface in
+   range (a rendered far wall behind an object: 6-15 of 64 cells). A few strays (DTU's background:
+   at most 4 cells) and far outliers, scattered among the other points or one to a bare cell (2 %
+   of a view's points on DTU, castle-P30, the temple or lund_door: at most 3), are still trimmed.
 3. ``depth_min = P(percentile_low) * margin_low`` and ``depth_max = P(percentile_high) *
    margin_high`` of what is left (COLMAP: 1st/99th percentile x 0.75 / x 1.25; we use 1/99 and
    0.9 / 1.1, which brackets DTU's objects like DTU's usual 425-935 mm).
@@ -401,12 +402,18 @@ def _tail_cut(z: np.ndarray, config: ViewConfig, cells: np.ndarray | None) -> tu
     if cells is not None:
         c = np.asarray(cells)[order]
 
-        def alone(tail: np.ndarray, rest: np.ndarray) -> float:
-            """Share of the image's cells holding points of the tail and none of the rest."""
-            return len(np.setdiff1d(tail[tail >= 0], rest)) / config.tail_grid ** 2
+        def alone(tail: slice, rest: np.ndarray) -> float:
+            """Share of the image's cells holding none of the rest's points and two or more of the
+            tail's within tail_cell_agree of each other in depth (a surface there, not a lone stray)."""
+            tc, tz = c[tail], z[tail]  # tz sorted
+            count = 0
+            for cell in np.setdiff1d(tc[tc >= 0], rest):
+                zz = tz[tc == cell]
+                count += bool(len(zz) >= 2 and np.any(zz[1:] <= zz[:-1] * config.tail_cell_agree))
+            return count / config.tail_grid ** 2
 
-        hi = n if hi < n and alone(c[hi:], c[:hi]) >= config.tail_keep_area else hi
-        lo = 0 if lo > 0 and alone(c[:lo], c[lo:]) >= config.tail_keep_area else lo
+        hi = n if hi < n and alone(slice(hi, n), c[:hi]) >= config.tail_keep_area else hi
+        lo = 0 if lo > 0 and alone(slice(0, lo), c[lo:]) >= config.tail_keep_area else lo
     return z, lo, hi, lo_gap, hi_gap
 
 
@@ -487,9 +494,10 @@ def _check_depth_options(config: ViewConfig) -> None:
         raise ViewError(f"--depth-sampling {config.depth_sampling}: must be one of {', '.join(DEPTH_SAMPLINGS)}")
     if not config.inverse_ratio > 1:
         raise ViewError(f"inverse_ratio {config.inverse_ratio:g}: must be above 1 (far/near of a wide range)")
-    if not config.tail_keep_area > 0 or config.tail_grid < 1:
-        raise ViewError(f"tail_keep_area {config.tail_keep_area:g}, tail_grid {config.tail_grid}: the share must be "
-                        "above 0 (above 1: trim every separated tail), the grid at least 1 cell")
+    if not config.tail_keep_area > 0 or config.tail_grid < 1 or not config.tail_cell_agree >= 1:
+        raise ViewError(f"tail_keep_area {config.tail_keep_area:g}, tail_grid {config.tail_grid}, tail_cell_agree "
+                        f"{config.tail_cell_agree:g}: the share must be above 0 (above 1: trim every separated tail), "
+                        "the grid at least 1 cell, the depth ratio at least 1")
     if not 0 <= config.inverse_end_margin < 1:
         raise ViewError(f"inverse_end_margin {config.inverse_end_margin:g}: must be in 0 .. 1 (share of the inverse-depth span)")
     if config.second_pass_ratio is not None and not config.second_pass_ratio >= 1:

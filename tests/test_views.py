@@ -189,10 +189,11 @@ def test_a_far_wall_the_other_points_leave_bare_keeps_its_depth(tmp_path):
     K = np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]])
     T = poses[0]
     rng = np.random.default_rng(2)
-    px = np.c_[rng.uniform(20, 300, 20), rng.uniform(20, 220, 20), np.ones(20)]  # [20, 3] over the image
+    px = np.c_[rng.uniform(20, 300, 10), rng.uniform(20, 220, 10), np.ones(10)]  # [10, 3] over the image
+    px = np.vstack([px, px + [4.0, 3.0, 0.0]])  # [20, 3]: features come in groups on a textured wall
 
-    def behind(pixels: np.ndarray) -> np.ndarray:  # view 0's pixels back-projected to depth 20 -> [n, 3] world
-        return (pixels @ np.linalg.inv(K).T * 20.0 - T[:3, 3]) @ T[:3, :3]
+    def behind(pixels: np.ndarray, depth: float = 20.0) -> np.ndarray:  # view 0's pixels at that depth -> [n, 3] world
+        return (pixels @ np.linalg.inv(K).T * depth - T[:3, 3]) @ T[:3, :3]
 
     imgs = [ImageSpec(f"v{k}.png", 0, poses[k]) for k in range(5)]
     write_project(tmp_path / "wall", [CameraSpec("PINHOLE", 320, 240, [300, 300, 160, 120])], imgs,
@@ -210,6 +211,16 @@ def test_a_far_wall_the_other_points_leave_bare_keeps_its_depth(tmp_path):
     assert depth_range(scene, v, ViewConfig(tail_keep_area=1.5)).depth_max < 5.0  # above 1: trimmed as before
     with pytest.raises(ViewError, match="tail_keep_area"):
         check_config(ViewConfig(tail_keep_area=0.0))
+    with pytest.raises(ViewError, match="tail_cell_agree"):
+        check_config(ViewConfig(tail_cell_agree=0.5))
+
+    # far points that do not agree in depth within a cell (strays, outliers) are not a surface: the
+    # same pixels, every second point 1.5x deeper
+    write_project(tmp_path / "lone", [CameraSpec("PINHOLE", 320, 240, [300, 300, 160, 120])], imgs,
+                  np.vstack([near, behind(px[:10]), behind(px[10:], 30.0)]))
+    scene = load_scene(tmp_path / "lone")
+    v = scene.view("v0.png")
+    assert view_depths(scene, v).max() > 25 and depth_range(scene, v).depth_max < 5.0
 
     # outliers: 20 far points, each at the pixel of an object point in view 0
     xc = near @ T[:3, :3].T + T[:3, 3]
