@@ -421,7 +421,8 @@ def trim_tails(z: np.ndarray, config: ViewConfig = ViewConfig(), cells: np.ndarr
     """Sorted depths with separated near/far tails (at most tail_fraction each) removed. z: [K] -> [K'].
 
     cells: [K] each depth's image cell (:func:`view_samples`, grid ``config.tail_grid``); a tail that
-    alone has points in at least ``tail_keep_area`` of the cells is what the view sees there, kept."""
+    alone has points, two or more at like depths (``tail_cell_agree``), in at least ``tail_keep_area``
+    of the cells is what the view sees there, kept."""
     z, lo, hi, _, _ = _tail_cut(z, config, cells)
     return z[lo:hi]
 
