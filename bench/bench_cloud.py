@@ -192,16 +192,13 @@ class Truth:
 
     def score(self, xyz: np.ndarray) -> dict:
         out: dict = {"points": int(len(xyz))}
-        if self.spec.synthetic and self.centres is not None:
-            s = cloud_mod.evaluate_cloud(xyz, self.gt_points, (), self.mesh, self.centres, GT_FRACTIONS)["relative"]
-            for f in GT_FRACTIONS:
-                key = f"{100 * f:g}%"
-                out[f"P@{key}"], out[f"R@{key}"], out[f"F@{key}"] = (
-                    100 * s["precision"][f], 100 * s["recall"][f], 100 * s["fscore"][f])
-            return out
         if self.spec.synthetic:
-            s = cloud_mod.evaluate_cloud(xyz, self.gt_points, self.thresholds, self.mesh)
-            for f, t in zip(GT_FRACTIONS, self.thresholds):
+            if self.centres is not None:  # thresholds: the fractions of each point's distance to the cameras
+                s, ts = cloud_mod.evaluate_cloud(xyz, self.gt_points, (), self.mesh, self.centres,
+                                                 GT_FRACTIONS)["relative"], GT_FRACTIONS
+            else:
+                s, ts = cloud_mod.evaluate_cloud(xyz, self.gt_points, self.thresholds, self.mesh), self.thresholds
+            for f, t in zip(GT_FRACTIONS, ts):
                 key = f"{100 * f:g}%"
                 out[f"P@{key}"], out[f"R@{key}"], out[f"F@{key}"] = (
                     100 * s["precision"][float(t)], 100 * s["recall"][float(t)], 100 * s["fscore"][float(t)])

@@ -427,18 +427,22 @@ def trim_tails(z: np.ndarray, config: ViewConfig = ViewConfig(), cells: np.ndarr
     return z[lo:hi]
 
 
-def tail_counts(z: np.ndarray, config: ViewConfig = ViewConfig(),
-                cells: np.ndarray | None = None) -> tuple[int, int, int, int]:
-    """(near, far) points trim_tails leaves out, then (near, far) points of separated tails it keeps."""
-    z, lo, hi, lo_gap, hi_gap = _tail_cut(z, config, cells)
-    n = len(z)
-    return lo, n - hi, lo_gap - lo, hi - hi_gap
-
-
 def robust_range(z: np.ndarray, config: ViewConfig = ViewConfig(), cells: np.ndarray | None = None) -> tuple[float, float]:
     """(near, far) of a view from the depths of its sparse points (the module's rule, steps 2-3;
     cells: the points' image cells, for trim_tails)."""
-    kept = trim_tails(z, config, cells)
+    return _auto_range(z, config, cells)[0]
+
+
+def _auto_range(z: np.ndarray, config: ViewConfig,
+                cells: np.ndarray | None) -> tuple[tuple[float, float], tuple[int, int, int, int]]:
+    """(robust_range, DepthRange.tails: (near, far) points left out, then (near, far) points of
+    separated tails kept) from one pass over the tails."""
+    z, lo, hi, lo_gap, hi_gap = _tail_cut(z, config, cells)
+    return _range_of(z[lo:hi], config), (lo, len(z) - hi, lo_gap - lo, hi - hi_gap)
+
+
+def _range_of(kept: np.ndarray, config: ViewConfig) -> tuple[float, float]:
+    """(near, far) from the depths left after trim_tails (the module's rule, step 3)."""
     lo, hi = (float(x) for x in np.percentile(kept, [config.percentile_low, config.percentile_high]))
     near, far = lo * config.margin_low, hi * config.margin_high
     if hi > lo and config.inverse_end_margin > 0 and sampling_for(near, far, config) == "inverse":
@@ -582,8 +586,7 @@ def depth_range(scene: Scene, view: View, config: ViewConfig = ViewConfig(),
                             "taking its depth range from its sources' ranges", view.name, len(z))
                 origin = "sources"
         npts = len(z)
-        auto_min, auto_max = auto if auto is not None else robust_range(z, config, cells)
-        tails = tail_counts(z, config, cells) if auto is None else (0, 0, 0, 0)
+        (auto_min, auto_max), tails = (auto, tails) if auto is not None else _auto_range(z, config, cells)
     if step is not None:
         if dmin is None and dmax is not None:
             dmin = dmax - (D - 1) * step
@@ -672,5 +675,5 @@ def plan_views(scene: Scene, config: ViewConfig = ViewConfig(), allow_no_sources
 
 
 __all__ = ["DepthRange", "DEPTH_SAMPLINGS", "sampling_for", "narrowed_range", "ViewPlan", "NoDepthRange", "check_config", "need_two_views", "mvsnet_score", "view_scores", "geometric_scores",
-           "select_sources", "view_depths", "view_samples", "trim_tails", "tail_counts",
+           "select_sources", "view_depths", "view_samples", "trim_tails",
            "robust_range", "planes_for_size", "planes_for", "depth_range", "plan_view", "plan_views"]
