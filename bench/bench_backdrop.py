@@ -14,8 +14,8 @@ rule before ViewConfig.tail_keep_area); ``keep_tails`` (tail_fraction 0: no view
 
 ``--cloud``: also `reconstruct` each (weights, scene, variant) at 640 px with the default fusion and
 score the fused cloud relative to each point's distance from the nearest camera (1 %): precision
-against the GT mesh, recall of the GT surface the views see (every 4th pixel of each GT depth map,
-back-projected), near (< 12 units) and far apart.
+against the GT mesh, recall of the GT surface the views see (make_scene's gt/points.ply), near
+(< 12 units) and far apart.
 """
 
 from __future__ import annotations
@@ -58,27 +58,12 @@ def score_view(scene, plan, out, gt_full: np.ndarray, index: dict) -> np.ndarray
                      sparse["n"], sparse["w1"]], np.float64)
 
 
-def visible_gt(project: Path, scene, step: int = 4) -> np.ndarray:
-    """GT surface points the views see: every ``step``-th pixel of each GT depth map, back-projected. -> [M, 3]"""
-    pts = []
-    for v in scene.views:
-        gt = read_pfm(project / "gt" / "depth" / f"{stem_of(v.name)}.pfm")
-        K = v.image_camera.K if v.image_camera is not None else v.camera.K  # the GT is at the image's size
-        rows, cols = np.mgrid[step // 2:gt.shape[0]:step, step // 2:gt.shape[1]:step]
-        z = gt[rows, cols]
-        ok = z > 0
-        rays = np.c_[cols[ok] + 0.5, rows[ok] + 0.5, np.ones(ok.sum())] @ np.linalg.inv(K).T * z[ok, None]
-        T = v.cam_from_world
-        pts.append((rays - T[:3, 3]) @ T[:3, :3])  # camera -> world
-    return np.concatenate(pts)
-
-
 def score_cloud(project: Path, scene, ply: Path) -> dict:
     """Cloud scores at 1 % of the camera distance, near / far / all (see the module docstring)."""
     from fastmvs_cli.eval import cloud
 
     centres = np.stack([v.centre for v in scene.views])
-    pred, gt = cloud.read_points(ply), visible_gt(project, scene)
+    pred, gt = cloud.read_points(ply), cloud.read_points(project / "gt" / "points.ply")  # the visible GT surface
     dp, dg = cloud.camera_distances(pred, centres), cloud.camera_distances(gt, centres)
     acc = cloud.mesh_distances(pred, *cloud.read_mesh(project / "gt" / "mesh.ply")) / dp
     comp = cloud.nearest_distances(gt, pred) / dg

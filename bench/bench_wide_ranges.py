@@ -53,12 +53,12 @@ def synthetic(root: Path, name: str) -> Path:
     from fastmvs_cli.synthetic import make_scene
 
     path = root / name
-    if not (path / "gt" / "scene.json").is_file():
+    if not (path / "gt" / "points.ply").is_file():  # the GT visible surface, for bench_backdrop's clouds
         backdrop = {"backdrop": 4.0, "elevation_deg": (5.0, 15.0)}  # a far wall behind the object, seen low
         kind, seed, opts = {"room": ("room", 9_100_001, {}), "object_far": ("object", 9_100_002, {}),
                             "backdrop_a": ("object", 9_100_002, backdrop),
                             "backdrop_b": ("object", 9_100_003, backdrop)}[name]
-        make_scene(path, kind=kind, num_views=8, size=(640, 512), seed=seed, dense_points=False, **opts)
+        make_scene(path, kind=kind, num_views=8, size=(640, 512), seed=seed, **opts)
     return path
 
 
