@@ -114,7 +114,7 @@ def project_dir(spec: Scene, out: Path) -> Path:
     return p
 
 
-def depth_stage(spec: Scene, weights: Path, label: str, out: Path):
+def depth_stage(spec: Scene, weights: Path, label: str, out: Path, view_config: ViewConfig = ViewConfig()):
     """(scene, plans, workspace) with every view's depth maps in WORKSPACE/depth (cached)."""
     from fastmvs_cli.devices import resolve_device
     from fastmvs_cli.reconstruct import compute_depth_maps
@@ -124,7 +124,7 @@ def depth_stage(spec: Scene, weights: Path, label: str, out: Path):
 
     ws = out / label / spec.name
     scene = load_scene(project_dir(spec, out), workspace=ws, config=SceneConfig())
-    plans = plan_views(scene, ViewConfig())
+    plans = plan_views(scene, view_config)
     device = resolve_device("auto")
     model = load_estimator(weights, device, NetworkConfig().precision)
     t = time.perf_counter()
@@ -236,6 +236,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--sweep", action="store_true", help="also fuse with the candidate settings in SWEEP")
     ap.add_argument("--no-colmap", action="store_true", help="skip pycolmap.stereo_fusion")
     ap.add_argument("--only", nargs="*", help="fusion columns to run (default: all)")
+    ap.add_argument("--planes-per-640", type=int, help="ViewConfig.planes_per_640 (default: ViewConfig's); "
+                    "the weights' label gets '@pN'")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     specs = [s for s in SCENES if s.name in a.scenes]
@@ -246,9 +248,12 @@ def main(argv: list[str] | None = None) -> None:
         columns = {k: v for k, v in columns.items() if k in a.only}
     results_path = a.out / "results.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    view_config = ViewConfig() if a.planes_per_640 is None else ViewConfig(planes_per_640=a.planes_per_640)
     for label, weights in weights_list(a.weights):
+        if a.planes_per_640 is not None:
+            label = f"{label}@p{a.planes_per_640}"
         for spec in specs:
-            scene, plans, ws = depth_stage(spec, weights, label, a.out)
+            scene, plans, ws = depth_stage(spec, weights, label, a.out, view_config)
             truth = Truth(spec, scene, project_dir(spec, a.out))
             row = results.setdefault(label, {}).setdefault(spec.name, {})
             for col, cfg in columns.items():
