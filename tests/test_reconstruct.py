@@ -202,3 +202,49 @@ def test_poor_views_are_counted_not_fatal(tmp_path):
         "3 of 49 views in inverse depth (far/near >= 4); 11 leave out 87 sparse points far apart from the rest "
         "(strays); 2 keep 190 points far apart from the rest (the only ones in a part of the picture)")
     assert res.feature_cache[1] >= 10  # every view's features at least once
+
+
+@pytest.mark.slow
+def test_fastmvs_reconstruct_is_the_same_in_any_unit(tmp_path):
+    """A COLMAP model's unit is arbitrary (SfM fixes no scale): the same rendered scene in scene units,
+    in thousandths of them and in thousands (make_scene's ``scale``: poses, points and GT depth
+    multiplied by 1000 or 0.001, images identical) must give the same plans, depth and cloud up
+    to that factor, through the installed CLI at its defaults. Measured (8 views 320x256, ours,
+    CPU float32): 100,588 / 101,249 / 100,590 points; share of pixels within 1 % of the exact depth
+    64.04 / 64.03 / 64.06 %; 3-5 % of the confident pixels at 1000x and 0.1-0.7 % at 0.001x differ
+    by more than 1 % from the run in scene units (ambiguous pixels where rounding flips the answer)."""
+    from fastmvs_cli.depth_io import read_cam_txt, read_pfm
+    from fastmvs_cli.eval import cloud
+    from fastmvs_cli.synthetic import make_scene
+    from test_bad_inputs import fastmvs
+
+    runs = {}
+    for scale in (1.0, 1000.0, 0.001):
+        proj, ws = tmp_path / f"proj{scale:g}", tmp_path / f"ws{scale:g}"
+        make_scene(proj, kind="object", num_views=8, size=(320, 256), seed=11, scale=scale, dense_points=False)
+        res = fastmvs("reconstruct", proj, "-o", ws, "--device", "cpu", "--weights", any_weights(), timeout=300)
+        assert res.returncode == 0, (scale, res.stdout[-2000:], res.stderr[-2000:])
+        within = []
+        for cam_file in sorted((ws / "depth").glob("*_cam.txt")):
+            stem = cam_file.name[:-len("_cam.txt")]
+            pred = read_pfm(ws / "depth" / f"{stem}.pfm")  # [128, 160]
+            gt = read_pfm(proj / "gt" / "depth" / f"{stem}.pfm")[1::2, 1::2]
+            m = (gt > 0) & (pred > 0)
+            within.append(np.abs(pred[m] / gt[m] - 1) < 0.01)
+        cams = {p.name: read_cam_txt(p) for p in sorted((ws / "depth").glob("*_cam.txt"))}
+        runs[scale] = dict(xyz=cloud.read_points(ws / "fused.ply"),
+                           within=float(np.mean(np.concatenate(within))), cams=cams)
+    base = runs[1.0]
+    n0 = len(base["xyz"])
+    assert n0 > 50_000 and base["within"] > 0.5, (n0, base["within"])
+    for scale in (1000.0, 0.001):
+        r = runs[scale]
+        for name, cam in r["cams"].items():  # the same ranges, hypotheses and poses, in the other unit
+            c0 = base["cams"][name]
+            assert cam.num_depth == c0.num_depth, name
+            np.testing.assert_allclose([cam.depth_min, cam.depth_max], [scale * c0.depth_min, scale * c0.depth_max],
+                                       rtol=1e-5)
+        assert abs(len(r["xyz"]) - n0) < 0.02 * n0, (scale, len(r["xyz"]), n0)
+        assert abs(r["within"] - base["within"]) < 0.005, (scale, r["within"], base["within"])
+        near = cloud.nearest_distances(r["xyz"] / scale, base["xyz"])  # [N] in scene units
+        assert np.median(near) < 1e-4 * 5.0 and np.mean(near < 0.01 * 5.0) > 0.99, (scale, np.median(near))
