@@ -10,6 +10,12 @@ Conventions (stated once, used everywhere; see docs/conventions.md):
 - units are those of the COLMAP model (millimetres for DTU, metres for most SfM scenes).
 """
 
+import zlib  # noqa: F401  (before pycolmap can load it: fastmvs_cli.zlib_order)
+
+from fastmvs_cli import zlib_order as _zlib_order
+
+_zlib_order.check()
+
 __version__ = "0.1.0"
 
 _API = ("load_scene", "load_model", "estimate_depth", "compute_depth_maps", "adapt_model", "fuse", "reconstruct",

@@ -60,6 +60,43 @@ def test_import_is_quick_and_names_the_api():
     assert set(fm.__all__) >= {"load_scene", "load_model", "estimate_depth", "compute_depth_maps", "fuse", "reconstruct"}
 
 
+def test_pycolmap_before_fastmvs_is_refused_with_the_fix_and_fastmvs_first_keeps_zlib_working():
+    """pycolmap's Linux wheel exports a zlib of its own (fastmvs_cli.zlib_order): a process that
+    loads pycolmap before anything else that loads zlib aborts at its first PNG or compression
+    ("free(): invalid pointer", measured with pycolmap 4.2.1: ``import pycolmap`` then
+    ``cv2.imencode('.png', ...)`` or ``fm.reconstruct(...)``). ``import fastmvs_cli`` first (or numpy)
+    keeps zlib working; pycolmap first is refused on ``import fastmvs_cli`` with the fix, where
+    the wheel bundles its zlib. Each case in a fresh interpreter."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+
+    def run(code: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+
+    work = ("import zlib, cv2, numpy as np\n"
+            "for k in range(20): zlib.compress(np.random.default_rng(k).integers(0, 255, 200_000, np.uint8).tobytes(), 1)\n"
+            "ok, png = cv2.imencode('.png', np.random.default_rng(0).integers(0, 255, (256, 256, 3), np.uint8))\n"
+            "assert ok and (cv2.imdecode(png, cv2.IMREAD_COLOR) is not None)\n"
+            "print('zlib works')\n")
+    for first in ("import fastmvs_cli, pycolmap\n", "import numpy, pycolmap, fastmvs_cli\n"):
+        res = run(first + work)
+        assert res.returncode == 0 and "zlib works" in res.stdout, (first, res.returncode, res.stderr[-1500:])
+    # does this pycolmap bundle its own zlib? (asked in the safe order: zlib loaded first)
+    probe = run("import zlib, ctypes, pycolmap, pycolmap._core as c\n"
+                "z = ctypes.CDLL('libz.so.1').deflateEnd\n"
+                "print(ctypes.cast(ctypes.CDLL(c.__file__).deflateEnd, ctypes.c_void_p).value"
+                " != ctypes.cast(z, ctypes.c_void_p).value)")
+    assert probe.returncode == 0, probe.stderr[-1500:]
+    late = run("import pycolmap\nimport fastmvs_cli\nprint('imported')")
+    if probe.stdout.strip() == "True":
+        assert late.returncode == 1 and "import fastmvs_cli (or numpy) before pycolmap" in late.stderr, late.stderr[-1500:]
+    else:  # a pycolmap without its own zlib: nothing to refuse
+        assert late.returncode == 0 and "imported" in late.stdout, late.stderr[-1500:]
+
+
 def test_estimate_depth_writes_nothing_and_matches_the_written_maps(projects, model, tmp_path):
     syn = projects[0]
     scene = fm.load_scene(syn.path, workspace=tmp_path / "ws", config=SCENE)
