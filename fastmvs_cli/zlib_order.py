@@ -2,11 +2,11 @@
 
 pycolmap 4.2's Linux wheel links its own zlib (1.3.2) into ``pycolmap/_core`` and exports its
 symbols. When ``_core`` is the first object to load the system's ``libz.so.1`` (as its dependency),
-that libz resolves its internal calls to pycolmap's copies first, and from then on every zlib user
-in the process (Python's ``zlib``, OpenCV's PNG encoder, ``gzip``, ``numpy.savez_compressed``)
-corrupts the heap: Python aborts with "free(): invalid pointer" and no traceback, e.g. at the first
-depth preview or synthetic image fastmvs writes. Loaded in any other order (numpy, torch, cv2,
-zlib or fastmvs_cli imported before pycolmap) it works. So ``import fastmvs_cli`` loads zlib itself,
+every later zlib user in the process corrupts the heap (measured: Python's ``zlib.compress`` and
+OpenCV's PNG encoder, so also what uses them: gzip, zipfile, depth previews, synthetic images):
+Python aborts with "free(): invalid pointer" and no traceback. Likely cause: that libz then binds
+its internal calls to pycolmap's copies, the first in its lookup scope. Loaded in any other order
+(numpy, torch, cv2, zlib or fastmvs_cli imported before pycolmap) it works. So ``import fastmvs_cli`` loads zlib itself,
 and refuses to go on, with the fix, when pycolmap got there first (:func:`check`).
 """
 
