@@ -28,8 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-OFFICIAL = REPO.parent / "shared" / "reference" / "fastmvsnet_official" / "pretrained.pth"
+from bench_cloud import OFFICIAL, REPO
 SCENE = dict(kind="object", num_views=71, size=(720, 1280), seed=9_100_011, backdrop=4.0, elevation_deg=(5.0, 15.0),
              view_step_deg=5.0)
 
@@ -88,8 +87,9 @@ def main(argv: list[str] | None = None) -> None:
         if a.before:
             now, old = results[(w, "now")]["views"], results[(w, "before")]["views"]
             widest = sorted(old, key=lambda n: -old[n]["far"] / old[n]["near"])[:5]
-            print(f"{w}: views better / worse now (sparse within 1 %): {sum(now[n]['sparse'] > old[n]['sparse'] for n in now)}"
-                  f" / {sum(now[n]['sparse'] < old[n]['sparse'] for n in now)} of {len(now)}")
+            better = sum(now[n]["sparse"] > old[n]["sparse"] for n in now)
+            worse = sum(now[n]["sparse"] < old[n]["sparse"] for n in now)
+            print(f"{w}: views better / worse now (sparse within 1 %): {better} / {worse} of {len(now)}")
             for n in widest:
                 o, v = old[n], now[n]
                 print(f"  {n}: range {o['near']:.3g}-{o['far']:.3g} (far/near {o['far'] / o['near']:.1f}) -> "

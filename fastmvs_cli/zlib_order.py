@@ -6,13 +6,13 @@ every later zlib user in the process corrupts the heap (measured: Python's ``zli
 OpenCV's PNG encoder, so also what uses them: gzip, zipfile, depth previews, synthetic images):
 Python aborts with "free(): invalid pointer" and no traceback. Likely cause: that libz then binds
 its internal calls to pycolmap's copies, the first in its lookup scope. Loaded in any other order
-(numpy, torch, cv2, zlib or fastmvs_cli imported before pycolmap) it works. So ``import fastmvs_cli`` loads zlib itself,
-and refuses to go on, with the fix, when pycolmap got there first (:func:`check`).
+(numpy, torch, cv2, zlib or fastmvs_cli imported before pycolmap) it works. So ``import
+fastmvs_cli`` loads zlib itself, and refuses to go on, with the fix, when pycolmap got there first
+(:func:`check`; ctypes is imported only then).
 """
 
 from __future__ import annotations
 
-import ctypes
 import os
 import sys
 
@@ -20,6 +20,7 @@ import sys
 def loaded_objects() -> list[str]:
     """Paths of the shared objects in this process, in the order they were loaded ([] where
     ``dl_iterate_phdr`` is not available: not Linux)."""
+    import ctypes
 
     class Info(ctypes.Structure):
         _fields_ = [("addr", ctypes.c_void_p), ("name", ctypes.c_char_p), ("phdr", ctypes.c_void_p),
@@ -50,6 +51,8 @@ def pycolmap_loaded_zlib(objects: list[str] | None = None) -> bool:
     libz = next((k for k, n in enumerate(objects) if os.path.basename(n).startswith("libz.so")), None)
     if core is None or libz is None or libz < core:
         return False
+    import ctypes
+
     try:
         own = ctypes.cast(ctypes.CDLL(objects[core]).deflateEnd, ctypes.c_void_p).value
         system = ctypes.cast(ctypes.CDLL(objects[libz]).deflateEnd, ctypes.c_void_p).value

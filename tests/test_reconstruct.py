@@ -224,14 +224,14 @@ def test_fastmvs_reconstruct_is_the_same_in_any_unit(tmp_path):
         make_scene(proj, kind="object", num_views=8, size=(320, 256), seed=11, scale=scale, dense_points=False)
         res = fastmvs("reconstruct", proj, "-o", ws, "--device", "cpu", "--weights", any_weights(), timeout=300)
         assert res.returncode == 0, (scale, res.stdout[-2000:], res.stderr[-2000:])
-        within = []
+        within, cams = [], {}
         for cam_file in sorted((ws / "depth").glob("*_cam.txt")):
             stem = cam_file.name[:-len("_cam.txt")]
+            cams[stem] = read_cam_txt(cam_file)
             pred = read_pfm(ws / "depth" / f"{stem}.pfm")  # [128, 160]
             gt = read_pfm(proj / "gt" / "depth" / f"{stem}.pfm")[1::2, 1::2]
             m = (gt > 0) & (pred > 0)
             within.append(np.abs(pred[m] / gt[m] - 1) < 0.01)
-        cams = {p.name: read_cam_txt(p) for p in sorted((ws / "depth").glob("*_cam.txt"))}
         runs[scale] = dict(xyz=cloud.read_points(ws / "fused.ply"),
                            within=float(np.mean(np.concatenate(within))), cams=cams)
     base = runs[1.0]
@@ -239,7 +239,7 @@ def test_fastmvs_reconstruct_is_the_same_in_any_unit(tmp_path):
     assert n0 > 50_000 and base["within"] > 0.5, (n0, base["within"])
     for scale in (1000.0, 0.001):
         r = runs[scale]
-        for name, cam in r["cams"].items():  # the same ranges, hypotheses and poses, in the other unit
+        for name, cam in r["cams"].items():  # the same ranges and hypotheses, in the other unit
             c0 = base["cams"][name]
             assert cam.num_depth == c0.num_depth, name
             np.testing.assert_allclose([cam.depth_min, cam.depth_max], [scale * c0.depth_min, scale * c0.depth_max],
