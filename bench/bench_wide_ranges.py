@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fastmvs_cli.config import DEFAULT_WEIGHTS, SceneConfig, ViewConfig
+from fastmvs_cli.config import DEFAULT_WEIGHTS, NetworkConfig, SceneConfig, ViewConfig
 from fastmvs_cli.depth import FeatureCache, infer_view
 from fastmvs_cli.depth_io import read_pfm, stem_of
 from fastmvs_cli.eval.metrics import sparse_pairs
@@ -97,7 +97,7 @@ def score(scene, plan, out, index, gt_dir: Path | None, first_range, dtu: bool) 
 
 
 def run_scene(name: str, wname: str, methods, views_mode: str, ratio: float, out: Path, root: Path,
-              num_depth: int = 48, max_size: int = 640) -> dict:
+              num_depth: int = 48, max_size: int = 640, gn_steps: int = NetworkConfig.gn_steps) -> dict:
     f = out / wname / f"{name}.json"
     cache_res = json.loads(f.read_text()) if f.is_file() else {}
     far = 3.0 if name == "object_far" else 1.0
@@ -118,7 +118,7 @@ def run_scene(name: str, wname: str, methods, views_mode: str, ratio: float, out
                                           / (num_depth - 1)))
                  for p in plans]
     index = {int(pid): i for i, pid in enumerate(scene.point_ids)}
-    model = load_estimator(str(WEIGHTS[wname]), "cpu", "float32")
+    model = load_estimator(str(WEIGHTS[wname]), "cpu", "float32", gn_steps=gn_steps)
     fc = FeatureCache(model, scene)
     for plan in plans:
         r = plan.depth
@@ -154,12 +154,13 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--num-depth", type=int, default=48, help="D of every view (methods _xK: K times it)")
     ap.add_argument("--max-size", type=int, default=640, help="longest side of the network images")
+    ap.add_argument("--gn-steps", type=int, default=NetworkConfig.gn_steps, help="Gauss-Newton steps")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     root = a.out / "scenes"
     for w in a.weights:
         for s in a.scenes:
-            run_scene(s, w, a.methods, a.views, a.ratio, a.out, root, a.num_depth, a.max_size)
+            run_scene(s, w, a.methods, a.views, a.ratio, a.out, root, a.num_depth, a.max_size, a.gn_steps)
 
 
 if __name__ == "__main__":

@@ -144,13 +144,13 @@ def _read_record(folder: Path) -> dict:
 
 def _adapted_estimator(base, path: Path):
     """A DepthEstimator of the adapted weights at ``path``, run as ``base`` is (device, precision,
-    tuning), naming the base weights (``adapted_from``)."""
+    tuning, Gauss-Newton steps), naming the base weights (``adapted_from``)."""
     from fastmvs_cli.estimator import DepthEstimator
     from fastmvs_cli.network.fastmvsnet import NetworkRun
     from fastmvs_cli.weights import load_model, weights_id
 
     model, settings = load_model(path, base.device)
-    run = NetworkRun(precision=base.run.precision, tuning=base.run.tuning)
+    run = NetworkRun(precision=base.run.precision, tuning=base.run.tuning, gn_steps=base.run.gn_steps)
     return DepthEstimator(model, settings, base.device, weights_id(path), path, run, adapted_from=base.weights_id)
 
 

@@ -43,14 +43,14 @@ def load_scene(project: str | Path, images: str | Path | None = None, workspace:
 
 
 def load_model(weights: str | Path | None = NetworkConfig.weights, device: Any = NetworkConfig.device,
-               precision: str = NetworkConfig.precision):
+               precision: str = NetworkConfig.precision, gn_steps: int = NetworkConfig.gn_steps):
     """A :class:`fastmvs_cli.estimator.DepthEstimator`: the network with its weights (None: the
     project's own, or the official ``pretrained.pth``, or ours as ``.safetensors``), on ``device``
-    ('auto', 'cpu', 'cuda[:k]'), at ``precision`` ('auto', 'float32', 'bfloat16', 'float16').
-    Load it once and pass it to every call below."""
+    ('auto', 'cpu', 'cuda[:k]'), at ``precision`` ('auto', 'float32', 'bfloat16', 'float16'),
+    refining with ``gn_steps`` Gauss-Newton steps. Load it once and pass it to every call below."""
     from fastmvs_cli.estimator import load_estimator
 
-    return load_estimator(weights, device, precision)
+    return load_estimator(weights, device, precision, gn_steps=gn_steps)
 
 
 @dataclass

@@ -333,6 +333,9 @@ PRECISION_OPT = typer.Option(NetworkConfig.precision, "--precision",
                              help="Convolutions in float32, bfloat16 (CPU with AMX/AVX512-BF16, CUDA), float16 "
                              "(CUDA) or auto (bfloat16 on a CPU with bfloat16 units, float32 for the official "
                              "checkpoint and elsewhere).")
+GN_STEPS_OPT = typer.Option(NetworkConfig.gn_steps, "--gn-steps",
+                            help="Gauss-Newton refinement steps (the paper: 1; each further step refines the depth "
+                                 "the last one left: about 0.12 s per 1280x960 view on 2 CPU cores).")
 ADAPT_OPT = typer.Option(False, "--adapt/--no-adapt",
                          help="Before the depth stage, fine-tune the weights on the project's own views (photometric "
                               "loss; held-out views decide when to stop and whether the result is kept). The adapted "
@@ -368,6 +371,7 @@ def depth(
     weights: Optional[Path] = WEIGHTS_OPT,
     device: str = DEVICE_OPT,
     precision: str = PRECISION_OPT,
+    gn_steps: int = GN_STEPS_OPT,
     save_stages: bool = typer.Option(False, "--save-stages", help="Also write the coarse and propagated depth maps."),
     max_size: int = MAX_SIZE_OPT,
     upscale: bool = UPSCALE_OPT,
@@ -417,14 +421,14 @@ def depth(
                          "or run `fastmvs reconstruct --adapt --ray`")
     if ray is not None:
         return _depth_on_ray(project, images, output, keys, view_keys(sources), weights, device, precision, save_stages,
-                             scfg, vcfg, rcfg)
+                             scfg, vcfg, rcfg, gn_steps)
     if len(keys) > 1:
         from fastmvs_cli.errors import ViewError
 
         raise ViewError(f"--view {view}: several views need --ray (e.g. --ray local); without it run `fastmvs depth` "
                         "once per view, or `fastmvs reconstruct` for all")
     ws = workspace_of(project, images, output)
-    model = load_model(weights, device, precision)
+    model = load_model(weights, device, precision, gn_steps)
     with workspace_session(ws):
         scene, scfg = load_scene_within_memory(project, images, ws, scfg, vcfg, model.device)  # may lower --max-size
         if scene.undistorted:
@@ -448,7 +452,7 @@ def depth(
 
 
 def _depth_on_ray(project, images, output, keys, sources, weights, device, precision, save_stages, scfg, vcfg,
-                  rcfg) -> None:
+                  rcfg, gn_steps: int = NetworkConfig.gn_steps) -> None:
     """`fastmvs depth --view A,B,... --ray ADDRESS`: those views' depth maps on a Ray actor pool (--sources
     only with one view)."""
     from fastmvs_cli import distributed
@@ -462,7 +466,7 @@ def _depth_on_ray(project, images, output, keys, sources, weights, device, preci
     distributed.import_ray()
     distributed.check_config(rcfg)
     ws = workspace_of(project, images, output)
-    model = load_model(weights, device, precision)
+    model = load_model(weights, device, precision, gn_steps)
     bars, tell = _progress_bars()
     with workspace_session(ws):
         scene, scfg = load_scene_within_memory(project, images, ws, scfg, vcfg, model.device)
@@ -545,6 +549,7 @@ def reconstruct(
     weights: Optional[Path] = WEIGHTS_OPT,
     device: str = DEVICE_OPT,
     precision: str = PRECISION_OPT,
+    gn_steps: int = GN_STEPS_OPT,
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute views whose depth files already exist."),
     save_stages: bool = typer.Option(False, "--save-stages", help="Also write the coarse and propagated depth maps."),
     max_size: int = MAX_SIZE_OPT,
@@ -582,7 +587,7 @@ def reconstruct(
             project, output, images=images, scene_config=scene_config(max_size, upscale, pad),
             view_config=view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright, depth_sampling,
                                     second_pass),
-            network=replace_some(NetworkConfig(), device=device, precision=precision,
+            network=replace_some(NetworkConfig(), device=device, precision=precision, gn_steps=gn_steps,
                                  weights=str(weights) if weights else None),
             fuse_config=fuse_config(eta, views, prob, check_views, rel_depth),
             config=replace_some(ReconstructConfig(), overwrite=overwrite, save_stages=save_stages),

@@ -180,6 +180,13 @@ class NetworkConfig:
     step always run in float32."""
     weights: str | None = None
     """Weights file; None: the project's own default weights in weights/."""
+    gn_steps: int = 5
+    """Gauss-Newton steps of the refinement (the paper: one, as the weights were trained). Each
+    further step starts from the depth the last one left, with the same features and the same test
+    (an update is kept only where it lowers the feature residual): 1 -> 5 steps took the real
+    scenes' sparse points within 1 % up by 0.2-4.3 points (ours) and 0.0-2.0 (official), the
+    synthetic scenes' exact-GT pixels by 0.5-1.6; 8 steps add at most 0.3 more. About 0.12 s a
+    step per 1280x960 view on 2 CPU cores ("Gauss-Newton steps" in docs/measurements.md)."""
 
 
 #: Architecture tag written into our weights' JSON; a file with another tag is refused.

@@ -56,8 +56,8 @@ def depth_paths(out_dir: Path, view_name: str) -> dict[str, Path]:
 
 def made_with(plan, estimator, pad: str = "edge") -> dict:
     """Everything besides the images that decides a view's depth map: weights (and the base weights
-    of adapted ones), precision, network image size and padding (``SceneConfig.pad``), sources,
-    turn and depth hypotheses. Written beside the maps (``<stem>.made_with.json``) so that a rerun
+    of adapted ones), precision, Gauss-Newton steps, network image size and padding
+    (``SceneConfig.pad``), sources, turn and depth hypotheses. Written beside the maps (``<stem>.made_with.json``) so that a rerun
     redoes a view made with other settings instead of keeping it."""
     from fastmvs_cli.devices import precision_name
 
@@ -67,7 +67,13 @@ def made_with(plan, estimator, pad: str = "edge") -> dict:
             "size": [int(cam.width), int(cam.height)], "pad": pad, "sources": [v.name for v, _ in plan.sources],
             "quarters": int(plan.quarters), "source_quarters": plan.view_quarters[1:],
             "depth": [float(r.depth_min), float(r.depth_interval), int(r.num_depth), float(r.depth_max)],
-            **_sampling_settings(r), **_adapted_settings(estimator)}
+            **_sampling_settings(r), **_gn_settings(estimator), **_adapted_settings(estimator)}
+
+
+def _gn_settings(estimator) -> dict:
+    """made_with entry of the Gauss-Newton steps: none for the paper's one step (what every map made
+    before the setting existed had), so those maps are redone at another count and kept at one."""
+    return {"gn_steps": int(estimator.run.gn_steps)} if estimator.run.gn_steps != 1 else {}
 
 
 def _adapted_settings(estimator) -> dict:

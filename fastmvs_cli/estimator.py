@@ -71,18 +71,30 @@ class DepthEstimator:
         return self.model.forward_from_features(ref_images, features, K, cam_from_world, depth_values, self.run)
 
 
+def check_gn_steps(steps) -> None:
+    """--gn-steps: a whole number of at least 1 (one-line error otherwise)."""
+    from fastmvs_cli.errors import FastMVSError
+
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise FastMVSError(f"--gn-steps {steps!r}: the Gauss-Newton steps must be a whole number of at least 1 "
+                           f"(the default {NetworkConfig.gn_steps}; 1 as the paper)")
+
+
 def load_estimator(weights=None, device: str | torch.device | None = NetworkConfig.device,
-                   precision: str = NetworkConfig.precision, tuning: NetworkTuning = NetworkTuning()) -> DepthEstimator:
+                   precision: str = NetworkConfig.precision, tuning: NetworkTuning = NetworkTuning(),
+                   gn_steps: int = NetworkConfig.gn_steps) -> DepthEstimator:
     """A DepthEstimator from a weights file (weights.load_model: None is the project's default
     weights). device: 'auto', 'cpu', 'cuda[:k]' or a torch.device; precision: --precision
     (devices.resolve_precision; 'auto' depends on the weights, a bad value fails before the file is
-    read). ``tuning.bn_eps`` is the module's own (FastMVSNet's default); the rest is this run's."""
+    read); gn_steps: Gauss-Newton steps of the refinement (NetworkConfig.gn_steps, at least 1).
+    ``tuning.bn_eps`` is the module's own (FastMVSNet's default); the rest is this run's."""
     from fastmvs_cli.devices import resolve_device, resolve_precision
     from fastmvs_cli.weights import load_model, weights_id, weights_path
 
+    check_gn_steps(gn_steps)
     dev = resolve_device(device)
     resolve_precision(precision, dev)
     path = weights_path(weights)
     model, settings = load_model(path, dev)
-    run = NetworkRun(precision=resolve_precision(precision, dev, settings.source), tuning=tuning)
+    run = NetworkRun(precision=resolve_precision(precision, dev, settings.source), tuning=tuning, gn_steps=gn_steps)
     return DepthEstimator(model, settings, dev, weights_id(path), path, run)

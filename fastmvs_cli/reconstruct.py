@@ -169,10 +169,12 @@ def check_options(scene_config: SceneConfig, view_config: ViewConfig, network: N
     wait for every depth map). -> the torch device of ``network.device``."""
     from fastmvs_cli import fusion, scene, views
     from fastmvs_cli.devices import resolve_precision
+    from fastmvs_cli.estimator import check_gn_steps
 
     scene.check_config(scene_config)
     views.check_config(view_config)
     fusion.check_config(fuse_config)
+    check_gn_steps(network.gn_steps)
     device = resolve_device(network.device)
     resolve_precision(network.precision, device)
     return device
@@ -202,7 +204,8 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
 
     if estimator is not None:
         network = NetworkConfig(device=str(estimator.device), precision=precision_name(estimator.precision),
-                                weights=estimator.weights_file and str(estimator.weights_file))
+                                weights=estimator.weights_file and str(estimator.weights_file),
+                                gn_steps=estimator.run.gn_steps)
     check_options(scene_config, view_config, network, fuse_config)
     if adapt is not None:
         from fastmvs_cli.adapt import check_config
@@ -219,7 +222,7 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
     # The model is loaded even when every view may be done: which weights and precision made a
     # depth map is part of its made_with file, and a view made otherwise is redone.
     if estimator is None:
-        estimator = load_estimator(network.weights, network.device, network.precision)
+        estimator = load_estimator(network.weights, network.device, network.precision, gn_steps=network.gn_steps)
     t_model = time.perf_counter() - t
     with wspace.session(ws):
         if ray_config.address is None:

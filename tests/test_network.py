@@ -173,6 +173,23 @@ def test_gauss_newton_step_moves_towards_true_depth():
     assert ((again - true).abs()[0, 0, 4:-4, 4:-4] < 0.01).float().mean() >= 0.99
 
 
+def test_more_gauss_newton_steps_go_on_from_where_the_last_stopped():
+    """steps=k is the step applied k times with the same features, and a start too far for one
+    step (0.2 on a plane at 10, the step's reach is about 0.1 here) gets there with more."""
+    h, w = 48, 64
+    K, cams = _plane_setup(h, w, f=60.0)
+    feats = _render_plane_features(K, cams, h, w, max_freq=0.4).permute(0, 1, 3, 4, 2)   # [1, V, h, w, C]
+    true = torch.full((1, 1, h, w), Z0)
+    start = true + 0.2 * torch.sign(torch.randn(1, 1, h, w, generator=torch.Generator().manual_seed(0)))
+    one = gauss_newton_step(start, feats[:, 0], feats[:, 1:], K, cams)
+    two = gauss_newton_step(one, feats[:, 0], feats[:, 1:], K, cams)
+    assert torch.equal(gauss_newton_step(start, feats[:, 0], feats[:, 1:], K, cams, steps=2), two)
+    three = gauss_newton_step(start, feats[:, 0], feats[:, 1:], K, cams, steps=3)
+    err1, err3 = ((d - true).abs()[0, 0, 4:-4, 4:-4] for d in (one, three))
+    assert err3.median() < 0.4 * err1.median()
+    assert (err3 < 0.002).float().mean() > 0.7 > 0.2 > (err1 < 0.002).float().mean()   # measured 0.76, 0.13
+
+
 def test_sample_hwc_matches_grid_sample():
     g = torch.Generator().manual_seed(1)
     img = torch.randn(2, 16, 9, 13, generator=g, dtype=torch.float64)
@@ -388,7 +405,8 @@ def test_fused_cost_volume_matches_torch(monkeypatch, seed):
     assert torch.allclose(fused, ref, atol=1e-5, rtol=1e-5)
 
 
-def test_fused_gauss_newton_matches_torch(monkeypatch):
+@pytest.mark.parametrize("steps", [1, 3])
+def test_fused_gauss_newton_matches_torch(monkeypatch, steps):
     from fastmvs_cli.network.gauss_newton import gauss_newton_fused, gn_feature_map
 
     g = torch.Generator().manual_seed(3)
@@ -398,10 +416,10 @@ def test_fused_gauss_newton_matches_torch(monkeypatch):
     conv2 = torch.randn(1, 4, 32, h // 2, w // 2, generator=g)
     depth = Z0 + 0.3 * torch.randn(1, 1, h, w, generator=g)
     with torch.inference_mode():
-        fused = gauss_newton_fused(depth, conv1, conv2, K, cams)
+        fused = gauss_newton_fused(depth, conv1, conv2, K, cams, steps=steps)
         maps = [gn_feature_map(conv1[:, i], conv2[:, i]) for i in range(4)]      # [1, h, w, 48] each
         _torch_path(monkeypatch)
-        ref = gauss_newton_step(depth, maps[0], torch.stack(maps[1:], 1), K, cams)
+        ref = gauss_newton_step(depth, maps[0], torch.stack(maps[1:], 1), K, cams, steps=steps)
     moved = (ref - depth).abs() > 1e-4
     assert moved.float().mean() > 0.3                  # the step really changes the depth
     close = (fused - ref).abs() < 1e-3 * (ref - depth).abs().clamp(min=1e-3)
@@ -411,13 +429,18 @@ def test_fused_gauss_newton_matches_torch(monkeypatch):
 def test_fused_and_torch_network_agree(monkeypatch):
     model = _random_model()
     images, K, cams, dv = _tiny_inputs(seed=11)
+    three = NetworkRun(gn_steps=3)
     with torch.inference_mode():
-        fused = model(images, K, cams, dv)
+        fused, fused3 = model(images, K, cams, dv), model(images, K, cams, dv, run=three)
         _torch_path(monkeypatch)
-        ref = model(images, K, cams, dv)
+        ref, ref3 = model(images, K, cams, dv), model(images, K, cams, dv, run=three)
     assert torch.allclose(fused["prob_volume"], ref["prob_volume"], atol=1e-5)
-    diff = (fused["refined_depth"] - ref["refined_depth"]).abs()
-    assert (diff < 1e-3).float().mean() > 0.995
+    for a, b in ((fused, ref), (fused3, ref3)):
+        diff = (a["refined_depth"] - b["refined_depth"]).abs()
+        assert (diff < 1e-3).float().mean() > 0.995
+    # the run's steps reach the refinement (and only it)
+    assert torch.equal(fused3["propagated_depth"], fused["propagated_depth"])
+    assert ((fused3["refined_depth"] - fused["refined_depth"]).abs() > 1e-4).float().mean() > 0.05
 
 
 def test_precision_choice():

@@ -248,3 +248,46 @@ def test_fastmvs_reconstruct_is_the_same_in_any_unit(tmp_path):
         assert abs(r["within"] - base["within"]) < 0.005, (scale, r["within"], base["within"])
         near = cloud.nearest_distances(r["xyz"] / scale, base["xyz"])  # [N] in scene units
         assert np.median(near) < 1e-4 * 5.0 and np.mean(near < 0.01 * 5.0) > 0.99, (scale, np.median(near))
+
+
+@pytest.mark.slow
+def test_fastmvs_gn_steps_refine_towards_the_exact_depth_and_count_as_a_setting(tmp_path):
+    """`--gn-steps`: more Gauss-Newton steps (the default, NetworkConfig.gn_steps) bring more pixels
+    within 1 % of the exact depth than the paper's one, on a rendered scene through the installed CLI; the count is
+    part of each view's made_with record, so a rerun at another count redoes every view, and at the
+    same count skips them. A bad count is refused before any work."""
+    from fastmvs_cli.depth_io import read_pfm
+    from fastmvs_cli.synthetic import make_scene
+    from test_bad_inputs import fastmvs, refused
+
+    proj, ws = tmp_path / "proj", tmp_path / "ws"
+    make_scene(proj, kind="object", num_views=8, size=(320, 256), seed=12, dense_points=False)
+    args = ("reconstruct", proj, "-o", ws, "--device", "cpu", "--weights", any_weights())
+
+    def within() -> float:
+        hits = []
+        for made in sorted((ws / "depth").glob("*.made_with.json")):
+            stem = made.name[:-len(".made_with.json")]
+            pred = read_pfm(ws / "depth" / f"{stem}.pfm")                        # [128, 160]
+            gt = read_pfm(proj / "gt" / "depth" / f"{stem}.pfm")[1::2, 1::2]
+            m = (gt > 0) & (pred > 0)
+            hits.append(np.abs(pred[m] / gt[m] - 1) < 0.01)
+        return float(np.mean(np.concatenate(hits)))
+
+    def steps_recorded() -> set:
+        import json
+        return {json.loads(p.read_text()).get("gn_steps", 1) for p in (ws / "depth").glob("*.made_with.json")}
+
+    refused(fastmvs(*args, "--gn-steps", "0"), "--gn-steps")
+    assert not (ws / "depth").exists() or not any((ws / "depth").iterdir())
+    runs = {}
+    for steps in ("1", None, None):
+        res = fastmvs(*args, *(("--gn-steps", steps) if steps else ()), timeout=300)
+        assert res.returncode == 0, (steps, res.stdout[-2000:], res.stderr[-2000:])
+        runs.setdefault(steps, []).append((res.stdout, within(), steps_recorded()))
+    (out1, w1, rec1), = runs["1"]
+    (out_n, w_n, rec_n), (again, _, _) = runs[None]
+    assert NetworkConfig.gn_steps > 1 and rec1 == {1} and rec_n == {NetworkConfig.gn_steps}
+    assert "8 views computed" in out_n and "0 already done" in out_n, out_n[-1500:]
+    assert "0 views computed" in again and "8 already done" in again, again[-1500:]
+    assert w_n > w1 + 0.005, (w1, w_n)

@@ -12,7 +12,7 @@ Stages (input H x W, V views with the reference first, D hypotheses):
 3. regulariser -> prob_volume = softmax(-cost) over D; coarse_depth = soft argmax [B, 1, H/8, W/8];
    coarse_prob_lowres = 2-bin confidence; coarse_prob = bilinear x2 [B, 1, H/4, W/4].
 4. propagation: coarse_depth nearest x2 -> weighted 3x3 sum with learned weights [B, 1, H/4, W/4].
-5. Gauss-Newton: propagated depth nearest x2 -> one GN step -> refined_depth [B, 1, H/2, W/2].
+5. Gauss-Newton: propagated depth nearest x2 -> GN steps (NetworkRun.gn_steps; the paper: one) -> refined_depth [B, 1, H/2, W/2].
 
 ``confidence`` is coarse_prob bilinearly upsampled x2 (align_corners=False) to the refined
 resolution, the same interpolation the network uses from 1/8 to 1/4.
@@ -119,6 +119,9 @@ class NetworkRun:
     scratch: Scratch | None = None
     """Reusable buffers for the cost volume, the Gauss-Newton tables and concatenated cached features
     (one per run over many views); None: fresh memory each forward (lower peak)."""
+    gn_steps: int = 1
+    """Gauss-Newton steps of stage 5 (the paper and its training: one; inference takes
+    config.NetworkConfig.gn_steps through estimator.load_estimator)."""
     record_times: bool = False
     """On CUDA, synchronise around each stage so that ``stage_times`` is exact."""
     stage_times: dict[str, float] = field(default_factory=dict)
@@ -307,20 +310,23 @@ class FastMVSNet(nn.Module):
                               channels=features.gn_conv1.shape[2] + features.gn_conv2.shape[2]):
                 out["refined_depth"] = gauss_newton_fused(
                     depth_half, features.gn_conv1, features.gn_conv2, scale_intrinsics(K, 0.5), cam_from_world,
-                    tuning.gn_eps, buffer=scratch and (lambda shape, dtype: scratch("gn", shape, dtype)))
+                    tuning.gn_eps, buffer=scratch and (lambda shape, dtype: scratch("gn", shape, dtype)),
+                    steps=run.gn_steps)
             else:
-                out["refined_depth"] = self._gauss_newton_torch(depth_half, features, K, cam_from_world, tuning)
+                out["refined_depth"] = self._gauss_newton_torch(depth_half, features, K, cam_from_world, tuning,
+                                                                run.gn_steps)
         out["confidence"] = F.interpolate(out["coarse_prob"], scale_factor=2, mode="bilinear", align_corners=False)
         return out
 
     @staticmethod
-    def _gauss_newton_torch(depth_half, features: FeatureSet, K, cam_from_world, tuning: NetworkTuning) -> torch.Tensor:
+    def _gauss_newton_torch(depth_half, features: FeatureSet, K, cam_from_world, tuning: NetworkTuning,
+                            steps: int = 1) -> torch.Tensor:
         """Stage 5 with the pure-torch gauss_newton_step (training, CUDA, no C compiler)."""
         ref_feat = gn_feature_map(features.gn_conv1[:, 0], features.gn_conv2[:, 0])
         src = [(lambda i=i: gn_table(features.gn_conv1[:, i], features.gn_conv2[:, i]))
                for i in range(1, features.num_views)]
         return gauss_newton_step(depth_half, ref_feat, src, scale_intrinsics(K, 0.5),
-                                 cam_from_world, tuning.gn_chunk_points, tuning.gn_eps)
+                                 cam_from_world, tuning.gn_chunk_points, tuning.gn_eps, steps=steps)
 
 
 def check_inputs(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,

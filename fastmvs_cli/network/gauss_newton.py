@@ -1,4 +1,5 @@
-"""One differentiable Gauss-Newton step on depth at 1/2 resolution.
+"""Differentiable Gauss-Newton steps on depth at 1/2 resolution (the paper takes one; ``steps``
+repeats it from the updated depth with the same feature tables).
 
 Features (checkpoint name ``flow_img_conv``): the FeatureNet's conv1 (16 ch, 1/2 res) and conv2
 (32 ch, 1/4 res, bilinearly resized to 1/2) concatenated -> F_v: [B, 48, H/2, W/2] per view.
@@ -126,8 +127,8 @@ def padded_source(src_feats, i: int, pad: int = SAMPLE_PAD) -> torch.Tensor:
 
 def gauss_newton_step(depth: torch.Tensor, feat_ref: torch.Tensor, src_feats, K: torch.Tensor,
                       cam_from_world: torch.Tensor, chunk_points: int = 10_240, eps: float = 1e-6,
-                      workers: int | None = None) -> torch.Tensor:
-    """Refine depth by one Gauss-Newton step.
+                      workers: int | None = None, steps: int = 1) -> torch.Tensor:
+    """Refine depth by ``steps`` Gauss-Newton steps (each from the depth the last one left).
 
     depth: [B, 1, h, w]; feat_ref: channels-last [B, h, w, C]; src_feats: the S source views'
     channels-last features (see padded_source; the S padded tables are kept for the second pass); K: [B, V, 3, 3] at this resolution (V = S + 1,
@@ -171,30 +172,33 @@ def gauss_newton_step(depth: torch.Tensor, feat_ref: torch.Tensor, src_feats, K:
         parts = map_chunks(chunk, rows, workers)
         return [torch.cat([p[j] for p in parts], 1) for j in range(len(parts[0]))]
 
-    # Pass 1: residual, Jacobian and their sums over channels and views at the current depth,
-    # one source view (and its feature table) at a time.
-    totals = None
-    for i in range(s):
-        sums = residual_and_jacobian(i, d, True)
-        totals = sums if totals is None else [a + x for a, x in zip(totals, sums)]
-    jtr, jtj, res_old = totals                                                   # [B, h*w] each
-    d_new = d.squeeze(1).float() - jtr / (jtj + eps)
+    out = d.squeeze(1).float()                                                   # [B, h*w]
+    for _ in range(steps):
+        # Pass 1: residual, Jacobian and their sums over channels and views at the current depth,
+        # one source view (and its feature table) at a time.
+        totals = None
+        for i in range(s):
+            sums = residual_and_jacobian(i, d, True)
+            totals = sums if totals is None else [a + x for a, x in zip(totals, sums)]
+        jtr, jtj, res_old = totals                                               # [B, h*w] each
+        d_new = out - jtr / (jtj + eps)
 
-    # Pass 2: summed |r| at the updated depth; keep the update where it is smaller.
-    dn = d_new.detach().to(K.dtype).unsqueeze(1)
-    res_new = None
-    for i in range(s):
-        (l1,) = residual_and_jacobian(i, dn, False)
-        res_new = l1 if res_new is None else res_new + l1
+        # Pass 2: summed |r| at the updated depth; keep the update where it is smaller.
+        dn = d_new.detach().to(K.dtype).unsqueeze(1)
+        res_new = None
+        for i in range(s):
+            (l1,) = residual_and_jacobian(i, dn, False)
+            res_new = l1 if res_new is None else res_new + l1
+        out = torch.where(res_new < res_old, d_new, out)
+        d = out.to(K.dtype).unsqueeze(1)
     del tables
-    keep = res_new < res_old
-    return torch.where(keep, d_new, d.squeeze(1).float()).view(b, 1, h, w).to(depth.dtype)
+    return out.view(b, 1, h, w).to(depth.dtype)
 
 
 def gauss_newton_fused(depth: torch.Tensor, conv1: torch.Tensor, conv2: torch.Tensor, K: torch.Tensor,
                        cam_from_world: torch.Tensor, eps: float = 1e-6, workers: int | None = None,
-                       buffer=None) -> torch.Tensor:
-    """gauss_newton_step through the fused CPU kernel (kernels.c), from the raw GN features.
+                       buffer=None, steps: int = 1) -> torch.Tensor:
+    """gauss_newton_step (``steps`` of them) through the fused CPU kernel (kernels.c), from the raw GN features.
 
     depth: [B, 1, h, w]; conv1: [B, V, 16, h, w], conv2: [B, V, 32, h/2, w/2] (FeatureSet.gn_conv1 /
     gn_conv2, reference first); K: [B, V, 3, 3] at this resolution; cam_from_world: [B, V, 4, 4].
@@ -213,7 +217,9 @@ def gauss_newton_fused(depth: torch.Tensor, conv1: torch.Tensor, conv2: torch.Te
             kernels.gn_feature_map(conv1[i, j].permute(1, 2, 0), conv2[i, j].permute(1, 2, 0), maps[j], threads)
         rays = (torch.linalg.inv(K[i, 0]) @ grid).t()            # [P, 3]
         m, t = kernels.relative_projection(cam_from_world[i, 0], cam_from_world[i, 1:])
-        refined = kernels.gauss_newton(depth[i].reshape(-1).float(), rays, maps[0].reshape(h * w, c), maps[1:],
-                                       m, t, K[i, 1:], eps, threads)
+        refined = depth[i].reshape(-1).float()
+        for _ in range(steps):
+            refined = kernels.gauss_newton(refined, rays, maps[0].reshape(h * w, c), maps[1:], m, t, K[i, 1:], eps,
+                                           threads)
         out.append(refined.view(1, 1, h, w))
     return torch.cat(out).to(depth.dtype)
