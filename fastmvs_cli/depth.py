@@ -57,8 +57,9 @@ def depth_paths(out_dir: Path, view_name: str) -> dict[str, Path]:
 def made_with(plan, estimator, pad: str = "edge") -> dict:
     """Everything besides the images that decides a view's depth map: weights (and the base weights
     of adapted ones), precision, Gauss-Newton steps, network image size and padding
-    (``SceneConfig.pad``), sources, turn and depth hypotheses. Written beside the maps (``<stem>.made_with.json``) so that a rerun
-    redoes a view made with other settings instead of keeping it."""
+    (``SceneConfig.pad``), sources, turn and depth hypotheses. Written beside the maps
+    (``<stem>.made_with.json``) so that a rerun redoes a view made with other settings instead of
+    keeping it."""
     from fastmvs_cli.devices import precision_name
 
     r = plan.depth

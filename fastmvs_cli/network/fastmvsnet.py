@@ -12,7 +12,8 @@ Stages (input H x W, V views with the reference first, D hypotheses):
 3. regulariser -> prob_volume = softmax(-cost) over D; coarse_depth = soft argmax [B, 1, H/8, W/8];
    coarse_prob_lowres = 2-bin confidence; coarse_prob = bilinear x2 [B, 1, H/4, W/4].
 4. propagation: coarse_depth nearest x2 -> weighted 3x3 sum with learned weights [B, 1, H/4, W/4].
-5. Gauss-Newton: propagated depth nearest x2 -> GN steps (NetworkRun.gn_steps; the paper: one) -> refined_depth [B, 1, H/2, W/2].
+5. Gauss-Newton: propagated depth nearest x2 -> NetworkRun.gn_steps GN steps (the paper: one) ->
+   refined_depth [B, 1, H/2, W/2].
 
 ``confidence`` is coarse_prob bilinearly upsampled x2 (align_corners=False) to the refined
 resolution, the same interpolation the network uses from 1/8 to 1/4.
