@@ -175,7 +175,8 @@ def test_gauss_newton_step_moves_towards_true_depth():
 
 def test_more_gauss_newton_steps_go_on_from_where_the_last_stopped():
     """steps=k is the step applied k times with the same features, and a start too far for one
-    step (0.2 on a plane at 10, the step's reach is about 0.1 here) gets there with more."""
+    step (0.2 off a plane at depth 10) gets there with more (measured: median error 0.0036 after
+    one step, 0.00095 after three)."""
     h, w = 48, 64
     K, cams = _plane_setup(h, w, f=60.0)
     feats = _render_plane_features(K, cams, h, w, max_freq=0.4).permute(0, 1, 3, 4, 2)   # [1, V, h, w, C]

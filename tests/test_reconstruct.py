@@ -210,8 +210,8 @@ def test_fastmvs_reconstruct_is_the_same_in_any_unit(tmp_path):
     in thousandths of them and in thousands (make_scene's ``scale``: poses, points and GT depth
     multiplied by 1000 or 0.001, images identical) must give the same plans, depth and cloud up
     to that factor, through the installed CLI at its defaults. Measured (8 views 320x256, ours,
-    CPU float32, one Gauss-Newton step, before 5 became the default): 100,588 / 101,249 / 100,590 points; share of pixels within 1 % of the exact depth
-    64.04 / 64.03 / 64.06 %; 3-5 % of the confident pixels at 1000x and 0.1-0.7 % at 0.001x differ
+    CPU float32, one Gauss-Newton step, before 5 became the default): 100,588 / 101,249 / 100,590
+    points; share of pixels within 1 % of the exact depth 64.04 / 64.03 / 64.06 %; 3-5 % of the confident pixels at 1000x and 0.1-0.7 % at 0.001x differ
     by more than 1 % from the run in scene units (ambiguous pixels where rounding flips the answer)."""
     from fastmvs_cli.depth_io import read_cam_txt, read_pfm
     from fastmvs_cli.eval import cloud
@@ -253,9 +253,10 @@ def test_fastmvs_reconstruct_is_the_same_in_any_unit(tmp_path):
 @pytest.mark.slow
 def test_fastmvs_gn_steps_refine_towards_the_exact_depth_and_count_as_a_setting(tmp_path):
     """`--gn-steps`: more Gauss-Newton steps (the default, NetworkConfig.gn_steps) bring more pixels
-    within 1 % of the exact depth than the paper's one, on a rendered scene through the installed CLI; the count is
-    part of each view's made_with record, so a rerun at another count redoes every view, and at the
-    same count skips them. A bad count is refused before any work."""
+    within 1 % of the exact depth than the paper's one, on a rendered scene through the installed
+    CLI (measured, ours: 64.95 % with one step, 69.07 % with five); the count is part of each view's
+    made_with record, so a rerun at another count redoes every view, and at the same count skips
+    them. A bad count is refused before any work."""
     from fastmvs_cli.depth_io import read_pfm
     from fastmvs_cli.synthetic import make_scene
     from test_bad_inputs import fastmvs, refused
