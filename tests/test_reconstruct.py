@@ -211,8 +211,9 @@ def test_fastmvs_reconstruct_is_the_same_in_any_unit(tmp_path):
     multiplied by 1000 or 0.001, images identical) must give the same plans, depth and cloud up
     to that factor, through the installed CLI at its defaults. Measured (8 views 320x256, ours,
     CPU float32, one Gauss-Newton step, before 5 became the default): 100,588 / 101,249 / 100,590
-    points; share of pixels within 1 % of the exact depth 64.04 / 64.03 / 64.06 %; 3-5 % of the confident pixels at 1000x and 0.1-0.7 % at 0.001x differ
-    by more than 1 % from the run in scene units (ambiguous pixels where rounding flips the answer)."""
+    points; share of pixels within 1 % of the exact depth 64.04 / 64.03 / 64.06 %; 3-5 % of the
+    confident pixels at 1000x and 0.1-0.7 % at 0.001x differ by more than 1 % from the run in scene
+    units (ambiguous pixels where rounding flips the answer)."""
     from fastmvs_cli.depth_io import read_cam_txt, read_pfm
     from fastmvs_cli.eval import cloud
     from fastmvs_cli.synthetic import make_scene
