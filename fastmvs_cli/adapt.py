@@ -146,12 +146,11 @@ def _adapted_estimator(base, path: Path):
     """A DepthEstimator of the adapted weights at ``path``, run as ``base`` is (device, precision,
     tuning, Gauss-Newton steps), naming the base weights (``adapted_from``)."""
     from fastmvs_cli.estimator import DepthEstimator
-    from fastmvs_cli.network.fastmvsnet import NetworkRun
     from fastmvs_cli.weights import load_model, weights_id
 
     model, settings = load_model(path, base.device)
-    run = NetworkRun(precision=base.run.precision, tuning=base.run.tuning, gn_steps=base.run.gn_steps)
-    return DepthEstimator(model, settings, base.device, weights_id(path), path, run, adapted_from=base.weights_id)
+    return DepthEstimator(model, settings, base.device, weights_id(path), path, base.run.settings(),
+                          adapted_from=base.weights_id)
 
 
 def _batches(dataset, device: torch.device):

@@ -452,7 +452,7 @@ def depth(
 
 
 def _depth_on_ray(project, images, output, keys, sources, weights, device, precision, save_stages, scfg, vcfg,
-                  rcfg, gn_steps: int = NetworkConfig.gn_steps) -> None:
+                  rcfg, gn_steps: int) -> None:
     """`fastmvs depth --view A,B,... --ray ADDRESS`: those views' depth maps on a Ray actor pool (--sources
     only with one view)."""
     from fastmvs_cli import distributed

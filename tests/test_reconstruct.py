@@ -204,6 +204,21 @@ def test_poor_views_are_counted_not_fatal(tmp_path):
     assert res.feature_cache[1] >= 10  # every view's features at least once
 
 
+def _within_exact(proj: Path, ws: Path) -> float:
+    """Share of the depth pixels of every view in ``ws/depth`` within 1 % of the rendered project's
+    exact depth (GT at full size, sampled at the maps' half-size pixel centres)."""
+    from fastmvs_cli.depth_io import read_pfm
+
+    hits = []
+    for cam_file in sorted((ws / "depth").glob("*_cam.txt")):
+        stem = cam_file.name[:-len("_cam.txt")]
+        pred = read_pfm(ws / "depth" / f"{stem}.pfm")                         # [h/2, w/2]
+        gt = read_pfm(proj / "gt" / "depth" / f"{stem}.pfm")[1::2, 1::2]
+        m = (gt > 0) & (pred > 0)
+        hits.append(np.abs(pred[m] / gt[m] - 1) < 0.01)
+    return float(np.mean(np.concatenate(hits)))
+
+
 @pytest.mark.slow
 def test_fastmvs_reconstruct_is_the_same_in_any_unit(tmp_path):
     """A COLMAP model's unit is arbitrary (SfM fixes no scale): the same rendered scene in scene units,
@@ -214,7 +229,7 @@ def test_fastmvs_reconstruct_is_the_same_in_any_unit(tmp_path):
     points; share of pixels within 1 % of the exact depth 64.04 / 64.03 / 64.06 %; 3-5 % of the
     confident pixels at 1000x and 0.1-0.7 % at 0.001x differ by more than 1 % from the run in scene
     units (ambiguous pixels where rounding flips the answer)."""
-    from fastmvs_cli.depth_io import read_cam_txt, read_pfm
+    from fastmvs_cli.depth_io import read_cam_txt
     from fastmvs_cli.eval import cloud
     from fastmvs_cli.synthetic import make_scene
     from test_bad_inputs import fastmvs
@@ -225,16 +240,8 @@ def test_fastmvs_reconstruct_is_the_same_in_any_unit(tmp_path):
         make_scene(proj, kind="object", num_views=8, size=(320, 256), seed=11, scale=scale, dense_points=False)
         res = fastmvs("reconstruct", proj, "-o", ws, "--device", "cpu", "--weights", any_weights(), timeout=300)
         assert res.returncode == 0, (scale, res.stdout[-2000:], res.stderr[-2000:])
-        within, cams = [], {}
-        for cam_file in sorted((ws / "depth").glob("*_cam.txt")):
-            stem = cam_file.name[:-len("_cam.txt")]
-            cams[stem] = read_cam_txt(cam_file)
-            pred = read_pfm(ws / "depth" / f"{stem}.pfm")  # [128, 160]
-            gt = read_pfm(proj / "gt" / "depth" / f"{stem}.pfm")[1::2, 1::2]
-            m = (gt > 0) & (pred > 0)
-            within.append(np.abs(pred[m] / gt[m] - 1) < 0.01)
-        runs[scale] = dict(xyz=cloud.read_points(ws / "fused.ply"),
-                           within=float(np.mean(np.concatenate(within))), cams=cams)
+        cams = {f.name[:-len("_cam.txt")]: read_cam_txt(f) for f in sorted((ws / "depth").glob("*_cam.txt"))}
+        runs[scale] = dict(xyz=cloud.read_points(ws / "fused.ply"), within=_within_exact(proj, ws), cams=cams)
     base = runs[1.0]
     n0 = len(base["xyz"])
     assert n0 > 50_000 and base["within"] > 0.5, (n0, base["within"])
@@ -258,23 +265,12 @@ def test_fastmvs_gn_steps_refine_towards_the_exact_depth_and_count_as_a_setting(
     CLI (measured, ours: 64.95 % with one step, 69.07 % with five); the count is part of each view's
     made_with record, so a rerun at another count redoes every view, and at the same count skips
     them. A bad count is refused before any work."""
-    from fastmvs_cli.depth_io import read_pfm
     from fastmvs_cli.synthetic import make_scene
     from test_bad_inputs import fastmvs, refused
 
     proj, ws = tmp_path / "proj", tmp_path / "ws"
     make_scene(proj, kind="object", num_views=8, size=(320, 256), seed=12, dense_points=False)
     args = ("reconstruct", proj, "-o", ws, "--device", "cpu", "--weights", any_weights())
-
-    def within() -> float:
-        hits = []
-        for made in sorted((ws / "depth").glob("*.made_with.json")):
-            stem = made.name[:-len(".made_with.json")]
-            pred = read_pfm(ws / "depth" / f"{stem}.pfm")                        # [128, 160]
-            gt = read_pfm(proj / "gt" / "depth" / f"{stem}.pfm")[1::2, 1::2]
-            m = (gt > 0) & (pred > 0)
-            hits.append(np.abs(pred[m] / gt[m] - 1) < 0.01)
-        return float(np.mean(np.concatenate(hits)))
 
     def steps_recorded() -> set:
         import json
@@ -286,7 +282,7 @@ def test_fastmvs_gn_steps_refine_towards_the_exact_depth_and_count_as_a_setting(
     for steps in ("1", None, None):
         res = fastmvs(*args, *(("--gn-steps", steps) if steps else ()), timeout=300)
         assert res.returncode == 0, (steps, res.stdout[-2000:], res.stderr[-2000:])
-        runs.setdefault(steps, []).append((res.stdout, within(), steps_recorded()))
+        runs.setdefault(steps, []).append((res.stdout, _within_exact(proj, ws), steps_recorded()))
     (out1, w1, rec1), = runs["1"]
     (out_n, w_n, rec_n), (again, _, _) = runs[None]
     assert NetworkConfig.gn_steps > 1 and rec1 == {1} and rec_n == {NetworkConfig.gn_steps}

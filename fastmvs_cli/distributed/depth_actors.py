@@ -74,10 +74,10 @@ def lean_scene(scene):
 
 
 def model_spec(estimator) -> dict:
-    """What rebuilds ``estimator`` (a DepthEstimator) in an actor: settings, tuning, CPU weights,
-    precision, Gauss-Newton steps, weights id and file (and the base weights' id of adapted ones)."""
-    return {"settings": estimator.settings, "tuning": estimator.run.tuning, "precision": estimator.precision,
-            "gn_steps": estimator.run.gn_steps,
+    """What rebuilds ``estimator`` (a DepthEstimator) in an actor: settings, CPU weights, how it runs
+    (NetworkRun.settings: precision, tuning, Gauss-Newton steps), weights id and file (and the base
+    weights' id of adapted ones)."""
+    return {"settings": estimator.settings, "run": estimator.run.settings(),
             "weights_id": estimator.weights_id, "weights_file": estimator.weights_file,
             "adapted_from": estimator.adapted_from,
             "state": {k: v.detach().cpu() for k, v in estimator.model.state_dict().items()}}
@@ -88,13 +88,11 @@ def build_estimator(spec: dict, device):
     estimator.load_estimator leaves it)."""
     from fastmvs_cli.estimator import DepthEstimator
     from fastmvs_cli.network import FastMVSNet
-    from fastmvs_cli.network.fastmvsnet import NetworkRun
 
     model = FastMVSNet(spec["settings"])  # as weights.load_model builds it
     model.load_state_dict(spec["state"], strict=True)
-    run = NetworkRun(precision=spec["precision"], tuning=spec["tuning"], gn_steps=spec["gn_steps"])
-    return DepthEstimator(model.to(device).eval(), spec["settings"], device, spec["weights_id"], spec["weights_file"], run,
-                          adapted_from=spec["adapted_from"])
+    return DepthEstimator(model.to(device).eval(), spec["settings"], device, spec["weights_id"], spec["weights_file"],
+                          spec["run"].settings(), adapted_from=spec["adapted_from"])
 
 
 class ShippedImages:

@@ -129,6 +129,12 @@ class NetworkRun:
     """Seconds per stage of the last forward: features (forward only), cost_volume, regularizer,
     propagation, gauss_newton (written by the network)."""
 
+    def settings(self) -> "NetworkRun":
+        """A new run with this one's precision, tuning and Gauss-Newton steps, and none of its state
+        (buffers, timings, CUDA synchronisation): how another estimator of the same weights' kind runs
+        as this one does (adapted weights, a Ray actor)."""
+        return NetworkRun(precision=self.precision, tuning=self.tuning, gn_steps=self.gn_steps)
+
 
 class FastMVSNet(nn.Module):
     """The network. Parameter names follow the official checkpoint (without ``module.``), except
