@@ -31,7 +31,7 @@ from bench_cloud import OFFICIAL, SCENES, SHARED, Truth
 from fastmvs_cli.eval.cloud import read_points
 from fastmvs_cli.json_io import write_json
 from fastmvs_cli.scene import load_scene
-from fastmvs_cli.config import SceneConfig
+from fastmvs_cli.config import AdaptConfig, SceneConfig
 
 REAL = [s for s in SCENES if not s.synthetic]
 FASTMVS = shutil.which("fastmvs") or str(Path(sys.executable).with_name("fastmvs"))
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--scenes", nargs="*", default=[s.name for s in REAL])
     ap.add_argument("--weights", nargs="*", default=["ours", "official"])
     ap.add_argument("--modes", nargs="*", default=["base", "adapt"])
-    ap.add_argument("--minutes", type=float, default=4.0, help="--adapt-minutes")
+    ap.add_argument("--minutes", type=float, default=AdaptConfig.minutes, help="--adapt-minutes")
     ap.add_argument("--max-size", type=int, default=640)
     ap.add_argument("--out", type=Path, default=Path("runs/bench_adapt"))
     a = ap.parse_args(argv)

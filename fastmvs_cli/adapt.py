@@ -44,6 +44,8 @@ RECORD_NAME = "adapt.json"
 WEIGHTS_NAME = "fastmvsnet_adapted.safetensors"
 RECORD_FORMAT = "fastmvs-adapt-v1"
 
+#: AdaptConfig fields of the depth stage, not of the training: no part of the adaptation's key.
+DEPTH_STAGE_FIELDS = ("choose", "choice_window", "choice_margin")
 #: Seconds kept at the end of the budget for writing the weights and the record.
 SAVE_SECONDS = 1.0
 #: progress(stage, done, total, message), as reconstruct's.
@@ -73,7 +75,8 @@ class AdaptResult:
         loss = f"held-out loss {held.get('base', 0):.4f} -> {held.get('adapted', held.get('best', 0)):.4f}"
         again = " (reused)" if self.reused else ""
         if self.adapted:
-            return f"adapted in {r['steps']} steps{again}, {loss}"
+            chosen = ", depth chosen per pixel with the base weights'" if self.estimator.alternative is not None else ""
+            return f"adapted in {r['steps']} steps{again}, {loss}{chosen}"
         return f"base weights kept{again}: {r['reason']} ({loss})"
 
 
@@ -91,6 +94,10 @@ def check_config(config: AdaptConfig) -> None:
         raise AdaptError(f"adapt num_views {config.num_views}: a sample needs the reference and a source")
     if not config.prior_weight >= 0:
         raise AdaptError(f"adapt prior_weight {config.prior_weight}: give 0 (none) or more")
+    if not (isinstance(config.choice_window, int) and config.choice_window >= 1):
+        raise AdaptError(f"adapt choice_window {config.choice_window}: give a whole number of pixels, at least 1")
+    if not 0 <= config.choice_margin < 1:
+        raise AdaptError(f"adapt choice_margin {config.choice_margin}: give a share in [0, 1)")
     if not 0 < config.holdout < 1 or config.max_holdout < 1 or config.check_every < 1 or config.patience < 1:
         raise AdaptError("adapt holdout must be in (0, 1), max_holdout, check_every and patience at least 1")
 
@@ -130,7 +137,8 @@ def adapt_key(base, config: AdaptConfig, plans: list) -> str:
     weights (their id), the settings, and each plan's view, sources, depth range and turns."""
     views = [[p.ref.name, [v.name for v, _ in p.sources], float(p.depth.depth_min), float(p.depth.depth_max),
               p.view_quarters, list(p.ref.camera.size)] for p in plans]
-    text = json.dumps({"base": base.weights_id, "settings": to_dict(config), "views": views}, sort_keys=True)
+    settings = {k: v for k, v in to_dict(config).items() if k not in DEPTH_STAGE_FIELDS}
+    text = json.dumps({"base": base.weights_id, "settings": settings, "views": views}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -142,15 +150,17 @@ def _read_record(folder: Path) -> dict:
     return rec if isinstance(rec, dict) and rec.get("format") == RECORD_FORMAT else {}
 
 
-def _adapted_estimator(base, path: Path):
+def _adapted_estimator(base, path: Path, config: AdaptConfig):
     """A DepthEstimator of the adapted weights at ``path``, run as ``base`` is (device, precision,
-    tuning, Gauss-Newton steps), naming the base weights (``adapted_from``)."""
+    tuning, Gauss-Newton steps), naming the base weights (``adapted_from``); with ``config.choose``,
+    ``base`` is its alternative (each pixel's depth chosen between the two: fastmvs_cli.depth_choice)."""
     from fastmvs_cli.estimator import DepthEstimator
     from fastmvs_cli.weights import load_model, weights_id
 
     model, settings = load_model(path, base.device)
     return DepthEstimator(model, settings, base.device, weights_id(path), path, base.run.settings(),
-                          adapted_from=base.weights_id)
+                          adapted_from=base.weights_id, alternative=base if config.choose else None,
+                          choice_window=config.choice_window, choice_margin=config.choice_margin)
 
 
 def _batches(dataset, device: torch.device):
@@ -190,7 +200,7 @@ def adapt_estimator(scene, plans: list, base, workspace: Path, config: AdaptConf
     key = adapt_key(base, config, plans)
     rec = _read_record(folder)
     if rec.get("key") == key:
-        reused = _reuse(rec, base, folder)
+        reused = _reuse(rec, base, folder, config)
         if reused is not None:
             reused.seconds = time.perf_counter() - t_start
             return reused
@@ -209,7 +219,7 @@ def adapt_estimator(scene, plans: list, base, workspace: Path, config: AdaptConf
         torch.set_num_threads(threads)
     _write_record(folder, record)
     adapted = record["result"] == "adapted"
-    est = _adapted_estimator(base, path) if adapted else base
+    est = _adapted_estimator(base, path, config) if adapted else base
     where = f"{path}" if adapted else "the base weights"
     log.info("adaptation: %s; depth with %s", record["reason"], where)
     return AdaptResult(est, adapted, record=record, seconds=time.perf_counter() - t_start)
@@ -222,7 +232,7 @@ def _base_record(base) -> dict:
     return {"name": path.name if path else None, "sha256": file_sha256(path) if path else None, "id": base.weights_id}
 
 
-def _reuse(rec: dict, base, folder: Path) -> AdaptResult | None:
+def _reuse(rec: dict, base, folder: Path, config: AdaptConfig) -> AdaptResult | None:
     """The recorded decision again (None when its weights file is missing or changed)."""
     from fastmvs_cli.weights import file_sha256
 
@@ -232,7 +242,7 @@ def _reuse(rec: dict, base, folder: Path) -> AdaptResult | None:
     if not path.is_file() or file_sha256(path) != rec.get("weights_sha256"):
         log.warning("%s: the adapted weights are missing or changed; adapting again", path)
         return None
-    return AdaptResult(_adapted_estimator(base, path), adapted=True, reused=True, record=rec)
+    return AdaptResult(_adapted_estimator(base, path, config), adapted=True, reused=True, record=rec)
 
 
 def _prior_term(base, weight: float, config: TrainConfig, run):

@@ -342,6 +342,9 @@ ADAPT_OPT = typer.Option(False, "--adapt/--no-adapt",
                               "weights stay in DIR/adapt/ and a rerun reuses them.")
 ADAPT_MINUTES_OPT = typer.Option(AdaptConfig.minutes, "--adapt-minutes",
                                  help="Budget of --adapt in minutes (0: no adaptation).")
+ADAPT_CHOICE_OPT = typer.Option(AdaptConfig.choose, "--adapt-choice/--no-adapt-choice",
+                                help="With adapted weights, run the base weights too and keep, per pixel, the depth the "
+                                     "sources confirm better (the depth stage takes about twice as long).")
 
 
 def ray_config(ray: Optional[str], actors: Optional[int] = None,
@@ -356,9 +359,9 @@ def ray_config(ray: Optional[str], actors: Optional[int] = None,
     return replace_some(RayConfig(), address=ray, actors=actors, group_views=group)
 
 
-def adapt_config(adapt: bool, minutes: float) -> Optional[AdaptConfig]:
-    """The AdaptConfig of --adapt/--adapt-minutes (None without --adapt)."""
-    return replace_some(AdaptConfig(), minutes=minutes) if adapt else None
+def adapt_config(adapt: bool, minutes: float, choose: bool = AdaptConfig.choose) -> Optional[AdaptConfig]:
+    """The AdaptConfig of --adapt/--adapt-minutes/--adapt-choice (None without --adapt)."""
+    return replace_some(AdaptConfig(), minutes=minutes, choose=choose) if adapt else None
 
 
 @app.command()
@@ -387,6 +390,7 @@ def depth(
     second_pass: Optional[float] = SECOND_PASS_OPT,
     adapt: bool = ADAPT_OPT,
     adapt_minutes: float = ADAPT_MINUTES_OPT,
+    adapt_choice: bool = ADAPT_CHOICE_OPT,
     ray: Optional[str] = RAY_OPT,
     ray_actors: Optional[int] = RAY_ACTORS_OPT,
     ray_group: int = RAY_GROUP_OPT,
@@ -409,7 +413,7 @@ def depth(
     vcfg = view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright, depth_sampling, second_pass)
     check_scene(scfg)
     check_views(vcfg)                                   # every option and the weights before any work
-    acfg = adapt_config(adapt, adapt_minutes)
+    acfg = adapt_config(adapt, adapt_minutes, adapt_choice)
     if acfg is not None:
         check_adapt(acfg)
     keys = view_keys(view) or [view]
@@ -570,6 +574,7 @@ def reconstruct(
     check_views: Optional[int] = CHECK_VIEWS_OPT,
     adapt: bool = ADAPT_OPT,
     adapt_minutes: float = ADAPT_MINUTES_OPT,
+    adapt_choice: bool = ADAPT_CHOICE_OPT,
     ray: Optional[str] = RAY_OPT,
     ray_actors: Optional[int] = RAY_ACTORS_OPT,
     ray_group: int = RAY_GROUP_OPT,
@@ -591,7 +596,7 @@ def reconstruct(
                                  weights=str(weights) if weights else None),
             fuse_config=fuse_config(eta, views, prob, check_views, rel_depth),
             config=replace_some(ReconstructConfig(), overwrite=overwrite, save_stages=save_stages),
-            adapt=adapt_config(adapt, adapt_minutes) or False, progress=tell, ray=rcfg)
+            adapt=adapt_config(adapt, adapt_minutes, adapt_choice) or False, progress=tell, ray=rcfg)
     table = Table(title=f"fastmvs reconstruct: {res.workspace}", title_justify="left")
     table.add_column("stage")
     table.add_column("seconds", justify="right")

@@ -312,7 +312,7 @@ class AdaptConfig:
     training recipe is train.config.TrainConfig's, with the fields below; docs/measurements.md,
     "Scene adaptation (issue 20)", has the figures behind the defaults."""
 
-    minutes: float = 4.0
+    minutes: float = 3.5
     """Wall-clock budget of the whole adaptation (hold-out checks, steps, BatchNorm statistics);
     0: no adaptation (the base weights, exactly as without --adapt). Sized so that a 50-view
     project on 2 CPU cores takes at most 5 minutes more than without."""
@@ -354,6 +354,16 @@ class AdaptConfig:
     """torch CPU threads while adapting on the CPU; 0: torch's setting (every core, as the depth
     stage). On the idle 2-core machine two threads took 86 steps in 90 s against 61 with one; on
     cores other work keeps busy, one thread is far faster (2-thread steps 5-10x slower there)."""
+    choose: bool = True
+    """With adapted weights, the depth stage runs the base weights too and keeps, per pixel, the
+    depth whose photometric error against the sources is lower (fastmvs_cli.depth_choice): about
+    twice the depth stage's time, and the most accurate maps on every real scene we have
+    (docs/measurements.md, "Adapted and base depth, chosen per pixel"). False: the adapted maps."""
+    choice_window: int = 5
+    """Pixels (of the depth map) on a side of the square over which the choice averages the error."""
+    choice_margin: float = 0.05
+    """The base weights' depth replaces the adapted one only where its error is at least this share
+    lower (the adapted weights won on the held-out views; ties and near-ties stay theirs)."""
 
 
 @dataclass(frozen=True)

@@ -68,7 +68,8 @@ def made_with(plan, estimator, pad: str = "edge") -> dict:
             "size": [int(cam.width), int(cam.height)], "pad": pad, "sources": [v.name for v, _ in plan.sources],
             "quarters": int(plan.quarters), "source_quarters": plan.view_quarters[1:],
             "depth": [float(r.depth_min), float(r.depth_interval), int(r.num_depth), float(r.depth_max)],
-            **_sampling_settings(r), **_gn_settings(estimator), **_adapted_settings(estimator)}
+            **_sampling_settings(r), **_gn_settings(estimator), **_adapted_settings(estimator),
+            **_choice_settings(estimator)}
 
 
 def _gn_settings(estimator) -> dict:
@@ -81,6 +82,16 @@ def _adapted_settings(estimator) -> dict:
     """made_with entry of scene-adapted weights (fastmvs_cli.adapt): the base weights' id beside
     ``weights`` (the adapted file's); none for plain weights, so other files stay valid."""
     return {"adapted_from": estimator.adapted_from} if estimator.adapted_from else {}
+
+
+def _choice_settings(estimator) -> dict:
+    """made_with entry of a per-pixel choice with another estimator (fastmvs_cli.depth_choice):
+    its weights and the window; none without one."""
+    alt = estimator.alternative
+    if alt is None:
+        return {}
+    return {"choice": {"weights": alt.weights_id, "window": int(estimator.choice_window),
+                       "margin": float(estimator.choice_margin)}}
 
 
 def _sampling_settings(r) -> dict:
@@ -244,11 +255,16 @@ class FeatureCache:
         self._future: list[int] = []      # image ids of the coming requests, in order
         self._pos = 0
         self.hits = self.misses = 0
+        alt = getattr(estimator, "alternative", None)
+        #: The same cache for the estimator's alternative (its own features), when it has one.
+        self.alternative = FeatureCache(alt, scene, capacity) if alt is not None else None
 
     def expect(self, plans) -> None:
         """The plans that will be run, in order (their views are the coming requests)."""
         self._future = [v.image_id for p in plans for v in p.views]
         self._pos = 0
+        if self.alternative is not None:
+            self.alternative.expect(plans)
 
     def _compute(self, view, size: tuple[int, int], quarters: int = 0):
         img, K = image_tensor(self.scene, view, size)
@@ -341,8 +357,22 @@ def infer_view(estimator, scene, plan, cache: FeatureCache | None = None) -> dic
 
 def infer_two_pass(estimator, scene, plan, cache: FeatureCache | None = None):
     """infer_view, then, for a view with a second pass (``plan.depth.second_pass``), infer_view again
-    over the range narrowed to its confident first-pass depths (views.narrowed_range).
-    -> (maps, the plan of the last pass: its range goes into the cam.txt)."""
+    over the range narrowed to its confident first-pass depths (views.narrowed_range); with an
+    ``estimator.alternative``, the same with it, and each pixel's depth chosen between the two
+    (fastmvs_cli.depth_choice). -> (maps, the plan of the last pass: its range goes into the cam.txt)."""
+    maps, last = _one_estimator_two_pass(estimator, scene, plan, cache)
+    alt = estimator.alternative
+    if alt is not None:
+        from fastmvs_cli.depth_choice import choose_depth
+
+        maps = {k: v.copy() for k, v in maps.items()}  # the two may share buffers (reuse_buffers)
+        other, _ = _one_estimator_two_pass(alt, scene, plan, cache.alternative if cache is not None else None)
+        maps, share = choose_depth(scene, plan, maps, other, estimator.choice_window, estimator.choice_margin)
+        log.info("depth %s: %.1f %% of the pixels from %s", plan.ref.name, 100 * share, alt.weights_id)
+    return maps, last
+
+
+def _one_estimator_two_pass(estimator, scene, plan, cache: FeatureCache | None):
     from dataclasses import replace
 
     from fastmvs_cli.views import narrowed_range

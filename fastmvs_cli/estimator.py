@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from fastmvs_cli.config import ModelSettings, NetworkConfig, NetworkTuning
+from fastmvs_cli.config import AdaptConfig, ModelSettings, NetworkConfig, NetworkTuning
 from fastmvs_cli.network.fastmvsnet import FastMVSNet, FeatureSet, NetworkRun, Scratch
 
 
@@ -32,6 +32,12 @@ class DepthEstimator:
     run: NetworkRun = field(default_factory=NetworkRun)
     adapted_from: str | None = None
     """The weights id of the base weights when these are scene-adapted ones (fastmvs_cli.adapt)."""
+    alternative: "DepthEstimator | None" = None
+    """Another estimator run on every view too (the base weights of adapted ones): each pixel keeps
+    the depth its sources confirm better (fastmvs_cli.depth_choice: errors averaged over
+    ``choice_window`` pixels a side; the alternative's must be ``choice_margin`` lower)."""
+    choice_window: int = AdaptConfig.choice_window
+    choice_margin: float = AdaptConfig.choice_margin
 
     @property
     def precision(self) -> torch.dtype:
@@ -54,6 +60,10 @@ class DepthEstimator:
         if self.device.type == "cpu" and self.run.scratch is None:
             self.run.scratch = Scratch()
             self.run.tuning = dataclasses.replace(self.run.tuning, trim_memory=False)
+            alt = self.alternative
+            if alt is not None and alt.device == self.device:  # one view at a time: one set of buffers
+                alt.run.scratch, alt.run.tuning = self.run.scratch, dataclasses.replace(alt.run.tuning,
+                                                                                        trim_memory=False)
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
                 depth_values: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -6,6 +6,7 @@ ground truth, records its base weights in every made_with.json, a rerun reuses i
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from dataclasses import replace
@@ -55,9 +56,9 @@ def runs(project, model, tmp_path_factory):
     return _reconstruct(project, out / "base", model), _reconstruct(project, out / "adapted", model, ADAPT)
 
 
-def _depth_error(project, ws: Path) -> float:
-    """Mean relative depth error of the workspace's depth maps against the exact ground truth
-    (pixels whose true depth lies in the view's depth range)."""
+def _relative_errors(project, ws: Path) -> np.ndarray:
+    """Relative depth errors of the workspace's depth maps against the exact ground truth (pixels
+    whose true depth lies in the view's depth range)."""
     rel = []
     for name in project.names:
         stem = depth_io.stem_of(name)
@@ -67,7 +68,12 @@ def _depth_error(project, ws: Path) -> float:
         gt = project.depth(name)[1::2, 1::2][:h, :w]  # half resolution: the maps' pixel centres
         ok = (gt > cam.depth_min) & (gt < cam.depth_max)
         rel.append(np.abs(depth[ok] - gt[ok]) / gt[ok])
-    return float(np.mean(np.concatenate(rel)))
+    return np.concatenate(rel)
+
+
+def _depth_error(project, ws: Path) -> float:
+    """Mean relative depth error against the exact ground truth (:func:`_relative_errors`)."""
+    return float(np.mean(_relative_errors(project, ws)))
 
 
 def test_adaptation_lowers_the_held_out_loss_and_the_depth_error(runs, project):
@@ -114,6 +120,37 @@ def test_rerun_reuses_the_adapted_weights(runs, project, model):
     other = fm.adapt_model(fm.load_scene(project.path, workspace=ws, config=SCENE), model, ws, VIEWS,
                            replace(ADAPT, max_steps=5))
     assert not other.reused and other.record["settings"]["max_steps"] == 5
+
+
+def test_each_depth_is_the_adapted_or_the_base_weights_chosen_by_the_sources(runs, project, model, tmp_path):
+    """AdaptConfig.choose (the default): every pixel of an adapted workspace's depth maps is the
+    adapted weights' depth there or the base weights', both are used, and made_with records the
+    choice; the same adapted weights without it (``choose=False``, reused, not trained again) give
+    the adapted weights' maps alone; the chosen maps are as close to the exact depth as those (on
+    real scenes closer: docs/measurements.md) and much closer than the base weights'."""
+    base, adapted = runs
+    ws = tmp_path / "alone"
+    shutil.copytree(adapted.workspace / ADAPT_DIR, ws / ADAPT_DIR)
+    alone = _reconstruct(project, ws, model, replace(ADAPT, choose=False))
+    assert alone.adapt["reused"] and alone.adapt["result"] == "adapted" and alone.computed == 6
+    from_base = []
+    for name in project.names:
+        stem = depth_io.stem_of(name)
+        chosen, own, plain = (depth_io.read_pfm(w / "depth" / f"{stem}.pfm")
+                              for w in (adapted.workspace, ws, base.workspace))
+        assert np.all((chosen == own) | (chosen == plain)), name
+        from_base.append(np.mean((chosen == plain) & (chosen != own)))
+        made = json.loads((adapted.workspace / "depth" / f"{stem}.made_with.json").read_text())
+        assert made["choice"] == {"weights": model.weights_id, "window": ADAPT.choice_window,
+                                  "margin": ADAPT.choice_margin}
+        assert "choice" not in json.loads((ws / "depth" / f"{stem}.made_with.json").read_text())
+    assert 0.02 < np.mean(from_base) < 0.98, from_base
+    errors = {k: _relative_errors(project, w) for k, w in
+              (("base", base.workspace), ("alone", ws), ("chosen", adapted.workspace))}
+    within = {k: float(np.mean(e < 0.01)) for k, e in errors.items()}
+    # measured (6 views 160x128, 20 steps): within 1 % of the exact depth 54.3 / 61.5 / 61.6 %
+    assert within["chosen"] > within["base"] + 0.03 and within["chosen"] >= within["alone"] - 0.002, within
+    assert errors["chosen"].mean() < 0.9 * errors["base"].mean(), {k: e.mean() for k, e in errors.items()}
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:

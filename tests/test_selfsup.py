@@ -13,7 +13,8 @@ import torch
 
 from fastmvs_cli.network import FastMVSNet
 from fastmvs_cli.train.dataset import MVSTrainDataset, load_synthetic_scene
-from fastmvs_cli.train.selfsup import load_colmap_project, photometric_error, self_supervised_loss
+from fastmvs_cli.photometric import photometric_error
+from fastmvs_cli.train.selfsup import load_colmap_project, self_supervised_loss
 from fastmvs_cli.train.trainer import Trainer, model_settings
 
 from train_scenes import SMALL, write_synthetic

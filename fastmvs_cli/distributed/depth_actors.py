@@ -76,10 +76,13 @@ def lean_scene(scene):
 def model_spec(estimator) -> dict:
     """What rebuilds ``estimator`` (a DepthEstimator) in an actor: settings, CPU weights, how it runs
     (NetworkRun.settings: precision, tuning, Gauss-Newton steps), weights id and file (and the base
-    weights' id of adapted ones)."""
+    weights' id of adapted ones, and the spec of the estimator's alternative, if any)."""
+    alt = estimator.alternative
     return {"settings": estimator.settings, "run": estimator.run.settings(),
             "weights_id": estimator.weights_id, "weights_file": estimator.weights_file,
-            "adapted_from": estimator.adapted_from,
+            "adapted_from": estimator.adapted_from, "choice_window": estimator.choice_window,
+            "choice_margin": estimator.choice_margin,
+            "alternative": model_spec(alt) if alt is not None else None,
             "state": {k: v.detach().cpu() for k, v in estimator.model.state_dict().items()}}
 
 
@@ -91,8 +94,11 @@ def build_estimator(spec: dict, device):
 
     model = FastMVSNet(spec["settings"])  # as weights.load_model builds it
     model.load_state_dict(spec["state"], strict=True)
+    alt = spec["alternative"]
     return DepthEstimator(model.to(device).eval(), spec["settings"], device, spec["weights_id"], spec["weights_file"],
-                          spec["run"].settings(), adapted_from=spec["adapted_from"])
+                          spec["run"].settings(), adapted_from=spec["adapted_from"],
+                          alternative=build_estimator(alt, device) if alt is not None else None,
+                          choice_window=spec["choice_window"], choice_margin=spec["choice_margin"])
 
 
 class ShippedImages:

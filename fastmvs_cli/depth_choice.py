@@ -1,0 +1,74 @@
+"""The depth stage's per-pixel choice between two networks' depth maps of one view (``--adapt``:
+the scene-adapted weights and their base weights): at each pixel the depth whose photometric
+error against the view's sources (:mod:`fastmvs_cli.photometric`, at the depth map's resolution),
+averaged over a ``window`` x ``window`` neighbourhood, is lower (the second map's by at least the
+share ``margin``); its confidence goes with it.
+
+Why: adaptation fixes many pixels and breaks a few others, and the two weights' errors are in
+different places. At 640 px with our weights, sparse points within 1 %, base / adapted alone /
+chosen: templeSparseRing 95.7 / 96.9 / 97.4 %, dtu_scan65 98.4 / 98.9 / 99.0 % (beyond 10 mm 1.18 /
+0.75 / 0.64 %), the fused clouds no worse than the base weights' (docs/measurements.md, "Adapted and
+base depth, chosen per pixel"). The cost: a second network pass per view.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from fastmvs_cli.geometry import scale_intrinsics
+from fastmvs_cli.photometric import photometric_error
+
+#: SSIM's share of the photometric error (as the self-supervised loss: TrainConfig.self_ssim).
+SSIM_WEIGHT = 0.85
+#: Error of a pixel that no source sees (the error itself is at most 1).
+UNSEEN_ERROR = 1.0
+
+
+def view_inputs(scene, plan, shape: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The plan's views (reference first) at the depth map's size ``shape`` (h, w), not turned (as
+    the maps are written). -> images [1, V, 3, h, w] (0-255), K [1, V, 3, 3] at h x w, cam_from_world
+    [1, V, 4, 4]."""
+    from fastmvs_cli.depth import image_tensor
+
+    h, w = shape
+    size = plan.ref.camera.size  # (W, H): every view at the reference's network size, as infer_view
+    images, Ks = [], []
+    for v in plan.views:
+        img, K = image_tensor(scene, v, size)  # [3, H, W] BGR, K at H x W
+        small = cv2.resize(img.numpy().transpose(1, 2, 0), (w, h), interpolation=cv2.INTER_AREA)
+        images.append(torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1))))
+        Ks.append(scale_intrinsics(K, w / size[0], h / size[1]))  # as depth.depth_camera scales the reference's
+    T = np.stack([v.cam_from_world for v in plan.views])
+    return (torch.stack(images).float()[None], torch.from_numpy(np.stack(Ks)).float()[None],
+            torch.from_numpy(T).float()[None])
+
+
+def photometric_cost(inputs, depth: np.ndarray, window: int) -> np.ndarray:
+    """[h, w] photometric error of ``depth`` [h, w] (min over the sources), box-averaged over
+    ``window`` x ``window`` pixels (edges replicated); inputs: :func:`view_inputs`."""
+    images, K, T = inputs
+    d = torch.from_numpy(np.ascontiguousarray(depth, np.float32))[None, None]
+    err, seen = photometric_error(images, K, T, d, SSIM_WEIGHT)  # [1, 1, h, w]
+    err = torch.where(seen & (d > 0), err, torch.full_like(err, UNSEEN_ERROR))
+    if window > 1:
+        err = F.avg_pool2d(F.pad(err, (window // 2,) * 4, mode="replicate"), window, 1)
+    return err[0, 0].numpy()
+
+
+@torch.inference_mode()
+def choose_depth(scene, plan, maps: dict[str, np.ndarray], other: dict[str, np.ndarray],
+                 window: int, margin: float = 0.0) -> tuple[dict[str, np.ndarray], float]:
+    """``maps`` with refined_depth and confidence taken from ``other`` where its depth's photometric
+    cost is lower by at least the share ``margin`` (both: infer_view's maps of ``plan``, [h, w]).
+    -> (maps, share of pixels from ``other``). The other stages' maps (coarse, propagated) stay
+    ``maps``'."""
+    depth, alt = maps["refined_depth"], other["refined_depth"]
+    inputs = view_inputs(scene, plan, depth.shape)
+    pick = photometric_cost(inputs, alt, window) < (1.0 - margin) * photometric_cost(inputs, depth, window)
+    out = dict(maps)
+    out["refined_depth"] = np.where(pick, alt, depth).astype(np.float32)
+    out["confidence"] = np.where(pick, other["confidence"], maps["confidence"]).astype(np.float32)
+    return out, float(pick.mean())

@@ -1,0 +1,84 @@
+"""The depth stage's per-pixel choice between two depth maps (fastmvs_cli.depth_choice) on a
+rendered project with exact depth: the photometric error of the true depth is lower than that of a
+wrong one, so a patch of wrong depth in one candidate is taken from the other."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+import fastmvs_cli as fm
+from fastmvs_cli.config import SceneConfig, ViewConfig
+from fastmvs_cli.depth_choice import choose_depth, photometric_cost, view_inputs
+from fastmvs_cli.synthetic import make_scene
+from fastmvs_cli.views import plan_views
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    project = make_scene(tmp_path_factory.mktemp("choice") / "p", kind="object", num_views=5, size=(320, 256), seed=3)
+    scene = fm.load_scene(project.path, workspace=tmp_path_factory.mktemp("ws"), config=SceneConfig(max_size=320))
+    plan = plan_views(scene, ViewConfig(num_depth=32, num_src=2))[0]
+    gt = project.depth(plan.ref.name)[1::2, 1::2].astype(np.float32)  # [128, 160]: the maps' pixel centres
+    return scene, plan, gt
+
+
+def _patched(gt: np.ndarray, factor: float) -> tuple[np.ndarray, np.ndarray]:
+    """gt with a square of its object pixels scaled by ``factor``; -> (depth, the square's mask)."""
+    h, w = gt.shape
+    square = np.zeros_like(gt, bool)
+    square[h // 2 - 16:h // 2 + 16, w // 2 - 16:w // 2 + 16] = True
+    return np.where(square, gt * factor, gt).astype(np.float32), square
+
+
+def test_true_depth_has_the_lower_photometric_cost(rendered):
+    scene, plan, gt = rendered
+    inputs = view_inputs(scene, plan, gt.shape)
+    assert inputs[0].shape == (1, len(plan.views), 3, *gt.shape)
+    wrong, square = _patched(gt, 1.04)
+    true_cost, wrong_cost = photometric_cost(inputs, gt, 5), photometric_cost(inputs, wrong, 5)
+    inner = cv2.erode(square.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    far = ~cv2.dilate(square.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    assert np.mean(true_cost[inner] < wrong_cost[inner]) > 0.9
+    assert np.array_equal(true_cost[far], wrong_cost[far])  # the same depth elsewhere: the same cost
+
+def test_a_wrong_patch_is_taken_from_the_other_map(rendered):
+    scene, plan, gt = rendered
+    wrong, square = _patched(gt, 1.04)
+    conf_a, conf_b = np.full_like(gt, 0.25), np.full_like(gt, 0.75)
+    maps = {"refined_depth": wrong, "confidence": conf_a, "propagated_depth": np.zeros((64, 80), np.float32)}
+    out, share = choose_depth(scene, plan, maps, {"refined_depth": gt, "confidence": conf_b}, 5)
+    took = out["refined_depth"] != wrong  # pixels taken from the other map (they differ only in the square)
+    assert np.mean(took[square]) > 0.9 and not took[~square].any()
+    near = cv2.dilate(square.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    assert 0.9 * square.mean() < share <= near.mean()  # the square, and equal depths beside it (the window)
+    assert (out["confidence"][took] == 0.75).all()  # each pixel's confidence comes with its depth
+    assert np.mean(out["confidence"] == 0.75) == pytest.approx(share) and set(np.unique(out["confidence"])) <= {0.25, 0.75}
+    assert out["propagated_depth"] is maps["propagated_depth"]
+    err_before = np.abs(wrong - gt)[square].mean()
+    err_after = np.abs(out["refined_depth"] - gt)[square].mean()
+    assert err_after < 0.1 * err_before
+
+
+def test_ray_actors_rebuild_the_alternative(rendered):
+    """An estimator with an alternative (as --adapt makes it) travels to Ray actors whole: the
+    actors' copy has the alternative's weights and the window, so their made_with agrees."""
+    import torch
+
+    from fastmvs_cli.depth import made_with
+    from fastmvs_cli.distributed.depth_actors import build_estimator, model_spec
+    from fastmvs_cli.estimator import DepthEstimator
+    from shared_data import any_weights
+
+    base = fm.load_model(any_weights(), device="cpu", precision="float32")
+    est = DepthEstimator(base.model, base.settings, base.device, "adapted:0", None, base.run.settings(),
+                         adapted_from=base.weights_id, alternative=base, choice_window=7)
+    copy = build_estimator(model_spec(est), torch.device("cpu"))
+    assert copy.alternative is not None and copy.alternative.weights_id == base.weights_id
+    assert copy.choice_window == 7 and copy.adapted_from == base.weights_id
+
+    plan = rendered[1]
+    assert made_with(plan, copy) == made_with(plan, est)
+    assert made_with(plan, est)["choice"] == {"weights": base.weights_id, "window": 7, "margin": 0.05}
+    assert "choice" not in made_with(plan, base)
