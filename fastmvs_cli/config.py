@@ -312,10 +312,12 @@ class AdaptConfig:
     training recipe is train.config.TrainConfig's, with the fields below; docs/measurements.md,
     "Scene adaptation (issue 20)", has the figures behind the defaults."""
 
-    minutes: float = 3.5
+    minutes: float = 3.0
     """Wall-clock budget of the whole adaptation (hold-out checks, steps, BatchNorm statistics);
     0: no adaptation (the base weights, exactly as without --adapt). Sized so that a 50-view
-    project on 2 CPU cores takes at most 5 minutes more than without."""
+    project on 2 CPU cores takes at most 5 minutes more than without, the second depth pass of
+    ``choose`` included (dtu_scan65, 49 views at the default 1280 px: 5.3 minutes more with 3.5,
+    so 3; docs/measurements.md, "Adapted and base depth, chosen per pixel")."""
     max_steps: int = 300
     """Optimizer steps at most (the budget's end on a GPU, where a step takes milliseconds)."""
     lr: float = 2e-5
