@@ -359,8 +359,9 @@ class AdaptConfig:
     choose: bool = True
     """With adapted weights, the depth stage runs the base weights too and keeps, per pixel, the
     depth whose photometric error against the sources is lower (fastmvs_cli.depth_choice): about
-    twice the depth stage's time, and the most accurate maps on every real scene we have
-    (docs/measurements.md, "Adapted and base depth, chosen per pixel"). False: the adapted maps."""
+    twice the depth stage's time; with 3.5 minutes of training more accurate on every real scene
+    we have than the adapted maps alone after 4 (docs/measurements.md, "Adapted and base depth,
+    chosen per pixel"). False: the adapted maps."""
     choice_window: int = 5
     """Pixels (of the depth map) on a side of the square over which the choice averages the error."""
     choice_margin: float = 0.05
