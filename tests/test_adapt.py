@@ -106,7 +106,7 @@ def test_every_depth_map_names_the_adapted_and_the_base_weights(runs):
     assert fm.load_model(tuned, device="cpu").settings == fm.load_model(base_file, device="cpu").settings
 
 
-def test_rerun_reuses_the_adapted_weights(runs, project, model):
+def test_rerun_reuses_the_adapted_weights(runs, project, model, tmp_path):
     _, adapted = runs
     ws = adapted.workspace
     folder = ws / ADAPT_DIR
@@ -116,8 +116,10 @@ def test_rerun_reuses_the_adapted_weights(runs, project, model):
     assert again.computed == 0 and again.skipped == 6          # the depth maps were made with these weights
     assert again.seconds["adapt"] < 0.25 * adapted.seconds["adapt"]
     assert {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in folder.iterdir() if p.is_file()} == before
-    # other settings are another adaptation: not reused
-    other = fm.adapt_model(fm.load_scene(project.path, workspace=ws, config=SCENE), model, ws, VIEWS,
+    # other settings are another adaptation: not reused (in a copy: the module's workspace stays as it is)
+    copy = tmp_path / "copy"
+    shutil.copytree(folder, copy / ADAPT_DIR)
+    other = fm.adapt_model(fm.load_scene(project.path, workspace=copy, config=SCENE), model, copy, VIEWS,
                            replace(ADAPT, max_steps=5))
     assert not other.reused and other.record["settings"]["max_steps"] == 5
 
