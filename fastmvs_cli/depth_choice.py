@@ -20,9 +20,10 @@ import torch.nn.functional as F
 
 from fastmvs_cli.geometry import scale_intrinsics
 from fastmvs_cli.photometric import photometric_error
+from fastmvs_cli.train.config import TrainConfig
 
-#: SSIM's share of the photometric error (as the self-supervised loss: TrainConfig.self_ssim).
-SSIM_WEIGHT = 0.85
+#: SSIM's share of the photometric error: the self-supervised loss's.
+SSIM_WEIGHT = TrainConfig.self_ssim
 #: Error of a pixel that no source sees (the error itself is at most 1).
 UNSEEN_ERROR = 1.0
 
