@@ -14,7 +14,8 @@ view's first range). Synthetic scenes: ``room`` (make_scene kind room, its range
 ``NAME@farF``: any scene with the far ends stretched F times (``object@farF``: the object_far scene);
 ``backdrop_a`` / ``backdrop_b``: object rings seen from 5-15 degrees up with a textured wall and floor
 4 camera distances out behind them (SyntheticConfig.backdrop), ranges about 4-25 as they come.
-Methods: ``linear`` (even planes), ``inverse`` (planes even in 1/d), ``second`` (linear, then a
+Methods (a suffix ``_sp``: the depth stage's spatial propagation after the network, at
+SpatialPropagationConfig's defaults): ``linear`` (even planes), ``inverse`` (planes even in 1/d), ``second`` (linear, then a
 second pass over the narrowed range, ViewConfig.second_pass_*), ``inverse_second``; a suffix ``_xK``
 (``linear_x2``) takes K times the planes over the same range. ``--views
 wide`` runs the non-linear methods only on the views with far/near >= --ratio (the others are
@@ -32,12 +33,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fastmvs_cli.config import DEFAULT_WEIGHTS, NetworkConfig, SceneConfig, ViewConfig
+from fastmvs_cli.config import DEFAULT_WEIGHTS, NetworkConfig, SceneConfig, SpatialPropagationConfig, ViewConfig
 from fastmvs_cli.depth import FeatureCache, infer_view
+from fastmvs_cli.depth_choice import view_inputs
 from fastmvs_cli.depth_io import read_pfm, stem_of
 from fastmvs_cli.eval.metrics import sparse_pairs
 from fastmvs_cli.geometry import scale_intrinsics
 from fastmvs_cli.json_io import write_json
+from fastmvs_cli.spatial_propagation import propagate
 from fastmvs_cli.scene import load_scene
 from fastmvs_cli.views import narrowed_range, plan_views
 from fastmvs_cli.estimator import load_estimator
@@ -63,8 +66,9 @@ def synthetic(root: Path, name: str) -> Path:
 
 
 def method_plan(plan, method: str):
-    """The plan with ``method``'s hypotheses; a suffix ``_xK`` takes K times the planes over the same range."""
-    method, _, times = method.partition("_x")
+    """The plan with ``method``'s hypotheses; a suffix ``_xK`` takes K times the planes over the same range
+    (a suffix ``_sp``, the spatial propagation after the network, is the run's, not the plan's)."""
+    method, _, times = method.removesuffix("_sp").partition("_x")
     r = plan.depth
     r = replace(r, sampling="inverse" if method.startswith("inverse") else "linear",
                 second_pass=SECOND if method.endswith("second") else None)
@@ -133,6 +137,8 @@ def run_scene(name: str, wname: str, methods, views_mode: str, ratio: float, out
             narrow = narrowed_range(p.depth, o["refined_depth"], o["confidence"])
             if narrow is not None:
                 o = infer_view(model, scene, replace(p, depth=narrow), fc)
+            if m.endswith("_sp"):  # the depth stage's spatial propagation at its defaults
+                o, _ = propagate(view_inputs(scene, p, o["refined_depth"].shape), o, SpatialPropagationConfig())
             vres[m] = score(scene, p, o, index, gt_dir, (r.depth_min, r.depth_max), name == "dtu_scan65")
             if narrow is not None:
                 vres[m]["narrow"] = [narrow.depth_min, narrow.depth_max]

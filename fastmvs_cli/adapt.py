@@ -152,7 +152,7 @@ def _read_record(folder: Path) -> dict:
 
 def _adapted_estimator(base, path: Path, config: AdaptConfig):
     """A DepthEstimator of the adapted weights at ``path``, run as ``base`` is (device, precision,
-    tuning, Gauss-Newton steps), naming the base weights (``adapted_from``); with ``config.choose``,
+    tuning, Gauss-Newton steps, spatial propagation), naming the base weights (``adapted_from``); with ``config.choose``,
     ``base`` is its alternative (each pixel's depth chosen between the two: fastmvs_cli.depth_choice)."""
     from fastmvs_cli.estimator import DepthEstimator
     from fastmvs_cli.weights import load_model, weights_id
@@ -160,7 +160,8 @@ def _adapted_estimator(base, path: Path, config: AdaptConfig):
     model, settings = load_model(path, base.device)
     return DepthEstimator(model, settings, base.device, weights_id(path), path, base.run.settings(),
                           adapted_from=base.weights_id, alternative=base if config.choose else None,
-                          choice_window=config.choice_window, choice_margin=config.choice_margin)
+                          choice_window=config.choice_window, choice_margin=config.choice_margin,
+                          spatial=base.spatial)
 
 
 def _batches(dataset, device: torch.device):

@@ -43,14 +43,17 @@ def load_scene(project: str | Path, images: str | Path | None = None, workspace:
 
 
 def load_model(weights: str | Path | None = NetworkConfig.weights, device: Any = NetworkConfig.device,
-               precision: str = NetworkConfig.precision, gn_steps: int = NetworkConfig.gn_steps):
+               precision: str = NetworkConfig.precision, gn_steps: int = NetworkConfig.gn_steps,
+               spatial_propagation: bool = NetworkConfig.spatial_propagation):
     """A :class:`fastmvs_cli.estimator.DepthEstimator`: the network with its weights (None: the
     project's own, or the official ``pretrained.pth``, or ours as ``.safetensors``), on ``device``
     ('auto', 'cpu', 'cuda[:k]'), at ``precision`` ('auto', 'float32', 'bfloat16', 'float16'),
-    refining with ``gn_steps`` Gauss-Newton steps. Load it once and pass it to every call below."""
+    refining with ``gn_steps`` Gauss-Newton steps, then (``spatial_propagation``) the depth stage's
+    spatial propagation (its settings: the estimator's ``spatial``, a SpatialPropagationConfig).
+    Load it once and pass it to every call below."""
     from fastmvs_cli.estimator import load_estimator
 
-    return load_estimator(weights, device, precision, gn_steps=gn_steps)
+    return load_estimator(weights, device, precision, gn_steps=gn_steps, spatial_propagation=spatial_propagation)
 
 
 @dataclass

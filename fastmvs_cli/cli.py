@@ -336,6 +336,10 @@ PRECISION_OPT = typer.Option(NetworkConfig.precision, "--precision",
 GN_STEPS_OPT = typer.Option(NetworkConfig.gn_steps, "--gn-steps",
                             help="Gauss-Newton refinement steps (the paper: 1; each further step refines the depth "
                                  "the last one left: about 0.12 s per 1280x960 view on 2 CPU cores).")
+SPATIAL_OPT = typer.Option(NetworkConfig.spatial_propagation, "--spatial-propagation/--no-spatial-propagation",
+                           help="After the network, let each pixel try its neighbours' depths and keep one the sources "
+                                "confirm better (PatchMatch's propagation; fixes most gross errors, about as long as "
+                                "the network on the CPU).")
 ADAPT_OPT = typer.Option(False, "--adapt/--no-adapt",
                          help="Before the depth stage, fine-tune the weights on the project's own views (photometric "
                               "loss; held-out views decide when to stop and whether the result is kept). The adapted "
@@ -375,6 +379,7 @@ def depth(
     device: str = DEVICE_OPT,
     precision: str = PRECISION_OPT,
     gn_steps: int = GN_STEPS_OPT,
+    spatial_propagation: bool = SPATIAL_OPT,
     save_stages: bool = typer.Option(False, "--save-stages", help="Also write the coarse and propagated depth maps."),
     max_size: int = MAX_SIZE_OPT,
     upscale: bool = UPSCALE_OPT,
@@ -425,14 +430,14 @@ def depth(
                          "or run `fastmvs reconstruct --adapt --ray`")
     if ray is not None:
         return _depth_on_ray(project, images, output, keys, view_keys(sources), weights, device, precision, save_stages,
-                             scfg, vcfg, rcfg, gn_steps)
+                             scfg, vcfg, rcfg, gn_steps, spatial_propagation)
     if len(keys) > 1:
         from fastmvs_cli.errors import ViewError
 
         raise ViewError(f"--view {view}: several views need --ray (e.g. --ray local); without it run `fastmvs depth` "
                         "once per view, or `fastmvs reconstruct` for all")
     ws = workspace_of(project, images, output)
-    model = load_model(weights, device, precision, gn_steps)
+    model = load_model(weights, device, precision, gn_steps, spatial_propagation)
     with workspace_session(ws):
         scene, scfg = load_scene_within_memory(project, images, ws, scfg, vcfg, model.device)  # may lower --max-size
         if scene.undistorted:
@@ -456,7 +461,7 @@ def depth(
 
 
 def _depth_on_ray(project, images, output, keys, sources, weights, device, precision, save_stages, scfg, vcfg,
-                  rcfg, gn_steps: int) -> None:
+                  rcfg, gn_steps: int, spatial_propagation: bool) -> None:
     """`fastmvs depth --view A,B,... --ray ADDRESS`: those views' depth maps on a Ray actor pool (--sources
     only with one view)."""
     from fastmvs_cli import distributed
@@ -470,7 +475,7 @@ def _depth_on_ray(project, images, output, keys, sources, weights, device, preci
     distributed.import_ray()
     distributed.check_config(rcfg)
     ws = workspace_of(project, images, output)
-    model = load_model(weights, device, precision, gn_steps)
+    model = load_model(weights, device, precision, gn_steps, spatial_propagation)
     bars, tell = _progress_bars()
     with workspace_session(ws):
         scene, scfg = load_scene_within_memory(project, images, ws, scfg, vcfg, model.device)
@@ -554,6 +559,7 @@ def reconstruct(
     device: str = DEVICE_OPT,
     precision: str = PRECISION_OPT,
     gn_steps: int = GN_STEPS_OPT,
+    spatial_propagation: bool = SPATIAL_OPT,
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute views whose depth files already exist."),
     save_stages: bool = typer.Option(False, "--save-stages", help="Also write the coarse and propagated depth maps."),
     max_size: int = MAX_SIZE_OPT,
@@ -593,7 +599,7 @@ def reconstruct(
             view_config=view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright, depth_sampling,
                                     second_pass),
             network=replace_some(NetworkConfig(), device=device, precision=precision, gn_steps=gn_steps,
-                                 weights=str(weights) if weights else None),
+                                 spatial_propagation=spatial_propagation, weights=str(weights) if weights else None),
             fuse_config=fuse_config(eta, views, prob, check_views, rel_depth),
             config=replace_some(ReconstructConfig(), overwrite=overwrite, save_stages=save_stages),
             adapt=adapt_config(adapt, adapt_minutes, adapt_choice) or False, progress=tell, ray=rcfg)

@@ -167,6 +167,21 @@ class ViewConfig:
 
 
 @dataclass(frozen=True)
+class SpatialPropagationConfig:
+    """Spatial propagation of the depth stage after the network (fastmvs_cli.spatial_propagation):
+    each pixel tries its neighbours' depths and keeps one its sources confirm better. Figures behind
+    the defaults: docs/measurements.md, "Spatial propagation"."""
+
+    sweeps: tuple[tuple[int, ...], ...] = ((8,), (4,), (2,))
+    """Shifts (pixels of the depth map) tried in each sweep, one sweep after another; each shift
+    proposes the depths of the four pixels that far left, right, above and below. (): off."""
+    window: int = 3
+    """Pixels on a side of the square over which a proposal's photometric error is averaged."""
+    margin: float = 0.05
+    """A proposal replaces a pixel's depth only where its error is at least this share lower."""
+
+
+@dataclass(frozen=True)
 class NetworkConfig:
     """Inference settings of Fast-MVSNet."""
 
@@ -187,6 +202,9 @@ class NetworkConfig:
     scenes' sparse points within 1 % up by 0.2-4.3 points (ours) and 0.0-2.0 (official), the
     synthetic scenes' exact-GT pixels by 0.5-1.6; 8 steps add at most 0.3 more. About 0.12 s a
     step per 1280x960 view on 2 CPU cores ("Gauss-Newton steps" in docs/measurements.md)."""
+    spatial_propagation: bool = True
+    """After the network (and the choice of --adapt), the depth stage's spatial propagation with
+    SpatialPropagationConfig's defaults (fastmvs_cli.spatial_propagation); False: the network's depth."""
 
 
 #: Architecture tag written into our weights' JSON; a file with another tag is refused.

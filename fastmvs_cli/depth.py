@@ -69,7 +69,7 @@ def made_with(plan, estimator, pad: str = "edge") -> dict:
             "quarters": int(plan.quarters), "source_quarters": plan.view_quarters[1:],
             "depth": [float(r.depth_min), float(r.depth_interval), int(r.num_depth), float(r.depth_max)],
             **_sampling_settings(r), **_gn_settings(estimator), **_adapted_settings(estimator),
-            **_choice_settings(estimator)}
+            **_choice_settings(estimator), **_spatial_settings(estimator)}
 
 
 def _gn_settings(estimator) -> dict:
@@ -92,6 +92,16 @@ def _choice_settings(estimator) -> dict:
         return {}
     return {"choice": {"weights": alt.weights_id, "window": int(estimator.choice_window),
                        "margin": float(estimator.choice_margin)}}
+
+
+def _spatial_settings(estimator) -> dict:
+    """made_with entry of the spatial propagation (fastmvs_cli.spatial_propagation); none without
+    one, so maps made without it stay valid for runs without it."""
+    sp = estimator.spatial
+    if not sp.sweeps:
+        return {}
+    return {"spatial_propagation": {"sweeps": [list(map(int, s)) for s in sp.sweeps], "window": int(sp.window),
+                                    "margin": float(sp.margin)}}
 
 
 def _sampling_settings(r) -> dict:
@@ -359,16 +369,30 @@ def infer_two_pass(estimator, scene, plan, cache: FeatureCache | None = None):
     """infer_view, then, for a view with a second pass (``plan.depth.second_pass``), infer_view again
     over the range narrowed to its confident first-pass depths (views.narrowed_range); with an
     ``estimator.alternative``, the same with it, and each pixel's depth chosen between the two
-    (fastmvs_cli.depth_choice). -> (maps, the plan of the last pass: its range goes into the cam.txt)."""
+    (fastmvs_cli.depth_choice); then the spatial propagation (``estimator.spatial``,
+    fastmvs_cli.spatial_propagation). -> (maps, the plan of the last pass: its range goes into the
+    cam.txt)."""
+    from fastmvs_cli.depth_choice import choose_depth, view_inputs
+
     maps, last = _one_estimator_two_pass(estimator, scene, plan, cache)
     alt = estimator.alternative
+    inputs = None  # the views at the maps' size, read once for the choice and the propagation
     if alt is not None:
-        from fastmvs_cli.depth_choice import choose_depth
-
         maps = {k: v.copy() for k, v in maps.items()}  # the two may share buffers (reuse_buffers)
         other, _ = _one_estimator_two_pass(alt, scene, plan, cache.alternative if cache is not None else None)
-        maps, share = choose_depth(scene, plan, maps, other, estimator.choice_window, estimator.choice_margin)
+        inputs = view_inputs(scene, plan, maps["refined_depth"].shape)
+        maps, share = choose_depth(scene, plan, maps, other, estimator.choice_window, estimator.choice_margin,
+                                   inputs)
         log.info("depth %s: %.1f %% of the pixels from %s", plan.ref.name, 100 * share, alt.weights_id)
+    if estimator.spatial.sweeps:
+        from fastmvs_cli.spatial_propagation import propagate
+
+        t0 = time.perf_counter()
+        if inputs is None:
+            inputs = view_inputs(scene, plan, maps["refined_depth"].shape)
+        maps, share = propagate(inputs, maps, estimator.spatial)
+        estimator.stage_times["spatial_propagation"] = time.perf_counter() - t0
+        log.info("depth %s: spatial propagation changed %.1f %% of the pixels", plan.ref.name, 100 * share)
     return maps, last
 
 

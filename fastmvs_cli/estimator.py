@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from fastmvs_cli.config import AdaptConfig, ModelSettings, NetworkConfig, NetworkTuning
+from fastmvs_cli.config import AdaptConfig, ModelSettings, NetworkConfig, NetworkTuning, SpatialPropagationConfig
 from fastmvs_cli.network.fastmvsnet import FastMVSNet, FeatureSet, NetworkRun, Scratch
 
 
@@ -38,6 +38,9 @@ class DepthEstimator:
     ``choice_window`` pixels a side; the alternative's must be ``choice_margin`` lower)."""
     choice_window: int = AdaptConfig.choice_window
     choice_margin: float = AdaptConfig.choice_margin
+    spatial: SpatialPropagationConfig = field(default_factory=SpatialPropagationConfig)
+    """Spatial propagation of every view's depth after the network (and the choice), as the depth
+    stage runs it (fastmvs_cli.spatial_propagation); ``SpatialPropagationConfig(sweeps=())``: none."""
 
     @property
     def precision(self) -> torch.dtype:
@@ -92,11 +95,14 @@ def check_gn_steps(steps) -> None:
 
 def load_estimator(weights=None, device: str | torch.device | None = NetworkConfig.device,
                    precision: str = NetworkConfig.precision, tuning: NetworkTuning = NetworkTuning(),
-                   gn_steps: int = NetworkConfig.gn_steps) -> DepthEstimator:
+                   gn_steps: int = NetworkConfig.gn_steps,
+                   spatial_propagation: bool = NetworkConfig.spatial_propagation) -> DepthEstimator:
     """A DepthEstimator from a weights file (weights.load_model: None is the project's default
     weights). device: 'auto', 'cpu', 'cuda[:k]' or a torch.device; precision: --precision
     (devices.resolve_precision; 'auto' depends on the weights, a bad value fails before the file is
-    read); gn_steps: Gauss-Newton steps of the refinement (NetworkConfig.gn_steps, at least 1).
+    read); gn_steps: Gauss-Newton steps of the refinement (NetworkConfig.gn_steps, at least 1);
+    spatial_propagation: the depth stage's propagation after the network (SpatialPropagationConfig's
+    defaults) or none.
     ``tuning.bn_eps`` is the module's own (FastMVSNet's default); the rest is this run's."""
     from fastmvs_cli.devices import resolve_device, resolve_precision
     from fastmvs_cli.weights import load_model, weights_id, weights_path
@@ -107,4 +113,5 @@ def load_estimator(weights=None, device: str | torch.device | None = NetworkConf
     path = weights_path(weights)
     model, settings = load_model(path, dev)
     run = NetworkRun(precision=resolve_precision(precision, dev, settings.source), tuning=tuning, gn_steps=gn_steps)
-    return DepthEstimator(model, settings, dev, weights_id(path), path, run)
+    return DepthEstimator(model, settings, dev, weights_id(path), path, run,
+                          spatial=SpatialPropagationConfig() if spatial_propagation else SpatialPropagationConfig(sweeps=()))

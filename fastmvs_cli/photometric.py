@@ -16,14 +16,23 @@ import torch.nn.functional as F
 from fastmvs_cli.geometry import project, relative_pose, sample, scale_intrinsics, transform, unproject
 
 
+def box_mean(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Mean over k x k pixels without padding: x [..., H + k - 1, W + k - 1] -> [..., H, W].
+    F.avg_pool2d(x, k, 1) up to rounding, as sums of shifted slices: 2-3x faster on the CPU, where
+    the photometric error's 3x3 means took most of its time."""
+    h, w = x.shape[-2] - k + 1, x.shape[-1] - k + 1
+    r = sum(x[..., :, i:i + w] for i in range(k))
+    return sum(r[..., i:i + h, :] for i in range(k)) * (1.0 / (k * k))
+
+
 def _ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """3x3 SSIM per pixel (reflection padded). x, y: [B, C, H, W] in 0..1 -> [B, C, H, W]."""
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
-    mx, my = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
-    sx = F.avg_pool2d(x * x, 3, 1) - mx * mx
-    sy = F.avg_pool2d(y * y, 3, 1) - my * my
-    sxy = F.avg_pool2d(x * y, 3, 1) - mx * my
+    mx, my = box_mean(x, 3), box_mean(y, 3)
+    sx = box_mean(x * x, 3) - mx * mx
+    sy = box_mean(y * y, 3) - my * my
+    sxy = box_mean(x * y, 3) - mx * my
     return ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sx + sy + c2))
 
 
@@ -37,7 +46,7 @@ def warp_sources(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Te
     """
     B, V, _, H, W = images.shape
     h, w = depth.shape[-2:]
-    small = F.interpolate(images.flatten(0, 1), size=(h, w), mode="area").view(B, V, 3, h, w)
+    small = images if (h, w) == (H, W) else F.interpolate(images.flatten(0, 1), size=(h, w), mode="area").view(B, V, 3, h, w)
     Ks = scale_intrinsics(K, w / W, h / H)
     xyz_ref = unproject(depth, Ks[:, 0])  # [B, 3, h*w]
     warped, inside = [], []

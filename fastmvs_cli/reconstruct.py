@@ -205,7 +205,7 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
     if estimator is not None:
         network = NetworkConfig(device=str(estimator.device), precision=precision_name(estimator.precision),
                                 weights=estimator.weights_file and str(estimator.weights_file),
-                                gn_steps=estimator.run.gn_steps)
+                                gn_steps=estimator.run.gn_steps, spatial_propagation=bool(estimator.spatial.sweeps))
     check_options(scene_config, view_config, network, fuse_config)
     if adapt is not None:
         from fastmvs_cli.adapt import check_config
@@ -222,7 +222,8 @@ def run_reconstruct(project: Path, images: Path | None = None, workspace: Path |
     # The model is loaded even when every view may be done: which weights and precision made a
     # depth map is part of its made_with file, and a view made otherwise is redone.
     if estimator is None:
-        estimator = load_estimator(network.weights, network.device, network.precision, gn_steps=network.gn_steps)
+        estimator = load_estimator(network.weights, network.device, network.precision, gn_steps=network.gn_steps,
+                                   spatial_propagation=network.spatial_propagation)
     t_model = time.perf_counter() - t
     with wspace.session(ws):
         if ray_config.address is None:

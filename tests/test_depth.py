@@ -15,8 +15,9 @@ runner = CliRunner()
 GOLDEN_RUN = need(DTU, GOLDEN_SMALL, OFFICIAL)
 
 # --pad crop: the golden input is the reference's 640x448 centre crop of DTU's 640x480; --gn-steps 1: the
-# reference's one Gauss-Newton step
-GOLDEN_ARGS = ["--view", "000010.jpg", "--max-size", "640", "--pad", "crop", "--gn-steps", "1", "--num-depth", "48",
+# reference's one Gauss-Newton step and nothing after the network
+GOLDEN_ARGS = ["--view", "000010.jpg", "--max-size", "640", "--pad", "crop", "--gn-steps", "1", "--no-spatial-propagation",
+               "--num-depth", "48",
                "--depth-min", "425", "--depth-interval", "10.65",
                "--sources", "000012.jpg,000009.jpg,000000.jpg,000013.jpg"]
 

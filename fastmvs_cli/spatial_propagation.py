@@ -1,0 +1,124 @@
+"""Spatial propagation after the network (PatchMatch's step, on the network's depth): each pixel of
+a view's depth map tries the depths of the pixels ``s`` to its left, right, above and below, for
+each shift ``s`` of a sweep, and keeps one whose photometric error against the view's sources
+(:mod:`fastmvs_cli.photometric`, at the depth map's resolution, averaged over ``window`` x
+``window`` pixels) is lower than its own by at least the share ``margin``; its confidence goes
+with it. Sweeps run one after another, so a right depth travels several shifts through a wrong
+patch.
+
+Why: the network's gross errors come in compact patches (low texture, near occluding edges) whose
+surroundings are right, and a neighbour's depth is often right there too; the sources tell which.
+Our weights at 640 px, sparse points within 1 %: templeSparseRing 95.7 -> 97.x %, dtu_scan65
+98.4 -> 99.x % (docs/measurements.md, "Spatial propagation"). The cost: a few photometric error
+maps per sweep and shift.
+
+Conventions: depth maps [h, w] along the optical axis (0: none), as the depth stage writes them.
+A shift beyond the border repeats the border (so it proposes the border pixel's own depth).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from fastmvs_cli.config import SpatialPropagationConfig
+from fastmvs_cli.depth_choice import SSIM_WEIGHT, UNSEEN_ERROR
+from fastmvs_cli.geometry import pixel_grid, relative_pose, sample
+from fastmvs_cli.photometric import box_mean
+
+#: BGR -> grey weights (OpenCV's, ITU-R BT.601).
+GREY = (0.114, 0.587, 0.299)
+
+
+class GreyPhotometry:
+    """The photometric error of depth maps of one view (photometric.photometric_error's, min over
+    the sources, on grey images instead of colour), with everything that does not depend on the
+    depth computed once: the grey images, the reference's 3x3 statistics, the rays. Grey: three
+    times less work than colour for the same result (at 640 px, ours, sparse points within 1 %:
+    dtu_scan65 99.35 vs 99.39 %, templeSparseRing 98.21 vs 98.13 %).
+
+    inputs: depth_choice.view_inputs (images [1, V, 3, h, w] BGR 0-255, K [1, V, 3, 3] at h x w,
+    cam_from_world [1, V, 4, 4])."""
+
+    def __init__(self, inputs):
+        images, K, T = inputs
+        w = torch.tensor(GREY, dtype=images.dtype)[:, None, None]
+        grey = (images[0] * w).sum(1, keepdim=True) / 255.0  # [V, 1, h, w]
+        self.h, self.w = grey.shape[-2:]
+        self.ref = grey[:1]  # [1, 1, h, w]
+        self.src = grey[1:]  # [S, 1, h, w]
+        self.ref_padded = F.pad(self.ref, (1, 1, 1, 1), mode="reflect")
+        self.mx = box_mean(self.ref_padded, 3)
+        self.sx = box_mean(self.ref_padded * self.ref_padded, 3) - self.mx * self.mx
+        S = self.src.shape[0]
+        self.rays = torch.linalg.inv(K[0, 0]) @ pixel_grid(self.h, self.w)  # [3, hw] (z = 1)
+        rel = torch.stack([relative_pose(T[:, s + 1], T[:, 0])[0] for s in range(S)])  # [S, 4, 4] src_from_ref
+        self.KR = K[0, 1:] @ rel[:, :3, :3]  # [S, 3, 3]
+        self.Kt = K[0, 1:] @ rel[:, :3, 3:4]  # [S, 3, 1]
+
+    def error(self, depth: torch.Tensor) -> torch.Tensor:
+        """depth [1, 1, h, w] -> [h, w] per-pixel error (UNSEEN_ERROR where no source sees a pixel
+        or it has no depth)."""
+        h, w = self.h, self.w
+        p = self.KR @ (self.rays * depth.reshape(1, -1)) + self.Kt  # [S, 3, hw]
+        z = p[:, 2:3]
+        uv = (p[:, :2] / z.clamp(min=1e-8)).view(-1, 2, h, w)
+        y = sample(self.src, uv)  # [S, 1, h, w]
+        inside = ((z.view(-1, 1, h, w) > 0) & (uv[:, :1] >= 0) & (uv[:, :1] <= w)
+                  & (uv[:, 1:] >= 0) & (uv[:, 1:] <= h))
+        yp = F.pad(y, (1, 1, 1, 1), mode="reflect")
+        my = box_mean(yp, 3)
+        sy = box_mean(yp * yp, 3) - my * my
+        sxy = box_mean(self.ref_padded * yp, 3) - self.mx * my
+        c1, c2 = 0.01 ** 2, 0.03 ** 2
+        ssim = ((2 * self.mx * my + c1) * (2 * sxy + c2)) / ((self.mx * self.mx + my * my + c1) * (self.sx + sy + c2))
+        err = SSIM_WEIGHT * (1 - ssim).clamp(0, 2) / 2 + (1 - SSIM_WEIGHT) * (self.ref - y).abs()
+        err = torch.where(inside, err, torch.full_like(err, 1e3)).min(0).values[0]  # [h, w]
+        seen = inside.any(0)[0] & (depth[0, 0] > 0)
+        return torch.where(seen, err, torch.full_like(err, UNSEEN_ERROR))
+
+    def cost(self, depth: torch.Tensor, window: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(error() box-averaged over ``window`` x ``window`` pixels (edges replicated) [h, w],
+        where some source sees the pixel through ``depth`` (bool [h, w]))."""
+        err = self.error(depth)
+        seen = err < UNSEEN_ERROR
+        if window > 1:
+            err = box_mean(F.pad(err[None, None], (window // 2,) * 4, mode="replicate"), window)[0, 0]
+        return err, seen
+
+
+def shifted(a: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
+    """a [N, C, h, w] moved by (dy, dx) pixels (out[y, x] = a[y - dy, x - dx]), borders repeated."""
+    h, w = a.shape[-2:]
+    p = F.pad(a, (max(dx, 0), max(-dx, 0), max(dy, 0), max(-dy, 0)), mode="replicate")
+    y0, x0 = max(-dy, 0), max(-dx, 0)
+    return p[..., y0:y0 + h, x0:x0 + w]
+
+
+@torch.inference_mode()
+def propagate(inputs, maps: dict[str, np.ndarray], config: SpatialPropagationConfig) -> tuple[dict[str, np.ndarray], float]:
+    """``maps`` (infer_view's, [h, w]) with refined_depth and confidence propagated as the module
+    says; inputs: depth_choice.view_inputs at the maps' size. -> (maps, share of pixels changed)."""
+    photo = GreyPhotometry(inputs)
+    depth = torch.from_numpy(np.ascontiguousarray(maps["refined_depth"], np.float32))[None, None]  # [1, 1, h, w]
+    conf = torch.from_numpy(np.ascontiguousarray(maps["confidence"], np.float32))[None, None]
+    start = depth.clone()
+    for shifts in config.sweeps:
+        # every proposal of the sweep is scored against the depth the sweep started from
+        cost, seen = photo.cost(depth, config.window)  # [h, w]
+        threshold = (1.0 - config.margin) * cost
+        new_depth, new_conf, best = depth, conf, threshold
+        for s in shifts:
+            for dy, dx in ((s, 0), (-s, 0), (0, s), (0, -s)):
+                d = shifted(depth, dy, dx)
+                c, seen_d = photo.cost(d, config.window)
+                take = (c < best) & seen & seen_d  # no source, no evidence: such a pixel keeps its depth
+                best = torch.where(take, c, best)
+                new_depth = torch.where(take, d, new_depth)
+                new_conf = torch.where(take, shifted(conf, dy, dx), new_conf)
+        depth, conf = new_depth, new_conf
+    out = dict(maps)
+    out["refined_depth"] = depth[0, 0].numpy().astype(np.float32)
+    out["confidence"] = conf[0, 0].numpy().astype(np.float32)
+    return out, float((depth != start).float().mean())
