@@ -114,7 +114,8 @@ def project_dir(spec: Scene, out: Path) -> Path:
     return p
 
 
-def depth_stage(spec: Scene, weights: Path, label: str, out: Path, view_config: ViewConfig = ViewConfig()):
+def depth_stage(spec: Scene, weights: Path, label: str, out: Path, view_config: ViewConfig = ViewConfig(),
+                spatial_propagation: bool = NetworkConfig.spatial_propagation):
     """(scene, plans, workspace) with every view's depth maps in WORKSPACE/depth (cached)."""
     from fastmvs_cli.devices import resolve_device
     from fastmvs_cli.reconstruct import compute_depth_maps
@@ -126,7 +127,7 @@ def depth_stage(spec: Scene, weights: Path, label: str, out: Path, view_config: 
     scene = load_scene(project_dir(spec, out), workspace=ws, config=SceneConfig())
     plans = plan_views(scene, view_config)
     device = resolve_device("auto")
-    model = load_estimator(weights, device, NetworkConfig().precision)
+    model = load_estimator(weights, device, NetworkConfig().precision, spatial_propagation=spatial_propagation)
     t = time.perf_counter()
     run = compute_depth_maps(scene, plans, model, ws)
     if run.computed:
@@ -238,6 +239,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--only", nargs="*", help="fusion columns to run (default: all)")
     ap.add_argument("--planes-per-640", type=int, help="ViewConfig.planes_per_640 (default: ViewConfig's); "
                     "the weights' label gets '@pN'")
+    ap.add_argument("--spatial-propagation", action=argparse.BooleanOptionalAction,
+                    default=NetworkConfig.spatial_propagation,
+                    help="the depth stage's spatial propagation (off: the weights' label gets '-nosp')")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     specs = [s for s in SCENES if s.name in a.scenes]
@@ -252,8 +256,10 @@ def main(argv: list[str] | None = None) -> None:
     for label, weights in weights_list(a.weights):
         if a.planes_per_640 is not None:
             label = f"{label}@p{a.planes_per_640}"
+        if not a.spatial_propagation:
+            label = f"{label}-nosp"
         for spec in specs:
-            scene, plans, ws = depth_stage(spec, weights, label, a.out, view_config)
+            scene, plans, ws = depth_stage(spec, weights, label, a.out, view_config, a.spatial_propagation)
             truth = Truth(spec, scene, project_dir(spec, a.out))
             row = results.setdefault(label, {}).setdefault(spec.name, {})
             for col, cfg in columns.items():

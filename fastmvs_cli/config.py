@@ -170,7 +170,7 @@ class ViewConfig:
 class SpatialPropagationConfig:
     """Spatial propagation of the depth stage after the network (fastmvs_cli.spatial_propagation):
     each pixel tries its neighbours' depths and keeps one its sources confirm better. Figures behind
-    the defaults: docs/measurements.md, "Spatial propagation"."""
+    the defaults: docs/measurements.md, "Spatial propagation after the network"."""
 
     sweeps: tuple[tuple[int, ...], ...] = ((8,), (4,), (2,))
     """Shifts (pixels of the depth map) tried in each sweep, one sweep after another; each shift

@@ -8,9 +8,10 @@ patch.
 
 Why: the network's gross errors come in compact patches (low texture, near occluding edges) whose
 surroundings are right, and a neighbour's depth is often right there too; the sources tell which.
-Our weights at 640 px, sparse points within 1 %: templeSparseRing 95.7 -> 97.x %, dtu_scan65
-98.4 -> 99.x % (docs/measurements.md, "Spatial propagation"). The cost: a few photometric error
-maps per sweep and shift.
+Our weights at 640 px, sparse points within 1 %: templeSparseRing 95.7 -> 98.2 %, dtu_scan65
+98.4 -> 99.3 % (beyond 10 mm 1.18 -> 0.36 %), lund_door 93.1 -> 96.0 %; rendered scenes' exact-GT
+pixels +3.8 to +17.5 points (docs/measurements.md, "Spatial propagation after the network"). The
+cost: five grey photometric error maps per sweep, about 0.6 s per 1280x960 view on 2 CPU cores.
 
 Conventions: depth maps [h, w] along the optical axis (0: none), as the depth stage writes them.
 A shift beyond the border repeats the border (so it proposes the border pixel's own depth).
