@@ -94,8 +94,8 @@ def check_config(config: AdaptConfig) -> None:
         raise AdaptError(f"adapt num_views {config.num_views}: a sample needs the reference and a source")
     if not config.prior_weight >= 0:
         raise AdaptError(f"adapt prior_weight {config.prior_weight}: give 0 (none) or more")
-    if not (isinstance(config.choice_window, int) and config.choice_window >= 1):
-        raise AdaptError(f"adapt choice_window {config.choice_window}: give a whole number of pixels, at least 1")
+    if not (isinstance(config.choice_window, int) and config.choice_window >= 1 and config.choice_window % 2):
+        raise AdaptError(f"adapt choice_window {config.choice_window}: give an odd whole number of pixels (1, 3, 5, ...)")
     if not 0 <= config.choice_margin < 1:
         raise AdaptError(f"adapt choice_margin {config.choice_margin}: give a share in [0, 1)")
     if not 0 < config.holdout < 1 or config.max_holdout < 1 or config.check_every < 1 or config.patience < 1:

@@ -390,7 +390,7 @@ def infer_two_pass(estimator, scene, plan, cache: FeatureCache | None = None):
         t0 = time.perf_counter()
         if inputs is None:
             inputs = view_inputs(scene, plan, maps["refined_depth"].shape)
-        maps, share = propagate(inputs, maps, estimator.spatial)
+        maps, share = propagate(inputs, maps, estimator.spatial, estimator.device)
         estimator.stage_times["spatial_propagation"] = time.perf_counter() - t0
         log.info("depth %s: spatial propagation changed %.1f %% of the pixels", plan.ref.name, 100 * share)
     return maps, last

@@ -44,7 +44,7 @@ class GreyPhotometry:
 
     def __init__(self, inputs):
         images, K, T = inputs
-        w = torch.tensor(GREY, dtype=images.dtype)[:, None, None]
+        w = torch.tensor(GREY, dtype=images.dtype, device=images.device)[:, None, None]
         grey = (images[0] * w).sum(1, keepdim=True) / 255.0  # [V, 1, h, w]
         self.h, self.w = grey.shape[-2:]
         self.ref = grey[:1]  # [1, 1, h, w]
@@ -53,7 +53,7 @@ class GreyPhotometry:
         self.mx = box_mean(self.ref_padded, 3)
         self.sx = box_mean(self.ref_padded * self.ref_padded, 3) - self.mx * self.mx
         S = self.src.shape[0]
-        self.rays = torch.linalg.inv(K[0, 0]) @ pixel_grid(self.h, self.w)  # [3, hw] (z = 1)
+        self.rays = torch.linalg.inv(K[0, 0]) @ pixel_grid(self.h, self.w, images.device)  # [3, hw] (z = 1)
         rel = torch.stack([relative_pose(T[:, s + 1], T[:, 0])[0] for s in range(S)])  # [S, 4, 4] src_from_ref
         self.KR = K[0, 1:] @ rel[:, :3, :3]  # [S, 3, 3]
         self.Kt = K[0, 1:] @ rel[:, :3, 3:4]  # [S, 3, 1]
@@ -89,6 +89,22 @@ class GreyPhotometry:
         return err, seen
 
 
+def check_config(config: SpatialPropagationConfig) -> None:
+    """Refuse settings that cannot work (one-line ConfigError naming the field)."""
+    from fastmvs_cli.errors import ConfigError
+
+    def whole(x) -> bool:
+        return isinstance(x, int) and not isinstance(x, bool)
+
+    if not all(isinstance(s, (tuple, list)) and s and all(whole(k) and k >= 1 for k in s) for s in config.sweeps):
+        raise ConfigError(f"spatial propagation sweeps {config.sweeps!r}: give sweeps of whole shifts of at least "
+                          f"1 pixel, e.g. {SpatialPropagationConfig.sweeps} (or () for none)")
+    if not (whole(config.window) and config.window >= 1 and config.window % 2):
+        raise ConfigError(f"spatial propagation window {config.window!r}: give an odd whole number of pixels (1, 3, 5, ...)")
+    if not 0 <= config.margin < 1:
+        raise ConfigError(f"spatial propagation margin {config.margin!r}: give a share in [0, 1)")
+
+
 def shifted(a: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
     """a [N, C, h, w] moved by (dy, dx) pixels (out[y, x] = a[y - dy, x - dx]), borders repeated."""
     h, w = a.shape[-2:]
@@ -98,12 +114,15 @@ def shifted(a: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
 
 
 @torch.inference_mode()
-def propagate(inputs, maps: dict[str, np.ndarray], config: SpatialPropagationConfig) -> tuple[dict[str, np.ndarray], float]:
+def propagate(inputs, maps: dict[str, np.ndarray], config: SpatialPropagationConfig,
+              device: torch.device | str = "cpu") -> tuple[dict[str, np.ndarray], float]:
     """``maps`` (infer_view's, [h, w]) with refined_depth and confidence propagated as the module
-    says; inputs: depth_choice.view_inputs at the maps' size. -> (maps, share of pixels changed)."""
-    photo = GreyPhotometry(inputs)
-    depth = torch.from_numpy(np.ascontiguousarray(maps["refined_depth"], np.float32))[None, None]  # [1, 1, h, w]
-    conf = torch.from_numpy(np.ascontiguousarray(maps["confidence"], np.float32))[None, None]
+    says, computed on ``device`` (the network's); inputs: depth_choice.view_inputs at the maps' size.
+    -> (maps, share of pixels changed)."""
+    check_config(config)
+    photo = GreyPhotometry(tuple(t.to(device) for t in inputs))
+    depth = torch.from_numpy(np.ascontiguousarray(maps["refined_depth"], np.float32))[None, None].to(device)  # [1, 1, h, w]
+    conf = torch.from_numpy(np.ascontiguousarray(maps["confidence"], np.float32))[None, None].to(device)
     start = depth.clone()
     for shifts in config.sweeps:
         # every proposal of the sweep is scored against the depth the sweep started from
@@ -120,6 +139,6 @@ def propagate(inputs, maps: dict[str, np.ndarray], config: SpatialPropagationCon
                 new_conf = torch.where(take, shifted(conf, dy, dx), new_conf)
         depth, conf = new_depth, new_conf
     out = dict(maps)
-    out["refined_depth"] = depth[0, 0].numpy().astype(np.float32)
-    out["confidence"] = conf[0, 0].numpy().astype(np.float32)
+    out["refined_depth"] = depth[0, 0].cpu().numpy().astype(np.float32)
+    out["confidence"] = conf[0, 0].cpu().numpy().astype(np.float32)
     return out, float((depth != start).float().mean())

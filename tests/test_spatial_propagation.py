@@ -96,3 +96,15 @@ def test_the_depth_stage_records_it_and_can_leave_it_out(rendered, tmp_path):
     ok = gt > 0
     within = {k: np.mean(np.abs(d[ok] - gt[ok]) < 0.01 * gt[ok]) for k, d in (("on", depth), ("off", depth_off))}
     assert within["on"] > within["off"], within
+
+
+@pytest.mark.parametrize("bad", [{"window": 4}, {"window": 0}, {"margin": 1.0}, {"sweeps": ((0,),)}, {"sweeps": ((),)},
+                                 {"sweeps": ((2.5,),)}])
+def test_bad_settings_are_refused_by_name(rendered, bad):
+    from fastmvs_cli.errors import ConfigError
+
+    _, scene, plan, gt = rendered
+    field = next(iter(bad))
+    maps = {"refined_depth": gt, "confidence": np.ones_like(gt)}
+    with pytest.raises(ConfigError, match=f"spatial propagation {field}"):
+        propagate(view_inputs(scene, plan, gt.shape), maps, SpatialPropagationConfig(**bad))
