@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from fastmvs_cli.geometry import scale_intrinsics
-from fastmvs_cli.photometric import box_mean, photometric_error
+from fastmvs_cli.photometric import photometric_error
 from fastmvs_cli.train.config import TrainConfig
 
 #: SSIM's share of the photometric error: the self-supervised loss's.
@@ -47,25 +47,16 @@ def view_inputs(scene, plan, shape: tuple[int, int]) -> tuple[torch.Tensor, torc
             torch.from_numpy(T).float()[None])
 
 
-def photometric_costs(inputs, depths: torch.Tensor, window: int) -> torch.Tensor:
-    """[N, h, w] photometric error of each of the depth maps ``depths`` [N, 1, h, w] of one view
-    (min over the sources; UNSEEN_ERROR where no source sees a pixel or it has no depth),
-    box-averaged over ``window`` x ``window`` pixels (edges replicated); inputs: :func:`view_inputs`."""
-    images, K, T = inputs
-    out = []
-    for d in depths.split(1):  # one map at a time: the warped sources of many would be large
-        err, seen = photometric_error(images, K, T, d, SSIM_WEIGHT)  # [1, 1, h, w]
-        err = torch.where(seen & (d > 0), err, torch.full_like(err, UNSEEN_ERROR))
-        if window > 1:
-            err = box_mean(F.pad(err, (window // 2,) * 4, mode="replicate"), window)
-        out.append(err[:, 0])
-    return torch.cat(out)
-
-
 def photometric_cost(inputs, depth: np.ndarray, window: int) -> np.ndarray:
-    """[h, w] photometric_costs of one depth map ``depth`` [h, w]."""
+    """[h, w] photometric error of ``depth`` [h, w] (min over the sources), box-averaged over
+    ``window`` x ``window`` pixels (edges replicated); inputs: :func:`view_inputs`."""
+    images, K, T = inputs
     d = torch.from_numpy(np.ascontiguousarray(depth, np.float32))[None, None]
-    return photometric_costs(inputs, d, window)[0].numpy()
+    err, seen = photometric_error(images, K, T, d, SSIM_WEIGHT)  # [1, 1, h, w]
+    err = torch.where(seen & (d > 0), err, torch.full_like(err, UNSEEN_ERROR))
+    if window > 1:
+        err = F.avg_pool2d(F.pad(err, (window // 2,) * 4, mode="replicate"), window, 1)
+    return err[0, 0].numpy()
 
 
 @torch.inference_mode()

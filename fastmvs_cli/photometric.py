@@ -18,8 +18,10 @@ from fastmvs_cli.geometry import project, relative_pose, sample, scale_intrinsic
 
 def box_mean(x: torch.Tensor, k: int) -> torch.Tensor:
     """Mean over k x k pixels without padding: x [..., H + k - 1, W + k - 1] -> [..., H, W].
-    F.avg_pool2d(x, k, 1) up to rounding, as sums of shifted slices: 2-3x faster on the CPU, where
-    the photometric error's 3x3 means took most of its time."""
+    F.avg_pool2d(x, k, 1) up to rounding (2e-7), as sums of shifted slices: 2-3x faster on the CPU
+    (the spatial propagation's error maps). The training loss and the --adapt choice keep
+    avg_pool2d: a 20-step adaptation on the tests' small render took another checkpoint with these
+    rounding differences, and the measured adapted weights were trained with avg_pool2d."""
     h, w = x.shape[-2] - k + 1, x.shape[-1] - k + 1
     r = sum(x[..., :, i:i + w] for i in range(k))
     return sum(r[..., i:i + h, :] for i in range(k)) * (1.0 / (k * k))
@@ -29,10 +31,10 @@ def _ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """3x3 SSIM per pixel (reflection padded). x, y: [B, C, H, W] in 0..1 -> [B, C, H, W]."""
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
-    mx, my = box_mean(x, 3), box_mean(y, 3)
-    sx = box_mean(x * x, 3) - mx * mx
-    sy = box_mean(y * y, 3) - my * my
-    sxy = box_mean(x * y, 3) - mx * my
+    mx, my = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
+    sx = F.avg_pool2d(x * x, 3, 1) - mx * mx
+    sy = F.avg_pool2d(y * y, 3, 1) - my * my
+    sxy = F.avg_pool2d(x * y, 3, 1) - mx * my
     return ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sx + sy + c2))
 
 

@@ -31,6 +31,24 @@ def synthetic_scene(tmp_path_factory) -> SyntheticScene:
     return make_scene(tmp_path_factory.mktemp("synthetic") / "object", **SYNTHETIC_FIXTURE)
 
 
+@pytest.fixture(scope="session")
+def rendered_view(tmp_path_factory):
+    """A rendered object (5 views 320x256, seed 3) loaded at 320 px, its first view's plan (2
+    sources, 32 planes) and that view's exact depth at the depth maps' pixel centres [128, 160]:
+    (project, scene, plan, gt). Read-only (the choice and propagation tests share it)."""
+    import numpy as np
+
+    import fastmvs_cli as fm
+    from fastmvs_cli.config import SceneConfig, ViewConfig
+    from fastmvs_cli.views import plan_views
+
+    project = make_scene(tmp_path_factory.mktemp("rendered") / "p", kind="object", num_views=5, size=(320, 256), seed=3)
+    scene = fm.load_scene(project.path, workspace=tmp_path_factory.mktemp("ws"), config=SceneConfig(max_size=320))
+    plan = plan_views(scene, ViewConfig(num_depth=32, num_src=2))[0]
+    gt = project.depth(plan.ref.name)[1::2, 1::2].astype(np.float32)
+    return project, scene, plan, gt
+
+
 @pytest.fixture(scope="module")
 def one_thread():
     """One torch thread for a module (use it with ``pytestmark = pytest.mark.usefixtures("one_thread")``):

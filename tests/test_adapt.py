@@ -41,7 +41,10 @@ def project(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def model():
-    return fm.load_model(any_weights(), device="cpu", precision="float32")
+    """The base weights without the depth stage's spatial propagation: these tests look at what the
+    adaptation and the choice make (every pixel one network's depth); the propagation that runs
+    after them has its own tests (test_spatial_propagation.py), and the CLI tests below run it."""
+    return fm.load_model(any_weights(), device="cpu", precision="float32", spatial_propagation=False)
 
 
 def _reconstruct(project, ws: Path, model, adapt=False):

@@ -9,19 +9,13 @@ import numpy as np
 import pytest
 
 import fastmvs_cli as fm
-from fastmvs_cli.config import SceneConfig, ViewConfig
 from fastmvs_cli.depth_choice import choose_depth, photometric_cost, view_inputs
-from fastmvs_cli.synthetic import make_scene
-from fastmvs_cli.views import plan_views
 
 
 @pytest.fixture(scope="module")
-def rendered(tmp_path_factory):
-    project = make_scene(tmp_path_factory.mktemp("choice") / "p", kind="object", num_views=5, size=(320, 256), seed=3)
-    scene = fm.load_scene(project.path, workspace=tmp_path_factory.mktemp("ws"), config=SceneConfig(max_size=320))
-    plan = plan_views(scene, ViewConfig(num_depth=32, num_src=2))[0]
-    gt = project.depth(plan.ref.name)[1::2, 1::2].astype(np.float32)  # [128, 160]: the maps' pixel centres
-    return scene, plan, gt
+def rendered(rendered_view):
+    """(scene, plan, gt) of conftest's rendered_view."""
+    return rendered_view[1:]
 
 
 def _patched(gt: np.ndarray, factor: float) -> tuple[np.ndarray, np.ndarray]:

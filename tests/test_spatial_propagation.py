@@ -14,25 +14,19 @@ import numpy as np
 import pytest
 import torch
 
-import fastmvs_cli as fm
-from fastmvs_cli.config import SceneConfig, SpatialPropagationConfig, ViewConfig
+from fastmvs_cli.config import SpatialPropagationConfig
 from fastmvs_cli.depth_choice import SSIM_WEIGHT, view_inputs
 from fastmvs_cli.photometric import photometric_error
 from fastmvs_cli.spatial_propagation import GREY, GreyPhotometry, propagate, shifted
-from fastmvs_cli.synthetic import make_scene
 from fastmvs_cli.depth_io import read_pfm
-from fastmvs_cli.views import plan_views
 
 FASTMVS = Path(sys.executable).parent / "fastmvs"
 
 
 @pytest.fixture(scope="module")
-def rendered(tmp_path_factory):
-    project = make_scene(tmp_path_factory.mktemp("spatial") / "p", kind="object", num_views=5, size=(320, 256), seed=3)
-    scene = fm.load_scene(project.path, workspace=tmp_path_factory.mktemp("ws"), config=SceneConfig(max_size=320))
-    plan = plan_views(scene, ViewConfig(num_depth=32, num_src=2))[0]
-    gt = project.depth(plan.ref.name)[1::2, 1::2].astype(np.float32)  # [128, 160]: the maps' pixel centres
-    return project, scene, plan, gt
+def rendered(rendered_view):
+    """conftest's rendered_view: (project, scene, plan, gt)."""
+    return rendered_view
 
 
 def test_shifted_moves_and_repeats_the_border():
