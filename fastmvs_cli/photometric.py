@@ -27,15 +27,32 @@ def box_mean(x: torch.Tensor, k: int) -> torch.Tensor:
     return sum(r[..., i:i + h, :] for i in range(k)) * (1.0 / (k * k))
 
 
+def ssim_from_moments(mx: torch.Tensor, my: torch.Tensor, sx: torch.Tensor, sy: torch.Tensor,
+                      sxy: torch.Tensor) -> torch.Tensor:
+    """SSIM from local means, variances and covariance (any broadcastable shapes; images in 0..1)."""
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    return ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sx + sy + c2))
+
+
 def _ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """3x3 SSIM per pixel (reflection padded). x, y: [B, C, H, W] in 0..1 -> [B, C, H, W]."""
-    c1, c2 = 0.01 ** 2, 0.03 ** 2
     x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
     mx, my = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
     sx = F.avg_pool2d(x * x, 3, 1) - mx * mx
     sy = F.avg_pool2d(y * y, 3, 1) - my * my
     sxy = F.avg_pool2d(x * y, 3, 1) - mx * my
-    return ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sx + sy + c2))
+    return ssim_from_moments(mx, my, sx, sy, sxy)
+
+
+def error_from_parts(ssim: torch.Tensor, l1: torch.Tensor, ssim_weight: float) -> torch.Tensor:
+    """The per-pixel photometric error ``a (1 - SSIM) / 2 + (1 - a) L1`` (a = ssim_weight)."""
+    return ssim_weight * (1 - ssim).clamp(0, 2) / 2 + (1 - ssim_weight) * l1
+
+
+def in_frame(uv: torch.Tensor, z: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """Where a projection lands in an h x w image in front of the camera: uv [N, 2, h', w'] pixels,
+    z [N, 1, h', w'] -> bool [N, 1, h', w']."""
+    return (z > 0) & (uv[:, :1] >= 0) & (uv[:, :1] <= w) & (uv[:, 1:] >= 0) & (uv[:, 1:] <= h)
 
 
 def warp_sources(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
@@ -57,8 +74,7 @@ def warp_sources(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Te
         uv, z = project(transform(src_from_ref, xyz_ref), Ks[:, s])  # [B, 2, hw], [B, 1, hw]
         uv = uv.view(B, 2, h, w)
         warped.append(sample(small[:, s], uv))
-        ok = (z.view(B, 1, h, w) > 0) & (uv[:, :1] >= 0) & (uv[:, :1] <= w) & (uv[:, 1:] >= 0) & (uv[:, 1:] <= h)
-        inside.append(ok)
+        inside.append(in_frame(uv, z.view(B, 1, h, w), h, w))
     return small[:, 0], torch.stack(warped, 1), torch.stack(inside, 1)
 
 
@@ -77,7 +93,6 @@ def photometric_parts(images, K, cam_from_world, depth, ssim_weight):
     ref = ref_small[:, None].expand_as(warped)
     l1 = (ref - warped).abs().mean(2, keepdim=True)  # [B, S, 1, h, w]
     ssim = _ssim(ref.flatten(0, 1), warped.flatten(0, 1)).view_as(warped).mean(2, keepdim=True)
-    err = ssim_weight * (1 - ssim).clamp(0, 2) / 2 + (1 - ssim_weight) * l1
-    err = torch.where(inside, err, torch.full_like(err, 1e3))
+    err = torch.where(inside, error_from_parts(ssim, l1, ssim_weight), torch.full_like(l1, 1e3))
     best = err.min(1).values  # [B, 1, h, w]
     return best, inside.any(1), ref_small

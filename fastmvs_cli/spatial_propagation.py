@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from fastmvs_cli.config import SpatialPropagationConfig
 from fastmvs_cli.depth_choice import SSIM_WEIGHT, UNSEEN_ERROR
 from fastmvs_cli.geometry import pixel_grid, relative_pose, sample
-from fastmvs_cli.photometric import box_mean
+from fastmvs_cli.photometric import box_mean, error_from_parts, in_frame, ssim_from_moments
 
 #: BGR -> grey weights (OpenCV's, ITU-R BT.601).
 GREY = (0.114, 0.587, 0.299)
@@ -66,15 +66,13 @@ class GreyPhotometry:
         z = p[:, 2:3]
         uv = (p[:, :2] / z.clamp(min=1e-8)).view(-1, 2, h, w)
         y = sample(self.src, uv)  # [S, 1, h, w]
-        inside = ((z.view(-1, 1, h, w) > 0) & (uv[:, :1] >= 0) & (uv[:, :1] <= w)
-                  & (uv[:, 1:] >= 0) & (uv[:, 1:] <= h))
+        inside = in_frame(uv, z.view(-1, 1, h, w), h, w)  # [S, 1, h, w]
         yp = F.pad(y, (1, 1, 1, 1), mode="reflect")
         my = box_mean(yp, 3)
         sy = box_mean(yp * yp, 3) - my * my
         sxy = box_mean(self.ref_padded * yp, 3) - self.mx * my
-        c1, c2 = 0.01 ** 2, 0.03 ** 2
-        ssim = ((2 * self.mx * my + c1) * (2 * sxy + c2)) / ((self.mx * self.mx + my * my + c1) * (self.sx + sy + c2))
-        err = SSIM_WEIGHT * (1 - ssim).clamp(0, 2) / 2 + (1 - SSIM_WEIGHT) * (self.ref - y).abs()
+        ssim = ssim_from_moments(self.mx, my, self.sx, sy, sxy)
+        err = error_from_parts(ssim, (self.ref - y).abs(), SSIM_WEIGHT)
         err = torch.where(inside, err, torch.full_like(err, 1e3)).min(0).values[0]  # [h, w]
         seen = inside.any(0)[0] & (depth[0, 0] > 0)
         return torch.where(seen, err, torch.full_like(err, UNSEEN_ERROR))
