@@ -262,6 +262,7 @@ class FeatureCache:
     def __init__(self, estimator, scene, capacity: int = 12):
         self.estimator, self.scene, self.capacity = estimator, scene, capacity
         self._items: dict[tuple, tuple] = {}  # (image id, size, quarters, multiple, pad) -> item
+        self._small: dict[tuple, tuple] = {}  # (image id, size, map shape) -> depth_choice.small_view
         self._future: list[int] = []      # image ids of the coming requests, in order
         self._pos = 0
         self.hits = self.misses = 0
@@ -302,6 +303,21 @@ class FeatureCache:
     @property
     def usable(self) -> bool:
         return self.estimator.caches_features
+
+    def small_view(self, view, size: tuple[int, int], shape: tuple[int, int]):
+        """depth_choice.small_view of a view, decoded once for every reference view that uses it
+        while it is among the ``capacity`` most recent (the photometric steps after the network
+        read each view's sources; the features above need no decoded image when cached)."""
+        from fastmvs_cli.depth_choice import small_view
+
+        key = (view.image_id, size, shape)
+        item = self._small.pop(key, None)
+        if item is None:
+            item = small_view(self.scene, view, size, shape)
+        self._small[key] = item  # most recent last
+        while len(self._small) > self.capacity:
+            self._small.pop(next(iter(self._small)))
+        return item
 
     def get(self, view, size: tuple[int, int], quarters: int = 0):
         """(image [1, 3, Hp, Wp], FeatureSet of 1 view, K [3, 3]) for a view at network size ``size``,
@@ -380,7 +396,7 @@ def infer_two_pass(estimator, scene, plan, cache: FeatureCache | None = None):
     if alt is not None:
         maps = {k: v.copy() for k, v in maps.items()}  # the two may share buffers (reuse_buffers)
         other, _ = _one_estimator_two_pass(alt, scene, plan, cache.alternative if cache is not None else None)
-        inputs = view_inputs(scene, plan, maps["refined_depth"].shape)
+        inputs = view_inputs(scene, plan, maps["refined_depth"].shape, cache)
         maps, share = choose_depth(scene, plan, maps, other, estimator.choice_window, estimator.choice_margin,
                                    inputs)
         log.info("depth %s: %.1f %% of the pixels from %s", plan.ref.name, 100 * share, alt.weights_id)
@@ -389,7 +405,7 @@ def infer_two_pass(estimator, scene, plan, cache: FeatureCache | None = None):
 
         t0 = time.perf_counter()
         if inputs is None:
-            inputs = view_inputs(scene, plan, maps["refined_depth"].shape)
+            inputs = view_inputs(scene, plan, maps["refined_depth"].shape, cache)
         maps, share = propagate(inputs, maps, estimator.spatial, estimator.device)
         estimator.stage_times["spatial_propagation"] = time.perf_counter() - t0
         log.info("depth %s: spatial propagation changed %.1f %% of the pixels", plan.ref.name, 100 * share)

@@ -28,20 +28,26 @@ SSIM_WEIGHT = TrainConfig.self_ssim
 UNSEEN_ERROR = 1.0
 
 
-def view_inputs(scene, plan, shape: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The plan's views (reference first) at the depth map's size ``shape`` (h, w), not turned (as
-    the maps are written). -> images [1, V, 3, h, w] (0-255), K [1, V, 3, 3] at h x w, cam_from_world
-    [1, V, 4, 4]."""
+def small_view(scene, view, size: tuple[int, int], shape: tuple[int, int]) -> tuple[torch.Tensor, np.ndarray]:
+    """A view's network image at ``size`` (W, H), not turned, resized (INTER_AREA) to ``shape``
+    (h, w): ([3, h, w] BGR 0-255 floats, K [3, 3] at h x w)."""
     from fastmvs_cli.depth import image_tensor
 
     h, w = shape
-    size = plan.ref.camera.size  # (W, H): every view at the reference's network size, as infer_view
-    images, Ks = [], []
-    for v in plan.views:
-        img, K = image_tensor(scene, v, size)  # [3, H, W] BGR, K at H x W
-        small = cv2.resize(img.numpy().transpose(1, 2, 0), (w, h), interpolation=cv2.INTER_AREA)
-        images.append(torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1))))
-        Ks.append(scale_intrinsics(K, w / size[0], h / size[1]))  # as depth.depth_camera scales the reference's
+    img, K = image_tensor(scene, view, size)  # [3, H, W] BGR, K at H x W
+    small = cv2.resize(img.numpy().transpose(1, 2, 0), (w, h), interpolation=cv2.INTER_AREA)
+    # K as depth.depth_camera scales the reference's
+    return torch.from_numpy(np.ascontiguousarray(small.transpose(2, 0, 1))), scale_intrinsics(K, w / size[0], h / size[1])
+
+
+def view_inputs(scene, plan, shape: tuple[int, int], cache=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The plan's views (reference first) at the depth map's size ``shape`` (h, w), not turned (as
+    the maps are written); from ``cache`` (a depth.FeatureCache) when given, which keeps them for
+    the coming views (each image is a source of several). -> images [1, V, 3, h, w] (0-255), K
+    [1, V, 3, 3] at h x w, cam_from_world [1, V, 4, 4]."""
+    size = tuple(plan.ref.camera.size)  # (W, H): every view at the reference's network size, as infer_view
+    get = cache.small_view if cache is not None else (lambda v, sz, sh: small_view(scene, v, sz, sh))
+    images, Ks = zip(*(get(v, size, tuple(shape)) for v in plan.views))
     T = np.stack([v.cam_from_world for v in plan.views])
     return (torch.stack(images).float()[None], torch.from_numpy(np.stack(Ks)).float()[None],
             torch.from_numpy(T).float()[None])
