@@ -76,3 +76,21 @@ def test_ray_actors_rebuild_the_alternative(rendered):
     assert made_with(plan, copy) == made_with(plan, est)
     assert made_with(plan, est)["choice"] == {"weights": base.weights_id, "window": 7, "margin": 0.05}
     assert "choice" not in made_with(plan, base)
+
+
+def test_view_inputs_from_the_feature_cache_equal_a_fresh_read(rendered):
+    """The photometric steps' images come from the feature cache when the depth stage has one: the
+    same values as read fresh, each view decoded once while it stays among the recent ones."""
+    import torch
+
+    from fastmvs_cli.depth import FeatureCache
+
+    scene, plan, gt = rendered
+    cache = FeatureCache(None, scene, capacity=len(plan.views))  # small_view needs no network
+    fresh = view_inputs(scene, plan, gt.shape)
+    for _ in range(2):
+        cached = view_inputs(scene, plan, gt.shape, cache)
+        assert all(torch.equal(a, b) for a, b in zip(fresh, cached))
+    assert len(cache._small) == len(plan.views)
+    first = cache.small_view(plan.ref, tuple(plan.ref.camera.size), gt.shape)
+    assert first is cache.small_view(plan.ref, tuple(plan.ref.camera.size), gt.shape)  # kept, not decoded again
