@@ -1,8 +1,10 @@
 """Scene adaptation benchmark (not a test): ``fastmvs reconstruct --adapt`` against the base weights on
-every real scene in ../shared/data, the table of issue 20.
+every real scene in ../shared/data, the table of issue 20; on request also on bench_cloud's
+synthetic kinds (rendered into OUT/scenes/), scored against their exact ground truth.
 
-    python bench/bench_adapt.py --out runs/bench_adapt                      # both weights, every scene
+    python bench/bench_adapt.py --out runs/bench_adapt                      # both weights, every real scene
     python bench/bench_adapt.py --scenes lund_door --weights ours --minutes 4
+    python bench/bench_adapt.py --scenes syn_table syn_room syn_lowtex --weights ours --out runs/bench_adapt_syn
 
 For each scene and weights (ours: the shipped weights/; official: ../shared's checkpoint) it runs
 what a user runs, the installed ``fastmvs`` as a subprocess: ``reconstruct SCENE -o WS --max-size
@@ -12,7 +14,9 @@ points (track >= 3) whose depth is within 1 %, DTU also the median error and the
 mm; the fused cloud by bench_cloud's real-scene score (share of sparse points with a cloud point
 within 0.5 % of their depth, DTU mask recall at 1 mm); the adapt stage's seconds, steps and decision
 (WS/adapt/adapt.json). Workspaces are kept under --out: a rerun only scores (reconstruct skips
-finished work, adapt reuses its record). Writes OUT/results.json and OUT/table.md.
+finished work, adapt reuses its record). Writes OUT/results.json and OUT/table.md. Synthetic kinds:
+the share of pixels whose depth is within 1 % of the exact depth (eval's depth_vs_gt) and the fused
+cloud's F-score at 0.5 % of the median depth (bench_cloud's synthetic score).
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench_cloud import OFFICIAL, SCENES, SHARED, Truth
+from bench_cloud import OFFICIAL, SCENES, Truth, project_dir
 from fastmvs_cli.eval.cloud import read_points
 from fastmvs_cli.json_io import write_json
 from fastmvs_cli.scene import load_scene
@@ -47,7 +51,7 @@ def run(cmd: list[str]) -> float:
 
 
 def one(spec, label: str, weights: Path | None, adapt: bool, a) -> dict:
-    project = SHARED / "data" / spec.project
+    project = project_dir(spec, a.out)
     ws = a.out / label / ("adapt" if adapt else "base") / spec.name
     cmd = ["reconstruct", str(project), "-o", str(ws), "--max-size", str(a.max_size), "--device", "cpu"]
     if weights is not None:
@@ -63,6 +67,8 @@ def one(spec, label: str, weights: Path | None, adapt: bool, a) -> dict:
     s = report["depth_vs_sparse"]
     row = {"within_1%": 100 * s["within_rel"]["0.01"], "median_abs": s["median_abs"],
            "beyond_abs": 100 * s["beyond_abs"] if s["within_abs"] else None, "reconstruct_s": seconds}
+    if spec.synthetic:  # the exact depth instead of the sparse points
+        row["within_1%"] = 100 * report["depth_vs_gt"]["within_rel"]["0.01"]
     scene = load_scene(project, workspace=ws, config=SceneConfig())
     row.update(Truth(spec, scene, project).score(read_points(ws / "fused.ply")))
     record = ws / "adapt" / "adapt.json"
@@ -85,6 +91,8 @@ def cell(r: dict | None, dtu: bool) -> str:
 def cloud_cell(r: dict | None, dtu: bool) -> str:
     if not r:
         return "-"
+    if "F@0.5%" in r:  # synthetic
+        return f"{r['F@0.5%']:.1f}"
     s = f"{r['cover@0.5%']:.1f} %"
     if dtu and "mask_R@1mm" in r:
         s += f" / R@1mm {r['mask_R@1mm']:.1f} %"
@@ -102,8 +110,10 @@ def table(results: dict) -> str:
     cols = [("ours", "base"), ("ours", "adapt"), ("official", "base"), ("official", "adapt")]
     head = "| scene | " + " | ".join(f"{w} {'--adapt' if m == 'adapt' else ''}".strip() for w, m in cols)
     lines = [head + " | adapt stage (ours / official) |", "|" + " --- |" * 6]
-    for part, fn in (("depth within 1 %", cell), ("cloud cover@0.5 %", cloud_cell)):
-        for spec in REAL:
+    for parts, fn in ((("depth within 1 %", "exact depth within 1 %"), cell),
+                      (("cloud cover@0.5 %", "cloud F-score@0.5 %"), cloud_cell)):
+        for spec in SCENES:
+            part = parts[spec.synthetic]
             rs = [results.get(w, {}).get(m, {}).get(spec.name) for w, m in cols]
             if not any(rs):
                 continue
@@ -115,7 +125,8 @@ def table(results: dict) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--scenes", nargs="*", default=[s.name for s in REAL])
+    ap.add_argument("--scenes", nargs="*", default=[s.name for s in REAL],
+                    help="default: the real scenes; bench_cloud's synthetic kinds (syn_*) too by name")
     ap.add_argument("--weights", nargs="*", default=["ours", "official"])
     ap.add_argument("--modes", nargs="*", default=["base", "adapt"])
     ap.add_argument("--minutes", type=float, default=AdaptConfig.minutes, help="--adapt-minutes")
@@ -126,7 +137,7 @@ def main(argv: list[str] | None = None) -> None:
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
     for label in a.weights:
         weights = None if label == "ours" else (OFFICIAL if label == "official" else Path(label))
-        for spec in [s for s in REAL if s.name in a.scenes]:
+        for spec in [s for s in SCENES if s.name in a.scenes]:
             for mode in a.modes:
                 row = one(spec, label, weights, mode == "adapt", a)
                 results.setdefault(label, {}).setdefault(mode, {})[spec.name] = row
