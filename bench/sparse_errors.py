@@ -70,7 +70,7 @@ def point_errors(scene, workspaces: dict[str, Path], dark: float, ids: np.ndarra
             inside &= (pc[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
             est = sample_depth(depth, uv, cfg.edge_tolerance, nearest_fallback=True)
             errs[name] = np.where(est > 0, np.abs(est - pc[:, 2]) / pc[:, 2], np.inf)  # no estimate: a miss
-            z = pc[:, 2]
+            z = pc[:, 2]  # the point's depth (the same pose in every workspace)
         # points outside the map (cropped borders) are no samples, as in eval's sparse_pairs
         cols["view"].append(np.full(int(inside.sum()), vi))
         cols["dist"].append(dist[y, x][inside])
