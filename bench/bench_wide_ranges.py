@@ -138,7 +138,7 @@ def run_scene(name: str, wname: str, methods, views_mode: str, ratio: float, out
             if narrow is not None:
                 o = infer_view(model, scene, replace(p, depth=narrow), fc)
             if m.endswith("_sp"):  # the depth stage's spatial propagation at its defaults
-                o, _ = propagate(view_inputs(scene, p, o["refined_depth"].shape), o, SpatialPropagationConfig())
+                o, _ = propagate(view_inputs(scene, p, o["refined_depth"].shape, fc), o, SpatialPropagationConfig())
             vres[m] = score(scene, p, o, index, gt_dir, (r.depth_min, r.depth_max), name == "dtu_scan65")
             if narrow is not None:
                 vres[m]["narrow"] = [narrow.depth_min, narrow.depth_max]

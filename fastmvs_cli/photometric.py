@@ -16,6 +16,11 @@ import torch.nn.functional as F
 from fastmvs_cli.geometry import project, relative_pose, sample, scale_intrinsics, transform, unproject
 
 
+#: Error of a source that does not see a pixel: far above any real error (at most 1 for images in
+#: 0..1), so the minimum over the sources skips it.
+OUT_OF_FRAME_ERROR = 1e3
+
+
 def box_mean(x: torch.Tensor, k: int) -> torch.Tensor:
     """Mean over k x k pixels without padding: x [..., H + k - 1, W + k - 1] -> [..., H, W].
     F.avg_pool2d(x, k, 1) up to rounding (2e-7), as sums of shifted slices: 2-3x faster on the CPU
@@ -93,6 +98,6 @@ def photometric_parts(images, K, cam_from_world, depth, ssim_weight):
     ref = ref_small[:, None].expand_as(warped)
     l1 = (ref - warped).abs().mean(2, keepdim=True)  # [B, S, 1, h, w]
     ssim = _ssim(ref.flatten(0, 1), warped.flatten(0, 1)).view_as(warped).mean(2, keepdim=True)
-    err = torch.where(inside, error_from_parts(ssim, l1, ssim_weight), torch.full_like(l1, 1e3))
+    err = torch.where(inside, error_from_parts(ssim, l1, ssim_weight), torch.full_like(l1, OUT_OF_FRAME_ERROR))
     best = err.min(1).values  # [B, 1, h, w]
     return best, inside.any(1), ref_small

@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from fastmvs_cli.config import SpatialPropagationConfig
 from fastmvs_cli.depth_choice import SSIM_WEIGHT, UNSEEN_ERROR
 from fastmvs_cli.geometry import pixel_grid, relative_pose, sample
-from fastmvs_cli.photometric import box_mean, error_from_parts, in_frame, ssim_from_moments
+from fastmvs_cli.photometric import OUT_OF_FRAME_ERROR, box_mean, error_from_parts, in_frame, ssim_from_moments
 
 #: BGR -> grey weights (OpenCV's, ITU-R BT.601).
 GREY = (0.114, 0.587, 0.299)
@@ -73,7 +73,7 @@ class GreyPhotometry:
         sxy = box_mean(self.ref_padded * yp, 3) - self.mx * my
         ssim = ssim_from_moments(self.mx, my, self.sx, sy, sxy)
         err = error_from_parts(ssim, (self.ref - y).abs(), SSIM_WEIGHT)
-        err = torch.where(inside, err, torch.full_like(err, 1e3)).min(0).values[0]  # [h, w]
+        err = torch.where(inside, err, torch.full_like(err, OUT_OF_FRAME_ERROR)).min(0).values[0]  # [h, w]
         seen = inside.any(0)[0] & (depth[0, 0] > 0)
         return torch.where(seen, err, torch.full_like(err, UNSEEN_ERROR))
 
