@@ -485,3 +485,31 @@ def test_scratch_buffers_change_no_result():
         again = model(images, K, cams, dv, run=run)
     for k in ("prob_volume", "refined_depth", "confidence"):
         assert torch.equal(plain[k], again[k]), k
+
+
+@pytest.mark.parametrize("shape, cout, bias, channels_last", [
+    ((1, 8, 16, 8, 10), 1, False, True),     # the regulariser's last layer (one output channel)
+    ((1, 16, 8, 6, 10), 16, True, True),     # a volume PyTorch gives its native kernel
+    ((2, 4, 5, 7, 9), 3, True, False),       # batch 2, odd sizes, plain NCDHW memory
+    ((1, 32, 48, 16, 20), 8, False, True),   # large enough for oneDNN: F.conv3d itself
+])
+def test_conv3d_as_depth_slices_equals_conv3d_values_and_gradients(shape, cout, bias, channels_last):
+    from fastmvs_cli.network.layers import conv3d
+    import torch.nn.functional as F
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(*shape, generator=g)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last_3d)
+    w = torch.randn(cout, shape[1], 3, 3, 3, generator=g) * 0.2
+    b = torch.randn(cout, generator=g) if bias else None
+    results = []
+    for fn in (F.conv3d, conv3d):
+        xx, ww = x.clone().requires_grad_(), w.clone().requires_grad_()
+        bb = b.clone().requires_grad_() if bias else None
+        y = fn(xx, ww, bb, 1, 1)
+        (y * torch.linspace(-1, 1, y.numel()).view(y.shape)).sum().backward()
+        results.append([y.detach(), xx.grad, ww.grad] + ([bb.grad] if bias else []))
+    assert results[1][0].shape == (shape[0], cout) + shape[2:]
+    for want, got in zip(*results):  # float32 sums in another order: tolerance on the tensor's scale
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5 * max(1.0, float(want.abs().max())))

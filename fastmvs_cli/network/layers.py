@@ -55,7 +55,7 @@ class ConvBnReLU(nn.Module):
         c = self.conv
         if self.transpose:
             return F.conv_transpose3d(x, weight, bias, c.stride, c.padding, c.output_padding)
-        fn = F.conv2d if self.dims == 2 else F.conv3d
+        fn = F.conv2d if self.dims == 2 else conv3d
         return fn(x, weight, bias, c.stride, c.padding)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -70,6 +70,40 @@ class ConvBnReLU(nn.Module):
             y = self._conv(x, w.to(x.dtype), b.to(x.dtype))
         y = keep_layout(x, y)
         return F.relu(y, inplace=True) if self.relu else y
+
+
+#: N * C * D * H at or below which PyTorch's CPU float32 conv3d leaves oneDNN for its native
+#: kernel (slow_conv3d_forward in the profile) when the batch is 1: the training crops' volumes.
+NATIVE_CONV3D_MAX = 20480
+
+
+def conv3d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, stride=1,
+           padding=1) -> torch.Tensor:
+    """F.conv3d, with 3x3x3 / stride 1 / padding 1 on CPU float32 done as one conv2d over the depth
+    slices where PyTorch is slow: one output channel (the regulariser's last layer; every size) or a
+    volume small enough for its native kernel (NATIVE_CONV3D_MAX). Same sums, other rounding.
+
+    x: [N, Cin, D, H, W], weight: [Cout, Cin, 3, 3, 3] -> [N, Cout, D, H, W].
+    Why by hand: torch 2.13's CPU conv3d forward + backward on a training crop's last layer ([1, 8,
+    48, 32, 40] -> 1 channel) takes 189 ms, this 5 ms; [1, 16, 24, 16, 20] 16 -> 16: 24 -> 7 ms; the
+    last layer at 1280 px inference ([1, 8, 96, 120, 160]): 91 -> 44 ms. Larger volumes with more
+    output channels stay with F.conv3d (oneDNN is faster there: 348 vs 498 ms at [1, 32, 96, 120,
+    160] -> 8). docs/measurements.md, "3D convolutions on the CPU as depth-sliced 2D ones"."""
+    n, c, d, h, w = x.shape
+    co = weight.shape[0]
+    if not (x.device.type == "cpu" and x.dtype == torch.float32 and tuple(weight.shape[2:]) == (3, 3, 3)
+            and stride in (1, (1, 1, 1)) and padding in (1, (1, 1, 1))
+            and (co == 1 or n * c * d * h <= NATIVE_CONV3D_MAX)):
+        return F.conv3d(x, weight, bias, stride, padding)
+    slices = x.permute(0, 2, 1, 3, 4).reshape(n * d, c, h, w)  # [N*D, Cin, H, W]; a view of channels_last_3d
+    w2 = weight.permute(2, 0, 1, 3, 4).reshape(3 * co, c, 3, 3)  # row k * Cout + o: depth tap k of output o
+    y = F.conv2d(slices, w2, None, 1, 1).view(n, d, 3, co, h, w)  # y[:, j, k]: tap k applied to slice j
+    # out[:, j] = y[:, j - 1, 0] + y[:, j, 1] + y[:, j + 1, 2] (zero beyond the ends: padding 1 in depth)
+    out = (y[:, :, 1] + F.pad(y[:, :-1, 0], (0, 0, 0, 0, 0, 0, 1, 0))
+           + F.pad(y[:, 1:, 2], (0, 0, 0, 0, 0, 0, 0, 1)))  # [N, D, Cout, H, W]
+    if bias is not None:
+        out = out + bias.view(1, 1, co, 1, 1)
+    return out.permute(0, 2, 1, 3, 4)  # [N, Cout, D, H, W]
 
 
 def keep_layout(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

@@ -18,9 +18,8 @@ from __future__ import annotations
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
-from fastmvs_cli.network.layers import ConvBnReLU, keep_layout
+from fastmvs_cli.network.layers import ConvBnReLU, conv3d, keep_layout
 
 
 class CostRegularizer(nn.Module):
@@ -65,4 +64,4 @@ class CostRegularizer(nn.Module):
         del conv1_1
         y = y + conv0_1
         del conv0_1
-        return keep_layout(y, F.conv3d(y, self.conv6_2.weight.to(y.dtype), None, 1, 1))
+        return keep_layout(y, conv3d(y, self.conv6_2.weight.to(y.dtype), None, 1, 1))
