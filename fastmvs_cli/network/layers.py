@@ -79,19 +79,21 @@ NATIVE_CONV3D_MAX = 20480
 
 def conv3d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, stride=1,
            padding=1) -> torch.Tensor:
-    """F.conv3d, with 3x3x3 / stride 1 / padding 1 on CPU float32 done as one conv2d over the depth
-    slices where PyTorch is slow: one output channel (the regulariser's last layer; every size) or a
-    volume small enough for its native kernel (NATIVE_CONV3D_MAX). Same sums, other rounding.
+    """F.conv3d, with 3x3x3 / stride 1 / padding 1 on CPU float32 (not under autocast) done as one
+    conv2d over the depth slices where PyTorch is slow: one output channel (the regulariser's last
+    layer; every size) or a volume small enough for its native kernel (NATIVE_CONV3D_MAX). The same
+    sums in another order.
 
     x: [N, Cin, D, H, W], weight: [Cout, Cin, 3, 3, 3] -> [N, Cout, D, H, W].
-    Why by hand: torch 2.13's CPU conv3d forward + backward on a training crop's last layer ([1, 8,
-    48, 32, 40] -> 1 channel) takes 189 ms, this 5 ms; [1, 16, 24, 16, 20] 16 -> 16: 24 -> 7 ms; the
-    last layer at 1280 px inference ([1, 8, 96, 120, 160]): 91 -> 44 ms. Larger volumes with more
-    output channels stay with F.conv3d (oneDNN is faster there: 348 vs 498 ms at [1, 32, 96, 120,
-    160] -> 8). docs/measurements.md, "3D convolutions on the CPU as depth-sliced 2D ones"."""
+    Why by hand: torch 2.13's CPU conv3d, forward + backward at a training crop's sizes: the last
+    layer ([1, 8, 48, 32, 40] -> 1 channel) 162 ms, this 4.4 ms; [1, 16, 24, 16, 20] 16 -> 16: 23 ->
+    5.6 ms. Larger volumes with more output channels stay with F.conv3d (oneDNN is faster there:
+    348 vs 498 ms at [1, 32, 96, 120, 160] -> 8). bench/bench_conv3d.py; docs/measurements.md, "3D
+    convolutions on the CPU as depth-sliced 2D ones"."""
     n, c, d, h, w = x.shape
     co = weight.shape[0]
-    if not (x.device.type == "cpu" and x.dtype == torch.float32 and tuple(weight.shape[2:]) == (3, 3, 3)
+    if not (x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
+            and tuple(weight.shape[2:]) == (3, 3, 3)
             and stride in (1, (1, 1, 1)) and padding in (1, (1, 1, 1))
             and (co == 1 or n * c * d * h <= NATIVE_CONV3D_MAX)):
         return F.conv3d(x, weight, bias, stride, padding)
