@@ -18,7 +18,7 @@ import time
 import torch
 import torch.nn.functional as F
 
-from fastmvs_cli.network.layers import NATIVE_CONV3D_MAX, conv3d
+from fastmvs_cli.network.layers import conv3d, takes_depth_slices
 
 # name, cin, cout, scale of (D, h, w) against the cost volume's
 LAYERS = (("conv0_1", 32, 8, 1), ("conv1_1", 16, 16, 2), ("conv2_1", 32, 32, 4), ("conv3_1", 64, 64, 8),
@@ -58,7 +58,7 @@ def main() -> None:
             shape = (1, cin, d // s, h_img // 8 // s, w_img // 8 // s)
             x = torch.randn(*shape, generator=gen).contiguous(memory_format=torch.channels_last_3d)
             w = torch.randn(cout, cin, 3, 3, 3, generator=gen) * 0.1
-            own = cout == 1 or shape[0] * shape[1] * shape[2] * shape[3] <= NATIVE_CONV3D_MAX
+            own = takes_depth_slices(x, w)
             times = [_ms(F.conv3d, x, w, False, args.repeat), _ms(conv3d, x, w, False, args.repeat),
                      _ms(F.conv3d, x, w, True, args.repeat), _ms(conv3d, x, w, True, args.repeat)]
             totals = [a + b for a, b in zip(totals, times)]

@@ -92,11 +92,12 @@ def paired(e: dict[str, np.ndarray], a: str, b: str, hit, what: str, draws: int 
     # two-sided exact binomial p at 1/2, summed in logs (n may be thousands)
     logs = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) - n * math.log(2) for i in range(k + 1)]
     p = min(1.0, 2 * sum(math.exp(x) for x in logs)) if n else 1.0
-    views = np.unique(e["view"])
-    per = np.array([[ha[e["view"] == v].sum() - hb[e["view"] == v].sum(), (e["view"] == v).sum()] for v in views], float)
+    views, at = np.unique(e["view"], return_inverse=True)
+    gain = np.bincount(at, weights=ha.astype(float) - hb)  # [views] pairs only a minus pairs only b
+    count = np.bincount(at).astype(float)  # [views] pairs
     rng = np.random.default_rng(seed)
     pick = rng.integers(0, len(views), size=(draws, len(views)))
-    diff = 100 * per[pick, 0].sum(1) / per[pick, 1].sum(1)
+    diff = 100 * gain[pick].sum(1) / count[pick].sum(1)
     lo, hi = np.percentile(diff, [2.5, 97.5])
     return (f"{what}, {a} - {b}: {100 * (ha.mean() - hb.mean()):+.2f} points ({only_a} pairs only {a}, {only_b} only {b}; "
             f"sign test p = {p:.2g}; 95 % interval over views {lo:+.2f} .. {hi:+.2f})")

@@ -487,14 +487,14 @@ def test_scratch_buffers_change_no_result():
         assert torch.equal(plain[k], again[k]), k
 
 
-@pytest.mark.parametrize("shape, cout, bias, channels_last", [
-    ((1, 8, 16, 8, 10), 1, False, True),     # the regulariser's last layer (one output channel)
-    ((1, 16, 8, 6, 10), 16, True, True),     # a volume PyTorch gives its native kernel
-    ((2, 4, 5, 7, 9), 3, True, False),       # batch 2, odd sizes, plain NCDHW memory
-    ((1, 32, 48, 16, 20), 8, False, True),   # large enough for oneDNN: F.conv3d itself
+@pytest.mark.parametrize("shape, cout, bias, channels_last, sliced", [
+    ((1, 8, 16, 8, 10), 1, False, True, True),     # the regulariser's last layer (one output channel)
+    ((1, 16, 8, 6, 10), 16, True, True, True),     # a volume PyTorch gives its native kernel
+    ((2, 4, 5, 7, 9), 3, True, False, True),       # batch 2, odd sizes, plain NCDHW memory
+    ((1, 32, 48, 16, 20), 8, False, True, False),  # large enough for oneDNN: F.conv3d itself
 ])
-def test_conv3d_as_depth_slices_equals_conv3d_values_and_gradients(shape, cout, bias, channels_last):
-    from fastmvs_cli.network.layers import conv3d
+def test_conv3d_as_depth_slices_equals_conv3d_values_and_gradients(shape, cout, bias, channels_last, sliced):
+    from fastmvs_cli.network.layers import conv3d, takes_depth_slices
     import torch.nn.functional as F
 
     g = torch.Generator().manual_seed(3)
@@ -503,6 +503,7 @@ def test_conv3d_as_depth_slices_equals_conv3d_values_and_gradients(shape, cout, 
         x = x.contiguous(memory_format=torch.channels_last_3d)
     w = torch.randn(cout, shape[1], 3, 3, 3, generator=g) * 0.2
     b = torch.randn(cout, generator=g) if bias else None
+    assert takes_depth_slices(x, w) is sliced
     results = []
     for fn in (F.conv3d, conv3d):
         xx, ww = x.clone().requires_grad_(), w.clone().requires_grad_()

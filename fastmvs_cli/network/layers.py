@@ -77,6 +77,15 @@ class ConvBnReLU(nn.Module):
 NATIVE_CONV3D_MAX = 20480
 
 
+def takes_depth_slices(x: torch.Tensor, weight: torch.Tensor, stride=1, padding=1) -> bool:
+    """Whether :func:`conv3d` does these arguments as depth slices rather than with F.conv3d."""
+    n, c, d, h, _ = x.shape
+    return (x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
+            and tuple(weight.shape[2:]) == (3, 3, 3)
+            and stride in (1, (1, 1, 1)) and padding in (1, (1, 1, 1))
+            and (weight.shape[0] == 1 or n * c * d * h <= NATIVE_CONV3D_MAX))
+
+
 def conv3d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, stride=1,
            padding=1) -> torch.Tensor:
     """F.conv3d, with 3x3x3 / stride 1 / padding 1 on CPU float32 (not under autocast) done as one
@@ -90,13 +99,10 @@ def conv3d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = No
     5.6 ms. Larger volumes with more output channels stay with F.conv3d (oneDNN is faster there:
     348 vs 498 ms at [1, 32, 96, 120, 160] -> 8). bench/bench_conv3d.py; docs/measurements.md, "3D
     convolutions on the CPU as depth-sliced 2D ones"."""
+    if not takes_depth_slices(x, weight, stride, padding):
+        return F.conv3d(x, weight, bias, stride, padding)
     n, c, d, h, w = x.shape
     co = weight.shape[0]
-    if not (x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
-            and tuple(weight.shape[2:]) == (3, 3, 3)
-            and stride in (1, (1, 1, 1)) and padding in (1, (1, 1, 1))
-            and (co == 1 or n * c * d * h <= NATIVE_CONV3D_MAX)):
-        return F.conv3d(x, weight, bias, stride, padding)
     slices = x.permute(0, 2, 1, 3, 4).reshape(n * d, c, h, w)  # [N*D, Cin, H, W]; a view of channels_last_3d
     w2 = weight.permute(2, 0, 1, 3, 4).reshape(3 * co, c, 3, 3)  # row k * Cout + o: depth tap k of output o
     y = F.conv2d(slices, w2, None, 1, 1).view(n, d, 3, co, h, w)  # y[:, j, k]: tap k applied to slice j
@@ -110,7 +116,8 @@ def conv3d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = No
 
 def keep_layout(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """y in x's channels-last memory format if x has one (PyTorch's CPU fallback for small 3D
-    convolutions returns contiguous tensors, which would make every later layer slow)."""
+    convolutions returns contiguous tensors, conv3d's depth slices [N, D, C, H, W] memory; either
+    would make every later layer slow)."""
     fmt = torch.channels_last_3d if x.dim() == 5 else torch.channels_last
     if x.is_contiguous(memory_format=fmt) and not x.is_contiguous() and not y.is_contiguous(memory_format=fmt):
         return y.contiguous(memory_format=fmt)
