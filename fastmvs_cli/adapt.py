@@ -45,7 +45,9 @@ WEIGHTS_NAME = "fastmvsnet_adapted.safetensors"
 RECORD_FORMAT = "fastmvs-adapt-v1"
 
 #: AdaptConfig fields of the depth stage, not of the training: no part of the adaptation's key.
-DEPTH_STAGE_FIELDS = ("choose", "choice_window", "choice_margin")
+DEPTH_STAGE_FIELDS = ("choose", "choice_with", "choice_window", "choice_margin")
+#: AdaptConfig.choice_with's values.
+CHOICES = ("mirrored", "base")
 #: Seconds kept at the end of the budget for writing the weights and the record.
 SAVE_SECONDS = 1.0
 #: progress(stage, done, total, message), as reconstruct's.
@@ -75,7 +77,9 @@ class AdaptResult:
         loss = f"held-out loss {held.get('base', 0):.4f} -> {held.get('adapted', held.get('best', 0)):.4f}"
         again = " (reused)" if self.reused else ""
         if self.adapted:
-            chosen = ", depth chosen per pixel with the base weights'" if self.estimator.alternative is not None else ""
+            alt = self.estimator.alternative
+            chosen = "" if alt is None else \
+                f", depth chosen per pixel with {'the same weights mirrored' if alt.mirrored else 'the base weights'}"
             return f"adapted in {r['steps']} steps{again}, {loss}{chosen}"
         return f"base weights kept{again}: {r['reason']} ({loss})"
 
@@ -96,6 +100,8 @@ def check_config(config: AdaptConfig) -> None:
         raise AdaptError(f"adapt prior_weight {config.prior_weight}: give 0 (none) or more")
     if not (isinstance(config.choice_window, int) and config.choice_window >= 1 and config.choice_window % 2):
         raise AdaptError(f"adapt choice_window {config.choice_window}: give an odd whole number of pixels (1, 3, 5, ...)")
+    if config.choice_with not in CHOICES:
+        raise AdaptError(f"--adapt-choice-with {config.choice_with!r}: give {' or '.join(CHOICES)}")
     if not 0 <= config.choice_margin < 1:
         raise AdaptError(f"adapt choice_margin {config.choice_margin}: give a share in [0, 1)")
     if not 0 < config.holdout < 1 or config.max_holdout < 1 or config.check_every < 1 or config.patience < 1:
@@ -152,16 +158,22 @@ def _read_record(folder: Path) -> dict:
 
 def _adapted_estimator(base, path: Path, config: AdaptConfig):
     """A DepthEstimator of the adapted weights at ``path``, run as ``base`` is (device, precision,
-    tuning, Gauss-Newton steps, spatial propagation), naming the base weights (``adapted_from``); with ``config.choose``,
-    ``base`` is its alternative (each pixel's depth chosen between the two: fastmvs_cli.depth_choice)."""
+    tuning, Gauss-Newton steps, spatial propagation), naming the base weights (``adapted_from``); with
+    ``config.choose``, its alternative (each pixel's depth chosen between the two:
+    fastmvs_cli.depth_choice) is the same network run mirrored (``choice_with`` "mirrored") or ``base``."""
     from fastmvs_cli.estimator import DepthEstimator
     from fastmvs_cli.weights import load_model, weights_id
 
     model, settings = load_model(path, base.device)
-    return DepthEstimator(model, settings, base.device, weights_id(path), path, base.run.settings(),
-                          adapted_from=base.weights_id, alternative=base if config.choose else None,
-                          choice_window=config.choice_window, choice_margin=config.choice_margin,
-                          spatial=base.spatial)
+
+    def estimator(**kw):
+        return DepthEstimator(model, settings, base.device, weights_id(path), path, base.run.settings(),
+                              adapted_from=base.weights_id, spatial=base.spatial, **kw)
+
+    alt = None
+    if config.choose:
+        alt = estimator(mirrored=True) if config.choice_with == "mirrored" else base
+    return estimator(alternative=alt, choice_window=config.choice_window, choice_margin=config.choice_margin)
 
 
 def _batches(dataset, device: torch.device):

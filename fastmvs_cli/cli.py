@@ -347,8 +347,12 @@ ADAPT_OPT = typer.Option(False, "--adapt/--no-adapt",
 ADAPT_MINUTES_OPT = typer.Option(AdaptConfig.minutes, "--adapt-minutes",
                                  help="Budget of --adapt in minutes (0: no adaptation).")
 ADAPT_CHOICE_OPT = typer.Option(AdaptConfig.choose, "--adapt-choice/--no-adapt-choice",
-                                help="With adapted weights, run the base weights too and keep, per pixel, the depth the "
-                                     "sources confirm better (the depth stage takes about twice as long).")
+                                help="With adapted weights, run a second network too (--adapt-choice-with) and keep, per "
+                                     "pixel, the depth the sources confirm better (the depth stage takes about twice as "
+                                     "long).")
+ADAPT_CHOICE_WITH_OPT = typer.Option(AdaptConfig.choice_with, "--adapt-choice-with",
+                                     help="The second network of --adapt-choice: 'mirrored' (the adapted weights on every "
+                                          "view mirrored left to right) or 'base' (the base weights).")
 
 
 def ray_config(ray: Optional[str], actors: Optional[int] = None,
@@ -363,9 +367,10 @@ def ray_config(ray: Optional[str], actors: Optional[int] = None,
     return replace_some(RayConfig(), address=ray, actors=actors, group_views=group)
 
 
-def adapt_config(adapt: bool, minutes: float, choose: bool = AdaptConfig.choose) -> Optional[AdaptConfig]:
-    """The AdaptConfig of --adapt/--adapt-minutes/--adapt-choice (None without --adapt)."""
-    return replace_some(AdaptConfig(), minutes=minutes, choose=choose) if adapt else None
+def adapt_config(adapt: bool, minutes: float, choose: bool = AdaptConfig.choose,
+                 choice_with: str = AdaptConfig.choice_with) -> Optional[AdaptConfig]:
+    """The AdaptConfig of --adapt/--adapt-minutes/--adapt-choice/--adapt-choice-with (None without --adapt)."""
+    return replace_some(AdaptConfig(), minutes=minutes, choose=choose, choice_with=choice_with) if adapt else None
 
 
 @app.command()
@@ -396,6 +401,7 @@ def depth(
     adapt: bool = ADAPT_OPT,
     adapt_minutes: float = ADAPT_MINUTES_OPT,
     adapt_choice: bool = ADAPT_CHOICE_OPT,
+    adapt_choice_with: str = ADAPT_CHOICE_WITH_OPT,
     ray: Optional[str] = RAY_OPT,
     ray_actors: Optional[int] = RAY_ACTORS_OPT,
     ray_group: int = RAY_GROUP_OPT,
@@ -418,7 +424,7 @@ def depth(
     vcfg = view_config(num_src, num_depth, depth_min, depth_max, depth_interval, upright, depth_sampling, second_pass)
     check_scene(scfg)
     check_views(vcfg)                                   # every option and the weights before any work
-    acfg = adapt_config(adapt, adapt_minutes, adapt_choice)
+    acfg = adapt_config(adapt, adapt_minutes, adapt_choice, adapt_choice_with)
     if acfg is not None:
         check_adapt(acfg)
     keys = view_keys(view) or [view]
@@ -581,6 +587,7 @@ def reconstruct(
     adapt: bool = ADAPT_OPT,
     adapt_minutes: float = ADAPT_MINUTES_OPT,
     adapt_choice: bool = ADAPT_CHOICE_OPT,
+    adapt_choice_with: str = ADAPT_CHOICE_WITH_OPT,
     ray: Optional[str] = RAY_OPT,
     ray_actors: Optional[int] = RAY_ACTORS_OPT,
     ray_group: int = RAY_GROUP_OPT,
@@ -602,7 +609,7 @@ def reconstruct(
                                  spatial_propagation=spatial_propagation, weights=str(weights) if weights else None),
             fuse_config=fuse_config(eta, views, prob, check_views, rel_depth),
             config=replace_some(ReconstructConfig(), overwrite=overwrite, save_stages=save_stages),
-            adapt=adapt_config(adapt, adapt_minutes, adapt_choice) or False, progress=tell, ray=rcfg)
+            adapt=adapt_config(adapt, adapt_minutes, adapt_choice, adapt_choice_with) or False, progress=tell, ray=rcfg)
     table = Table(title=f"fastmvs reconstruct: {res.workspace}", title_justify="left")
     table.add_column("stage")
     table.add_column("seconds", justify="right")

@@ -375,16 +375,19 @@ class AdaptConfig:
     stage). On the idle 2-core machine two threads took 86 steps in 90 s against 61 with one; on
     cores other work keeps busy, one thread is far faster (2-thread steps 5-10x slower there)."""
     choose: bool = True
-    """With adapted weights, the depth stage runs the base weights too and keeps, per pixel, the
-    depth whose photometric error against the sources is lower (fastmvs_cli.depth_choice): about
-    twice the depth stage's time; with 3.5 minutes of training more accurate on every real scene
-    we have than the adapted maps alone after 4 (docs/measurements.md, "Adapted and base depth,
-    chosen per pixel"). False: the adapted maps."""
+    """With adapted weights, the depth stage runs a second network on every view (``choice_with``)
+    and keeps, per pixel, the depth whose photometric error against the sources is lower
+    (fastmvs_cli.depth_choice): about twice the depth stage's time; more accurate on every real
+    scene we have than the adapted maps alone (docs/measurements.md, "Adapted and base depth,
+    chosen per pixel", "The adapted weights mirrored"). False: the adapted maps."""
+    choice_with: str = "mirrored"
+    """The second network of ``choose``: "mirrored", the adapted weights run on every view mirrored
+    left to right (DepthEstimator.mirrored), or "base", the base weights."""
     choice_window: int = 5
     """Pixels (of the depth map) on a side of the square over which the choice averages the error."""
     choice_margin: float = 0.05
-    """The base weights' depth replaces the adapted one only where its error is at least this share
-    lower (the adapted weights won on the held-out views; ties and near-ties stay theirs)."""
+    """The second network's depth replaces the adapted one only where its error is at least this
+    share lower (ties and near-ties stay the adapted weights')."""
 
 
 @dataclass(frozen=True)

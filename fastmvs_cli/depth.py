@@ -32,7 +32,8 @@ import torch
 from fastmvs_cli import depth_io
 from fastmvs_cli.errors import DepthFileError, FastMVSError, ViewError
 from fastmvs_cli.devices import resolve_device  # noqa: F401  (re-exported for callers)
-from fastmvs_cli.geometry import crop_intrinsics, scale_intrinsics, turn_cameras, turn_image
+from fastmvs_cli.geometry import (MIRROR_X, crop_intrinsics, mirror_cameras, mirror_image, scale_intrinsics, turn_cameras,
+                                  turn_image)
 from fastmvs_cli.json_io import json_ready, write_json
 from fastmvs_cli.sizing import input_padding, pad_array
 
@@ -90,7 +91,8 @@ def _choice_settings(estimator) -> dict:
     alt = estimator.alternative
     if alt is None:
         return {}
-    return {"choice": {"weights": alt.weights_id, "window": int(estimator.choice_window),
+    mirrored = {"mirrored": True} if alt.mirrored else {}  # absent for the base weights, as before
+    return {"choice": {"weights": alt.weights_id, **mirrored, "window": int(estimator.choice_window),
                        "margin": float(estimator.choice_margin)}}
 
 
@@ -283,7 +285,7 @@ class FeatureCache:
         if quarters:
             K, _ = turn_cameras(K, view.cam_from_world, size, quarters)
             img = turn_image(img, quarters)
-        img, K, _ = network_input(img, K, self.scene.config)
+        img, K = mirrored_input(self.estimator, *network_input(img, K, self.scene.config)[:2])
         img = torch.from_numpy(img)[None].to(self.estimator.device)
         return img, self.estimator.extract_features(img[:, None]), K
 
@@ -338,6 +340,14 @@ class FeatureCache:
         return item
 
 
+def mirrored_input(estimator, img: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A network input (img [C, Hp, Wp], K [3, 3] at Hp x Wp) as ``estimator`` takes it: mirrored
+    left to right for a mirrored one (DepthEstimator.mirrored, geometry.mirror_cameras), else as is."""
+    if not getattr(estimator, "mirrored", False):
+        return img, K
+    return mirror_image(img), mirror_cameras(K, np.eye(4), img.shape[-1])[0]
+
+
 @torch.inference_mode()
 def infer_view(estimator, scene, plan, cache: FeatureCache | None = None) -> dict[str, np.ndarray]:
     """Run the network (a :class:`fastmvs_cli.estimator.DepthEstimator`) on one plan. -> maps [h, w]
@@ -354,6 +364,9 @@ def infer_view(estimator, scene, plan, cache: FeatureCache | None = None) -> dic
     turns = plan.view_quarters  # each view turned (fastmvs_cli.orientation); outputs turned back below
     q = turns[0]
     T = np.stack([turn_cameras(np.eye(3), v.cam_from_world, size, t)[1] for v, t in zip(views, turns)])  # [V, 4, 4]
+    mirrored = getattr(estimator, "mirrored", False)
+    if mirrored:  # the views mirrored after their turns, the world with them (mirrored_input)
+        T = MIRROR_X @ T @ MIRROR_X
     T = torch.from_numpy(T).float()[None].to(device)  # [1, V, 4, 4] the rolls; each path below turns its K
     dv = torch.from_numpy(plan.depth.values()).float()[None].to(device)  # [1, D]
     t0 = time.perf_counter()
@@ -366,8 +379,9 @@ def infer_view(estimator, scene, plan, cache: FeatureCache | None = None) -> dic
         estimator.run.stage_times = {"features": t_features, **estimator.run.stage_times}
     else:
         pairs = [image_tensor(scene, v, size) for v in views]
-        padded = [network_input(turn_image(p[0].numpy(), t), turn_cameras(p[1], v.cam_from_world, size, t)[0],
-                                scene.config) for p, v, t in zip(pairs, views, turns)]
+        padded = [mirrored_input(estimator, *network_input(turn_image(p[0].numpy(), t),
+                                                           turn_cameras(p[1], v.cam_from_world, size, t)[0],
+                                                           scene.config)[:2]) for p, v, t in zip(pairs, views, turns)]
         images = np.stack([p[0] for p in padded])  # [V, 3, Hp, Wp]
         K = np.stack([p[1] for p in padded])  # [V, 3, 3] at Hp x Wp
         out = estimator.forward(torch.from_numpy(images)[None].to(device), torch.from_numpy(K).float()[None].to(device),
@@ -377,7 +391,8 @@ def infer_view(estimator, scene, plan, cache: FeatureCache | None = None) -> dic
     pads = input_padding(turned, scene.config.multiple)
     input_size = (turned[0] + pads[0] + pads[2], turned[1] + pads[1] + pads[3])
     keys = ("refined_depth", "confidence", "coarse_depth", "propagated_depth")
-    return {k: turn_image(crop_output(out[k][0, 0].float().cpu().numpy(), pads, input_size), -q)
+    unmirror = mirror_image if mirrored else (lambda a: a)
+    return {k: turn_image(crop_output(unmirror(out[k][0, 0].float().cpu().numpy()), pads, input_size), -q)
             for k in keys if k in out}
 
 

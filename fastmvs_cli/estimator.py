@@ -36,6 +36,10 @@ class DepthEstimator:
     """Another estimator run on every view too (the base weights of adapted ones): each pixel keeps
     the depth its sources confirm better (fastmvs_cli.depth_choice: errors averaged over
     ``choice_window`` pixels a side; the alternative's must be ``choice_margin`` lower)."""
+    mirrored: bool = False
+    """Every view run mirrored left to right, the cameras and the world with it, and the outputs
+    mirrored back (depth.mirrored_input, geometry.mirror_cameras): the same geometry seen by a
+    network that is not mirror-symmetric, so its errors differ (the adapted weights' alternative)."""
     choice_window: int = AdaptConfig.choice_window
     choice_margin: float = AdaptConfig.choice_margin
     spatial: SpatialPropagationConfig = field(default_factory=SpatialPropagationConfig)

@@ -64,6 +64,27 @@ def turn_image(a: np.ndarray, quarters: int) -> np.ndarray:
     return np.ascontiguousarray(np.rot90(a, -quarters, axes=(-2, -1)))
 
 
+#: The mirror of a camera frame or of the world: x negated (determinant -1).
+MIRROR_X = np.diag([-1.0, 1.0, 1.0, 1.0])
+
+
+def mirror_cameras(K: np.ndarray, cam_from_world: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cameras of images mirrored left to right (u -> W - u, pixel centres at +0.5), the world
+    mirrored with them (x -> -x) so that every rotation stays a rotation: a camera-frame point
+    X_c = R X + t becomes M X_c = (M R M)(M X) + M t with M = diag(-1, 1, 1), so
+    cam_from_world' = M4 cam_from_world M4 and K' = A K M (A: u -> W - u), i.e. cx' = W - cx and
+    the skew negated. Depth along the optical axis is unchanged.
+    K: [..., 3, 3] at width W, cam_from_world: [..., 4, 4] -> (K', cam_from_world')."""
+    A = np.array([[-1.0, 0.0, width], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    M = MIRROR_X[:3, :3]
+    return A @ np.asarray(K, np.float64) @ M, MIRROR_X @ np.asarray(cam_from_world, np.float64) @ MIRROR_X
+
+
+def mirror_image(a: np.ndarray) -> np.ndarray:
+    """[..., H, W] mirrored left to right."""
+    return np.ascontiguousarray(a[..., ::-1])
+
+
 def crop_intrinsics(K: ArrayLike, x0: float, y0: float) -> ArrayLike:
     """K of an image cropped by ``x0`` columns on the left and ``y0`` rows on top."""
     out = K.clone() if isinstance(K, torch.Tensor) else np.array(K, dtype=np.float64, copy=True)

@@ -57,7 +57,10 @@ def test_a_wrong_patch_is_taken_from_the_other_map(rendered):
 
 def test_ray_actors_rebuild_the_alternative(rendered):
     """An estimator with an alternative (as --adapt makes it) travels to Ray actors whole: the
-    actors' copy has the alternative's weights and the window, so their made_with agrees."""
+    actors' copy has the alternative's weights, whether it runs mirrored and the window, so their
+    made_with agrees."""
+    import dataclasses
+
     import torch
 
     from fastmvs_cli.depth import made_with
@@ -76,6 +79,13 @@ def test_ray_actors_rebuild_the_alternative(rendered):
     assert made_with(plan, copy) == made_with(plan, est)
     assert made_with(plan, est)["choice"] == {"weights": base.weights_id, "window": 7, "margin": 0.05}
     assert "choice" not in made_with(plan, base)
+    # the default of --adapt: the same weights mirrored as the alternative
+    mirrored = dataclasses.replace(est, alternative=None, mirrored=True)
+    est = dataclasses.replace(est, alternative=mirrored)
+    copy = build_estimator(model_spec(est), torch.device("cpu"))
+    assert copy.alternative.mirrored and not copy.mirrored and copy.alternative.weights_id == "adapted:0"
+    assert made_with(plan, copy) == made_with(plan, est)
+    assert made_with(plan, est)["choice"] == {"weights": "adapted:0", "mirrored": True, "window": 7, "margin": 0.05}
 
 
 def test_view_inputs_from_the_feature_cache_equal_a_fresh_read(rendered):

@@ -201,3 +201,60 @@ def test_sources_taken_upside_down_are_matched_the_same_way_up(tmp_path):
         rel = np.concatenate(rel)
         errs[name] = (float(np.median(rel)), float(np.mean(rel < 0.01)))
     assert errs["own"][0] < 0.02 and errs["own"][1] > errs["like the reference"][1] + 0.1, errs
+
+
+def test_mirrored_cameras_see_the_mirrored_world_at_mirrored_pixels():
+    """geometry.mirror_cameras: a point X seen by (K, T) at (u, v) with depth z is seen by the mirrored
+    cameras, in the mirrored world (x -> -x), at (W - u, v) with the same depth; their rotations stay
+    rotations (the network and COLMAP need proper ones)."""
+    from fastmvs_cli.geometry import MIRROR_X, mirror_cameras
+
+    rng = np.random.default_rng(0)
+    K = np.array([[500.0, 1.5, 170.3], [0.0, 510.0, 120.2], [0.0, 0.0, 1.0]])
+    W = 320
+    for _ in range(5):
+        q, _r = np.linalg.qr(rng.normal(size=(3, 3)))
+        T = np.eye(4)
+        T[:3, :3] = q * np.sign(np.linalg.det(q))
+        T[:3, 3] = rng.normal(size=3)
+        X = np.c_[rng.normal(size=(20, 3)), np.ones(20)]
+        X = X[(T @ X.T)[2] > 0.1]
+        K2, T2 = mirror_cameras(K, T, W)
+        assert abs(np.linalg.det(T2[:3, :3]) - 1.0) < 1e-9
+        p, p2 = K @ (T @ X.T)[:3], K2 @ (T2 @ (MIRROR_X @ X.T))[:3]
+        np.testing.assert_allclose(p2[2], p[2], atol=1e-12)                       # depth along the axis
+        np.testing.assert_allclose(p2[0] / p2[2], W - p[0] / p[2], atol=1e-9)     # u -> W - u
+        np.testing.assert_allclose(p2[1] / p2[2], p[1] / p[2], atol=1e-9)
+
+
+def test_mirrored_inference_returns_depth_in_the_views_own_frame(rolled, tmp_path):
+    """DepthEstimator.mirrored (the adapted weights' second network under --adapt) on turned views
+    (the ring rolled 90 degrees, turned upright first): its depth, mirrored back, is as close to the
+    exact depth of the unmirrored view as the plain network's (a map left mirrored, or cameras
+    mirrored with the wrong centre, would be far off), and differs from it (another look, not the
+    same pass); the feature cache gives the same maps as the plain path."""
+    import dataclasses
+
+    model = load_estimator(None, "cpu", "float32")
+    mirrored = dataclasses.replace(model, mirrored=True)
+    syn = rolled[90]
+    scene = _scene(syn, tmp_path)
+    plans = plan_views(scene, replace(VIEWS, upright=True))[:2]
+    assert all(p.view_quarters[0] % 2 for p in plans)
+    rel, differ = {False: [], True: []}, []
+    cache = FeatureCache(mirrored, scene)
+    for plan in plans:
+        gt = syn.depth(plan.ref.name)
+        maps = {}
+        for m, est in ((False, model), (True, mirrored)):
+            maps[m] = infer_view(est, scene, plan)["refined_depth"]
+            h, w = maps[m].shape
+            g = gt[1::2, 1::2][:h, :w]
+            ok = (g > plan.depth.depth_min) & (g < plan.depth.depth_max)
+            rel[m].append(np.abs(maps[m][ok] - g[ok]) / g[ok])
+        np.testing.assert_allclose(infer_view(mirrored, scene, plan, cache)["refined_depth"], maps[True],
+                                   rtol=1e-4, atol=1e-4)
+        differ.append(np.mean(np.abs(maps[True] - maps[False]) > 1e-4 * maps[False]))
+    med = {m: float(np.median(np.concatenate(r))) for m, r in rel.items()}
+    assert med[True] < 0.02 and med[True] < 1.5 * med[False] + 0.002, med
+    assert min(differ) > 0.1, differ
