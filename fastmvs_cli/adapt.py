@@ -47,7 +47,7 @@ RECORD_FORMAT = "fastmvs-adapt-v1"
 #: AdaptConfig fields of the depth stage, not of the training: no part of the adaptation's key.
 DEPTH_STAGE_FIELDS = ("choose", "choice_with", "choice_window", "choice_margin")
 #: AdaptConfig.choice_with's values.
-CHOICES = ("mirrored", "base")
+CHOICES = ("base", "mirrored")
 #: Seconds kept at the end of the budget for writing the weights and the record.
 SAVE_SECONDS = 1.0
 #: progress(stage, done, total, message), as reconstruct's.

@@ -380,9 +380,12 @@ class AdaptConfig:
     (fastmvs_cli.depth_choice): about twice the depth stage's time; more accurate on every real
     scene we have than the adapted maps alone (docs/measurements.md, "Adapted and base depth,
     chosen per pixel", "The adapted weights mirrored"). False: the adapted maps."""
-    choice_with: str = "mirrored"
-    """The second network of ``choose``: "mirrored", the adapted weights run on every view mirrored
-    left to right (DepthEstimator.mirrored), or "base", the base weights."""
+    choice_with: str = "base"
+    """The second network of ``choose``: "base", the base weights (a per-pixel way back to them
+    where the adaptation hurt), or "mirrored", the adapted weights run on every view mirrored left
+    to right (DepthEstimator.mirrored): better on every real scene measured, but on the rendered
+    far-backdrop kind it lost most of the adaptation's gain, where the adapted weights alone are
+    worse than the base weights (docs/measurements.md, "The adapted weights mirrored")."""
     choice_window: int = 5
     """Pixels (of the depth map) on a side of the square over which the choice averages the error."""
     choice_margin: float = 0.05

@@ -129,8 +129,8 @@ def test_rerun_reuses_the_adapted_weights(runs, project, model, tmp_path):
 
 def test_each_depth_is_the_adapted_or_the_second_networks_chosen_by_the_sources(runs, project, model, tmp_path):
     """AdaptConfig.choose (the default): every pixel of an adapted workspace's depth maps is the
-    adapted weights' depth there or the second network's: the same weights run mirrored
-    (``choice_with`` "mirrored", the default) or the base weights ("base"); both are used, and
+    adapted weights' depth there or the second network's: the base weights (``choice_with``
+    "base", the default) or the same weights run mirrored ("mirrored"); both are used, and
     made_with records the choice. The same adapted weights without it (``choose=False``, reused,
     not trained again) give the adapted weights' maps alone; the chosen maps are as close to the
     exact depth as those (on real scenes closer: docs/measurements.md) and much closer than the base
@@ -138,21 +138,21 @@ def test_each_depth_is_the_adapted_or_the_second_networks_chosen_by_the_sources(
     import dataclasses
 
     base, adapted = runs
-    ws = {k: tmp_path / k for k in ("alone", "mirrored", "with_base")}
+    ws = {k: tmp_path / k for k in ("alone", "mirrored", "with_mirrored")}
     for w in ws.values():
         shutil.copytree(adapted.workspace / ADAPT_DIR, w / ADAPT_DIR)
     alone = _reconstruct(project, ws["alone"], model, replace(ADAPT, choose=False))
     assert alone.adapt["reused"] and alone.adapt["result"] == "adapted" and alone.computed == 6
-    with_base = _reconstruct(project, ws["with_base"], model, replace(ADAPT, choice_with="base"))
-    assert with_base.adapt["reused"] and with_base.computed == 6
+    with_mirrored = _reconstruct(project, ws["with_mirrored"], model, replace(ADAPT, choice_with="mirrored"))
+    assert with_mirrored.adapt["reused"] and with_mirrored.computed == 6
     # the adapted weights' maps of the mirrored views alone
     scene = fm.load_scene(project.path, workspace=ws["mirrored"], config=SCENE)
     own = fm.adapt_model(scene, model, ws["mirrored"], VIEWS, replace(ADAPT, choose=False))
     assert own.reused and own.estimator.alternative is None
     fm.compute_depth_maps(scene, dataclasses.replace(own.estimator, mirrored=True), ws["mirrored"], VIEWS)
     tuned = weights_id(adapted.workspace / ADAPT_DIR / WEIGHTS_NAME)
-    cases = {"chosen": (adapted.workspace, ws["mirrored"], {"weights": tuned, "mirrored": True}),
-             "chosen_base": (ws["with_base"], base.workspace, {"weights": model.weights_id})}
+    cases = {"chosen": (adapted.workspace, base.workspace, {"weights": model.weights_id}),
+             "chosen_mirrored": (ws["with_mirrored"], ws["mirrored"], {"weights": tuned, "mirrored": True})}
     for key, (chosen_ws, other_ws, who) in cases.items():
         from_other = []
         for name in project.names:
@@ -167,11 +167,11 @@ def test_each_depth_is_the_adapted_or_the_second_networks_chosen_by_the_sources(
         assert 0.02 < np.mean(from_other) < 0.98, (key, from_other)
     errors = {k: _relative_errors(project, w) for k, w in
               (("base", base.workspace), ("alone", ws["alone"]), ("chosen", adapted.workspace),
-               ("chosen_base", ws["with_base"]))}
+               ("chosen_mirrored", ws["with_mirrored"]))}
     within = {k: float(np.mean(e < 0.01)) for k, e in errors.items()}
     # measured (6 views 160x128, 20 steps): within 1 % of the exact depth base 54.3, alone 60.8,
     # chosen with the base weights 60.9, chosen with the mirrored views 63.7 %
-    for key in ("chosen", "chosen_base"):
+    for key in ("chosen", "chosen_mirrored"):
         assert within[key] > within["base"] + 0.03 and within[key] >= within["alone"] - 0.002, within
         assert errors[key].mean() < 0.9 * errors["base"].mean(), {k: e.mean() for k, e in errors.items()}
 
