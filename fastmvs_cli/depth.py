@@ -32,8 +32,8 @@ import torch
 from fastmvs_cli import depth_io
 from fastmvs_cli.errors import DepthFileError, FastMVSError, ViewError
 from fastmvs_cli.devices import resolve_device  # noqa: F401  (re-exported for callers)
-from fastmvs_cli.geometry import (MIRROR_X, crop_intrinsics, mirror_cameras, mirror_image, scale_intrinsics, turn_cameras,
-                                  turn_image)
+from fastmvs_cli.geometry import (crop_intrinsics, mirror_image, mirror_intrinsics, mirror_poses, scale_intrinsics,
+                                  turn_cameras, turn_image)
 from fastmvs_cli.json_io import json_ready, write_json
 from fastmvs_cli.sizing import input_padding, pad_array
 
@@ -343,9 +343,9 @@ class FeatureCache:
 def mirrored_input(estimator, img: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A network input (img [C, Hp, Wp], K [3, 3] at Hp x Wp) as ``estimator`` takes it: mirrored
     left to right for a mirrored one (DepthEstimator.mirrored, geometry.mirror_cameras), else as is."""
-    if not getattr(estimator, "mirrored", False):
+    if not estimator.mirrored:
         return img, K
-    return mirror_image(img), mirror_cameras(K, np.eye(4), img.shape[-1])[0]
+    return mirror_image(img), mirror_intrinsics(K, img.shape[-1])
 
 
 @torch.inference_mode()
@@ -364,9 +364,9 @@ def infer_view(estimator, scene, plan, cache: FeatureCache | None = None) -> dic
     turns = plan.view_quarters  # each view turned (fastmvs_cli.orientation); outputs turned back below
     q = turns[0]
     T = np.stack([turn_cameras(np.eye(3), v.cam_from_world, size, t)[1] for v, t in zip(views, turns)])  # [V, 4, 4]
-    mirrored = getattr(estimator, "mirrored", False)
+    mirrored = estimator.mirrored
     if mirrored:  # the views mirrored after their turns, the world with them (mirrored_input)
-        T = MIRROR_X @ T @ MIRROR_X
+        T = mirror_poses(T)
     T = torch.from_numpy(T).float()[None].to(device)  # [1, V, 4, 4] the rolls; each path below turns its K
     dv = torch.from_numpy(plan.depth.values()).float()[None].to(device)  # [1, D]
     t0 = time.perf_counter()

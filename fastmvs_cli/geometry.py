@@ -75,9 +75,18 @@ def mirror_cameras(K: np.ndarray, cam_from_world: np.ndarray, width: float) -> t
     cam_from_world' = M4 cam_from_world M4 and K' = A K M (A: u -> W - u), i.e. cx' = W - cx and
     the skew negated. Depth along the optical axis is unchanged.
     K: [..., 3, 3] at width W, cam_from_world: [..., 4, 4] -> (K', cam_from_world')."""
+    return mirror_intrinsics(K, width), mirror_poses(cam_from_world)
+
+
+def mirror_intrinsics(K: np.ndarray, width: float) -> np.ndarray:
+    """K [..., 3, 3] at width W of :func:`mirror_cameras`: A K M."""
     A = np.array([[-1.0, 0.0, width], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-    M = MIRROR_X[:3, :3]
-    return A @ np.asarray(K, np.float64) @ M, MIRROR_X @ np.asarray(cam_from_world, np.float64) @ MIRROR_X
+    return A @ np.asarray(K, np.float64) @ MIRROR_X[:3, :3]
+
+
+def mirror_poses(cam_from_world: np.ndarray) -> np.ndarray:
+    """cam_from_world [..., 4, 4] of :func:`mirror_cameras`: M4 cam_from_world M4."""
+    return MIRROR_X @ np.asarray(cam_from_world, np.float64) @ MIRROR_X
 
 
 def mirror_image(a: np.ndarray) -> np.ndarray:
