@@ -343,7 +343,7 @@ class FeatureCache:
 def mirrored_input(estimator, img: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A network input (img [C, Hp, Wp], K [3, 3] at Hp x Wp) as ``estimator`` takes it: mirrored
     left to right for a mirrored one (DepthEstimator.mirrored, geometry.mirror_cameras), else as is."""
-    if not estimator.mirrored:
+    if not getattr(estimator, "mirrored", False):  # test stand-ins may lack the field
         return img, K
     return mirror_image(img), mirror_intrinsics(K, img.shape[-1])
 
@@ -364,7 +364,7 @@ def infer_view(estimator, scene, plan, cache: FeatureCache | None = None) -> dic
     turns = plan.view_quarters  # each view turned (fastmvs_cli.orientation); outputs turned back below
     q = turns[0]
     T = np.stack([turn_cameras(np.eye(3), v.cam_from_world, size, t)[1] for v, t in zip(views, turns)])  # [V, 4, 4]
-    mirrored = estimator.mirrored
+    mirrored = getattr(estimator, "mirrored", False)
     if mirrored:  # the views mirrored after their turns, the world with them (mirrored_input)
         T = mirror_poses(T)
     T = torch.from_numpy(T).float()[None].to(device)  # [1, V, 4, 4] the rolls; each path below turns its K
