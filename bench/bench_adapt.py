@@ -57,7 +57,7 @@ def one(spec, label: str, weights: Path | None, adapt: bool, a) -> dict:
     if weights is not None:
         cmd += ["--weights", str(weights)]
     if adapt:
-        cmd += ["--adapt", "--adapt-minutes", str(a.minutes)]
+        cmd += ["--adapt", "--adapt-minutes", str(a.minutes), "--adapt-choice-with", a.choice_with]
     seconds = run(cmd)
     ev = ["eval", str(project), "-o", str(ws)]
     if spec.name == "dtu_scan65":
@@ -130,6 +130,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--weights", nargs="*", default=["ours", "official"])
     ap.add_argument("--modes", nargs="*", default=["base", "adapt"])
     ap.add_argument("--minutes", type=float, default=AdaptConfig.minutes, help="--adapt-minutes")
+    ap.add_argument("--choice-with", default=AdaptConfig.choice_with, help="--adapt-choice-with")
     ap.add_argument("--max-size", type=int, default=640)
     ap.add_argument("--out", type=Path, default=Path("runs/bench_adapt"))
     a = ap.parse_args(argv)

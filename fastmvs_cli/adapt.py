@@ -47,7 +47,7 @@ RECORD_FORMAT = "fastmvs-adapt-v1"
 #: AdaptConfig fields of the depth stage, not of the training: no part of the adaptation's key.
 DEPTH_STAGE_FIELDS = ("choose", "choice_with", "choice_window", "choice_margin")
 #: AdaptConfig.choice_with's values.
-CHOICES = ("base", "mirrored")
+CHOICES = ("base", "mirrored", "both")
 #: Seconds kept at the end of the budget for writing the weights and the record.
 SAVE_SECONDS = 1.0
 #: progress(stage, done, total, message), as reconstruct's.
@@ -77,9 +77,9 @@ class AdaptResult:
         loss = f"held-out loss {held.get('base', 0):.4f} -> {held.get('adapted', held.get('best', 0)):.4f}"
         again = " (reused)" if self.reused else ""
         if self.adapted:
-            alt = self.estimator.alternative
-            chosen = "" if alt is None else \
-                f", depth chosen per pixel with {'the same weights mirrored' if alt.mirrored else 'the base weights'}"
+            alts = self.estimator.candidates
+            chosen = "" if not alts else ", depth chosen per pixel with " + " and ".join(
+                "the same weights mirrored" if a.mirrored else "the base weights" for a in alts)
             return f"adapted in {r['steps']} steps{again}, {loss}{chosen}"
         return f"base weights kept{again}: {r['reason']} ({loss})"
 
@@ -101,7 +101,7 @@ def check_config(config: AdaptConfig) -> None:
     if not (isinstance(config.choice_window, int) and config.choice_window >= 1 and config.choice_window % 2):
         raise AdaptError(f"adapt choice_window {config.choice_window}: give an odd whole number of pixels (1, 3, 5, ...)")
     if config.choice_with not in CHOICES:
-        raise AdaptError(f"--adapt-choice-with {config.choice_with!r}: give {' or '.join(CHOICES)}")
+        raise AdaptError(f"--adapt-choice-with {config.choice_with!r}: give {', '.join(CHOICES[:-1])} or {CHOICES[-1]}")
     if not 0 <= config.choice_margin < 1:
         raise AdaptError(f"adapt choice_margin {config.choice_margin}: give a share in [0, 1)")
     if not 0 < config.holdout < 1 or config.max_holdout < 1 or config.check_every < 1 or config.patience < 1:
@@ -160,7 +160,8 @@ def _adapted_estimator(base, path: Path, config: AdaptConfig):
     """A DepthEstimator of the adapted weights at ``path``, run as ``base`` is (device, precision,
     tuning, Gauss-Newton steps, spatial propagation), naming the base weights (``adapted_from``); with
     ``config.choose``, its alternative (each pixel's depth chosen between the two:
-    fastmvs_cli.depth_choice) is the same network run mirrored (``choice_with`` "mirrored") or ``base``."""
+    fastmvs_cli.depth_choice) is the same network run mirrored (``choice_with`` "mirrored") or ``base``,
+    or, "both", the mirrored one with ``base`` as its own alternative (three candidates)."""
     from fastmvs_cli.estimator import DepthEstimator
     from fastmvs_cli.weights import load_model, weights_id
 
@@ -172,7 +173,8 @@ def _adapted_estimator(base, path: Path, config: AdaptConfig):
 
     alt = None
     if config.choose:
-        alt = estimator(mirrored=True) if config.choice_with == "mirrored" else base
+        alt = {"base": base, "mirrored": estimator(mirrored=True),
+               "both": estimator(mirrored=True, alternative=base)}[config.choice_with]
     return estimator(alternative=alt, choice_window=config.choice_window, choice_margin=config.choice_margin)
 
 

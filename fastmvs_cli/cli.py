@@ -351,8 +351,9 @@ ADAPT_CHOICE_OPT = typer.Option(AdaptConfig.choose, "--adapt-choice/--no-adapt-c
                                      "pixel, the depth the sources confirm better (the depth stage takes about twice as "
                                      "long).")
 ADAPT_CHOICE_WITH_OPT = typer.Option(AdaptConfig.choice_with, "--adapt-choice-with",
-                                     help="The second network of --adapt-choice: 'base' (the base weights) or 'mirrored' (the "
-                                          "adapted weights on every view mirrored left to right).")
+                                     help="The second network of --adapt-choice: 'base' (the base weights), 'mirrored' (the "
+                                          "adapted weights on every view mirrored left to right) or 'both' (a third "
+                                          "network pass).")
 
 
 def ray_config(ray: Optional[str], actors: Optional[int] = None,

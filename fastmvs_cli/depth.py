@@ -91,9 +91,14 @@ def _choice_settings(estimator) -> dict:
     alt = estimator.alternative
     if alt is None:
         return {}
-    mirrored = {"mirrored": True} if alt.mirrored else {}  # absent for the base weights, as before
-    return {"choice": {"weights": alt.weights_id, **mirrored, "window": int(estimator.choice_window),
-                       "margin": float(estimator.choice_margin)}}
+
+    def mirrored(e):  # absent for the base weights, as before
+        return {"mirrored": True} if e.mirrored else {}
+
+    # more candidates (the alternative's own alternative, ...) under "also"; none with one, as before
+    also = [{"weights": e.weights_id, **mirrored(e)} for e in estimator.candidates[1:]]
+    return {"choice": {"weights": alt.weights_id, **mirrored(alt), "window": int(estimator.choice_window),
+                       "margin": float(estimator.choice_margin), **({"also": also} if also else {})}}
 
 
 def _spatial_settings(estimator) -> dict:
@@ -399,22 +404,27 @@ def infer_view(estimator, scene, plan, cache: FeatureCache | None = None) -> dic
 def infer_two_pass(estimator, scene, plan, cache: FeatureCache | None = None):
     """infer_view, then, for a view with a second pass (``plan.depth.second_pass``), infer_view again
     over the range narrowed to its confident first-pass depths (views.narrowed_range); with an
-    ``estimator.alternative``, the same with it, and each pixel's depth chosen between the two
-    (fastmvs_cli.depth_choice); then the spatial propagation (``estimator.spatial``,
+    ``estimator.alternative``, the same with it (and with its alternative, ...: estimator.candidates),
+    and each pixel's depth chosen among them (fastmvs_cli.depth_choice); then the spatial propagation (``estimator.spatial``,
     fastmvs_cli.spatial_propagation). -> (maps, the plan of the last pass: its range goes into the
     cam.txt)."""
     from fastmvs_cli.depth_choice import choose_depth, view_inputs
 
     maps, last = _one_estimator_two_pass(estimator, scene, plan, cache)
-    alt = estimator.alternative
     inputs = None  # the views at the maps' size, read once for the choice and the propagation
-    if alt is not None:
-        maps = {k: v.copy() for k, v in maps.items()}  # the two may share buffers (reuse_buffers)
-        other, _ = _one_estimator_two_pass(alt, scene, plan, cache.alternative if cache is not None else None)
+    if estimator.alternative is not None:
+        maps = {k: v.copy() for k, v in maps.items()}  # the passes may share buffers (reuse_buffers)
+        others, alt_cache = [], cache
+        for alt in estimator.candidates:  # the alternative, its alternative, ...
+            alt_cache = alt_cache.alternative if alt_cache is not None else None
+            other = _one_estimator_two_pass(alt, scene, plan, alt_cache)[0]
+            others.append({k: v.copy() for k, v in other.items()})
         inputs = view_inputs(scene, plan, maps["refined_depth"].shape, cache)
-        maps, share = choose_depth(scene, plan, maps, other, estimator.choice_window, estimator.choice_margin,
-                                   inputs)
-        log.info("depth %s: %.1f %% of the pixels from %s", plan.ref.name, 100 * share, alt.weights_id)
+        maps, shares = choose_depth(scene, plan, maps, others, estimator.choice_window, estimator.choice_margin,
+                                    inputs)
+        log.info("depth %s: %s", plan.ref.name, ", ".join(
+            f"{100 * sh:.1f} % of the pixels from {alt.weights_id}{' mirrored' if alt.mirrored else ''}"
+            for sh, alt in zip(shares, estimator.candidates)))
     if estimator.spatial.sweeps:
         from fastmvs_cli.spatial_propagation import propagate
 

@@ -1,5 +1,6 @@
-"""The depth stage's per-pixel choice between two networks' depth maps of one view (``--adapt``:
-the scene-adapted weights and their base weights): at each pixel the depth whose photometric
+"""The depth stage's per-pixel choice between two (or more) networks' depth maps of one view
+(``--adapt``: the scene-adapted weights and their base weights, or the same weights mirrored, or
+both): at each pixel the depth whose photometric
 error against the view's sources (:mod:`fastmvs_cli.photometric`, at the depth map's resolution),
 averaged over a ``window`` x ``window`` neighbourhood, is lower (the second map's by at least the
 share ``margin``); its confidence goes with it.
@@ -66,17 +67,25 @@ def photometric_cost(inputs, depth: np.ndarray, window: int) -> np.ndarray:
 
 
 @torch.inference_mode()
-def choose_depth(scene, plan, maps: dict[str, np.ndarray], other: dict[str, np.ndarray],
-                 window: int, margin: float = 0.0, inputs=None) -> tuple[dict[str, np.ndarray], float]:
+def choose_depth(scene, plan, maps: dict[str, np.ndarray], other, window: int, margin: float = 0.0,
+                 inputs=None) -> tuple[dict[str, np.ndarray], float | list[float]]:
     """``maps`` with refined_depth and confidence taken from ``other`` where its depth's photometric
     cost is lower by at least the share ``margin`` (both: infer_view's maps of ``plan``, [h, w]).
-    -> (maps, share of pixels from ``other``). The other stages' maps (coarse, propagated) stay
-    ``maps``'; inputs: :func:`view_inputs` of the plan at the maps' size, when already read."""
-    depth, alt = maps["refined_depth"], other["refined_depth"]
+    -> (maps, share of pixels from ``other``). ``other`` may be a list of such maps, more
+    candidates: each pixel from the one of lowest cost, ``maps``' cost lowered by ``margin`` first
+    (ties: the earlier), -> (maps, each one's share). The other stages' maps (coarse, propagated)
+    stay ``maps``'; inputs: :func:`view_inputs` of the plan at the maps' size, when already read."""
+    others = other if isinstance(other, list) else [other]
+    depth = maps["refined_depth"]
     if inputs is None:
         inputs = view_inputs(scene, plan, depth.shape)
-    pick = photometric_cost(inputs, alt, window) < (1.0 - margin) * photometric_cost(inputs, depth, window)
+    # [1 + n, h, w]: with one other, pick = cost(other) < (1 - margin) * cost(maps), as argmin
+    cost = np.stack([(1.0 - margin) * photometric_cost(inputs, depth, window)]
+                    + [photometric_cost(inputs, o["refined_depth"], window) for o in others])
+    k = cost.argmin(0)[None]  # [1, h, w]: 0 keeps maps
     out = dict(maps)
-    out["refined_depth"] = np.where(pick, alt, depth).astype(np.float32)
-    out["confidence"] = np.where(pick, other["confidence"], maps["confidence"]).astype(np.float32)
-    return out, float(pick.mean())
+    for key in ("refined_depth", "confidence"):
+        stack = np.stack([maps[key]] + [o[key] for o in others])
+        out[key] = np.take_along_axis(stack, k, 0)[0].astype(np.float32)
+    shares = [float((k == j).mean()) for j in range(1, len(others) + 1)]
+    return out, shares if isinstance(other, list) else shares[0]

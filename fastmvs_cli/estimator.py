@@ -35,7 +35,8 @@ class DepthEstimator:
     alternative: "DepthEstimator | None" = None
     """Another estimator run on every view too (the base weights of adapted ones): each pixel keeps
     the depth its sources confirm better (fastmvs_cli.depth_choice: errors averaged over
-    ``choice_window`` pixels a side; the alternative's must be ``choice_margin`` lower)."""
+    ``choice_window`` pixels a side; the alternative's must be ``choice_margin`` lower). Its own
+    alternative, if any, is one more candidate of this estimator's choice (``candidates``)."""
     mirrored: bool = False
     """Every view run mirrored left to right, the cameras and the world with it, and the outputs
     mirrored back (depth.mirrored_input, geometry.mirror_cameras): the same geometry seen by a
@@ -56,6 +57,16 @@ class DepthEstimator:
         return self.run.stage_times
 
     @property
+    def candidates(self) -> list["DepthEstimator"]:
+        """The estimators of the per-pixel choice besides this one, in order: the alternative, its
+        alternative, ... ([] without one)."""
+        out, alt = [], self.alternative
+        while alt is not None:
+            out.append(alt)
+            alt = alt.alternative
+        return out
+
+    @property
     def caches_features(self) -> bool:
         """Whether an image's features can be reused across reference views: only with running
         BatchNorm statistics (with batch statistics they depend on the other images of the batch)."""
@@ -67,10 +78,10 @@ class DepthEstimator:
         if self.device.type == "cpu" and self.run.scratch is None:
             self.run.scratch = Scratch()
             self.run.tuning = dataclasses.replace(self.run.tuning, trim_memory=False)
-            alt = self.alternative
-            if alt is not None and alt.device == self.device:  # one view at a time: one set of buffers
-                alt.run.scratch, alt.run.tuning = self.run.scratch, dataclasses.replace(alt.run.tuning,
-                                                                                        trim_memory=False)
+            for alt in self.candidates:
+                if alt.device == self.device:  # one view at a time: one set of buffers
+                    alt.run.scratch, alt.run.tuning = self.run.scratch, dataclasses.replace(alt.run.tuning,
+                                                                                            trim_memory=False)
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
                 depth_values: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -130,48 +130,52 @@ def test_rerun_reuses_the_adapted_weights(runs, project, model, tmp_path):
 def test_each_depth_is_the_adapted_or_the_second_networks_chosen_by_the_sources(runs, project, model, tmp_path):
     """AdaptConfig.choose (the default): every pixel of an adapted workspace's depth maps is the
     adapted weights' depth there or the second network's: the base weights (``choice_with``
-    "base", the default) or the same weights run mirrored ("mirrored"); both are used, and
-    made_with records the choice. The same adapted weights without it (``choose=False``, reused,
-    not trained again) give the adapted weights' maps alone; the chosen maps are as close to the
-    exact depth as those (on real scenes closer: docs/measurements.md) and much closer than the base
-    weights'."""
+    "base", the default), the same weights run mirrored ("mirrored") or either of them ("both",
+    three candidates); each is used, and made_with records the choice. The same adapted weights
+    without it (``choose=False``, reused, not trained again) give the adapted weights' maps alone;
+    the chosen maps are as close to the exact depth as those (on real scenes closer:
+    docs/measurements.md) and much closer than the base weights'."""
     import dataclasses
 
     base, adapted = runs
-    ws = {k: tmp_path / k for k in ("alone", "mirrored", "with_mirrored")}
+    ws = {k: tmp_path / k for k in ("alone", "mirrored", "with_mirrored", "with_both")}
     for w in ws.values():
         shutil.copytree(adapted.workspace / ADAPT_DIR, w / ADAPT_DIR)
     alone = _reconstruct(project, ws["alone"], model, replace(ADAPT, choose=False))
     assert alone.adapt["reused"] and alone.adapt["result"] == "adapted" and alone.computed == 6
-    with_mirrored = _reconstruct(project, ws["with_mirrored"], model, replace(ADAPT, choice_with="mirrored"))
-    assert with_mirrored.adapt["reused"] and with_mirrored.computed == 6
+    for key, choice in (("with_mirrored", "mirrored"), ("with_both", "both")):
+        run = _reconstruct(project, ws[key], model, replace(ADAPT, choice_with=choice))
+        assert run.adapt["reused"] and run.computed == 6
     # the adapted weights' maps of the mirrored views alone
     scene = fm.load_scene(project.path, workspace=ws["mirrored"], config=SCENE)
     own = fm.adapt_model(scene, model, ws["mirrored"], VIEWS, replace(ADAPT, choose=False))
     assert own.reused and own.estimator.alternative is None
     fm.compute_depth_maps(scene, dataclasses.replace(own.estimator, mirrored=True), ws["mirrored"], VIEWS)
     tuned = weights_id(adapted.workspace / ADAPT_DIR / WEIGHTS_NAME)
-    cases = {"chosen": (adapted.workspace, base.workspace, {"weights": model.weights_id}),
-             "chosen_mirrored": (ws["with_mirrored"], ws["mirrored"], {"weights": tuned, "mirrored": True})}
+    mirrored, plain = {"weights": tuned, "mirrored": True}, {"weights": model.weights_id}
+    cases = {"chosen": (adapted.workspace, [base.workspace], plain),
+             "chosen_mirrored": (ws["with_mirrored"], [ws["mirrored"]], mirrored),
+             "chosen_both": (ws["with_both"], [ws["mirrored"], base.workspace], {**mirrored, "also": [plain]})}
     for key, (chosen_ws, other_ws, who) in cases.items():
-        from_other = []
+        from_other = []  # [views, candidates]: share of each view's pixels from each other map
         for name in project.names:
             stem = depth_io.stem_of(name)
-            chosen, mine, other = (depth_io.read_pfm(w / "depth" / f"{stem}.pfm")
-                                   for w in (chosen_ws, ws["alone"], other_ws))
-            assert np.all((chosen == mine) | (chosen == other)), (key, name)
-            from_other.append(np.mean((chosen == other) & (chosen != mine)))
+            chosen, mine = (depth_io.read_pfm(w / "depth" / f"{stem}.pfm") for w in (chosen_ws, ws["alone"]))
+            others = [depth_io.read_pfm(w / "depth" / f"{stem}.pfm") for w in other_ws]
+            assert np.all((chosen == mine) | np.any([chosen == o for o in others], axis=0)), (key, name)
+            from_other.append([np.mean((chosen == o) & (chosen != mine)) for o in others])
             made = json.loads((chosen_ws / "depth" / f"{stem}.made_with.json").read_text())
             assert made["choice"] == {**who, "window": ADAPT.choice_window, "margin": ADAPT.choice_margin}
             assert "choice" not in json.loads((ws["alone"] / "depth" / f"{stem}.made_with.json").read_text())
-        assert 0.02 < np.mean(from_other) < 0.98, (key, from_other)
+        shares = np.mean(from_other, axis=0)
+        assert np.all(shares > 0.02) and shares.sum() < 0.98, (key, shares)
     errors = {k: _relative_errors(project, w) for k, w in
               (("base", base.workspace), ("alone", ws["alone"]), ("chosen", adapted.workspace),
-               ("chosen_mirrored", ws["with_mirrored"]))}
+               ("chosen_mirrored", ws["with_mirrored"]), ("chosen_both", ws["with_both"]))}
     within = {k: float(np.mean(e < 0.01)) for k, e in errors.items()}
     # measured (6 views 160x128, 20 steps): within 1 % of the exact depth base 54.3, alone 60.8,
-    # chosen with the base weights 60.9, chosen with the mirrored views 63.7 %
-    for key in ("chosen", "chosen_mirrored"):
+    # chosen with the base weights 60.9, with the mirrored views 63.7, with both 63.6 %
+    for key in ("chosen", "chosen_mirrored", "chosen_both"):
         assert within[key] > within["base"] + 0.03 and within[key] >= within["alone"] - 0.002, within
         assert errors[key].mean() < 0.9 * errors["base"].mean(), {k: e.mean() for k, e in errors.items()}
 

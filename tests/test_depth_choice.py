@@ -55,6 +55,28 @@ def test_a_wrong_patch_is_taken_from_the_other_map(rendered):
     assert err_after < 0.1 * err_before
 
 
+def test_with_more_candidates_each_pixel_takes_the_lowest_cost(rendered):
+    """Three candidates (--adapt-choice-with both): where the first map is wrong and the second is
+    wrong too (in the other direction, still better than a wrong first map), the exact third map
+    wins the square; with a single other map given as a list, the same result as before."""
+    scene, plan, gt = rendered
+    wrong, square = _patched(gt, 1.04)
+    wrong2, _ = _patched(gt, 0.98)
+    conf = [np.full_like(gt, c) for c in (0.25, 0.5, 0.75)]
+    maps = {"refined_depth": wrong, "confidence": conf[0]}
+    others = [{"refined_depth": wrong2, "confidence": conf[1]}, {"refined_depth": gt, "confidence": conf[2]}]
+    out, shares = choose_depth(scene, plan, maps, others, 5)
+    assert isinstance(shares, list) and len(shares) == 2
+    took_gt = out["confidence"] == 0.75
+    assert np.mean(took_gt[square]) > 0.8 and shares[1] > shares[0]
+    assert np.abs(out["refined_depth"] - gt)[square].mean() < 0.25 * np.abs(wrong - gt)[square].mean()
+    for c, o in zip((0.5, 0.75), others):  # each pixel's depth comes with its confidence
+        assert np.array_equal(out["refined_depth"][out["confidence"] == c], o["refined_depth"][out["confidence"] == c])
+    one, share = choose_depth(scene, plan, maps, others[1], 5)
+    listed, (share_listed,) = choose_depth(scene, plan, maps, others[1:], 5)
+    assert share == share_listed and all(np.array_equal(one[k], listed[k]) for k in one)
+
+
 def test_ray_actors_rebuild_the_alternative(rendered):
     """An estimator with an alternative (as --adapt makes it) travels to Ray actors whole: the
     actors' copy has the alternative's weights, whether it runs mirrored and the window, so their
@@ -86,6 +108,13 @@ def test_ray_actors_rebuild_the_alternative(rendered):
     assert copy.alternative.mirrored and not copy.mirrored and copy.alternative.weights_id == "adapted:0"
     assert made_with(plan, copy) == made_with(plan, est)
     assert made_with(plan, est)["choice"] == {"weights": "adapted:0", "mirrored": True, "window": 7, "margin": 0.05}
+    # --adapt-choice-with both: the mirrored weights, then the base weights as its own alternative
+    est = dataclasses.replace(est, alternative=dataclasses.replace(mirrored, alternative=base))
+    copy = build_estimator(model_spec(est), torch.device("cpu"))
+    assert [(e.weights_id, e.mirrored) for e in copy.candidates] == [("adapted:0", True), (base.weights_id, False)]
+    assert made_with(plan, copy) == made_with(plan, est)
+    assert made_with(plan, est)["choice"] == {"weights": "adapted:0", "mirrored": True, "window": 7, "margin": 0.05,
+                                              "also": [{"weights": base.weights_id}]}
 
 
 def test_view_inputs_from_the_feature_cache_equal_a_fresh_read(rendered):
