@@ -201,11 +201,12 @@ def held_out_loss(model, samples: list, run, config: TrainConfig) -> float:
 
 
 def adapt_estimator(scene, plans: list, base, workspace: Path, config: AdaptConfig = AdaptConfig(),
-                    progress: Progress | None = None) -> AdaptResult:
+                    progress: Progress | None = None, depth_views: int | None = None) -> AdaptResult:
     """Fine-tune ``base`` (a DepthEstimator) on ``scene``'s views as ``plans`` (views.ViewPlan, the
     depth stage's) use them, within ``config``'s budget; see the module docstring. -> the
     estimator for the depth stage and the record. Budget 0 (minutes or max_steps): ``base``, nothing
-    written."""
+    written. ``depth_views``: how many views the depth stage will run with the result (default
+    every plan), for the share of the budget its extra passes take (:func:`training_budget`)."""
     t_start = time.perf_counter()
     tell = progress or (lambda *a: None)
     if config.minutes <= 0 or config.max_steps <= 0:
@@ -228,8 +229,10 @@ def adapt_estimator(scene, plans: list, base, workspace: Path, config: AdaptConf
     threads = torch.get_num_threads()
     if config.cpu_threads > 0 and base.device.type == "cpu":
         torch.set_num_threads(config.cpu_threads)
+    budget = training_budget(scene, plans, base, config, len(plans) if depth_views is None else depth_views,
+                             record, t_start)
     try:
-        record, path = _train(scene, plans, train, held, base, folder, config, record, t_start, tell)
+        record, path = _train(scene, plans, train, held, base, folder, config, record, t_start, budget, tell)
     finally:
         torch.set_num_threads(threads)
     _write_record(folder, record)
@@ -238,6 +241,36 @@ def adapt_estimator(scene, plans: list, base, workspace: Path, config: AdaptConf
     where = f"{path}" if adapted else "the base weights"
     log.info("adaptation: %s; depth with %s", record["reason"], where)
     return AdaptResult(est, adapted, record=record, seconds=time.perf_counter() - t_start)
+
+
+def choice_passes(config: AdaptConfig) -> int:
+    """Network passes per view the depth stage adds with adapted weights: one per candidate of the
+    per-pixel choice besides the adapted weights themselves (none without ``choose``)."""
+    return {"base": 1, "mirrored": 1, "both": 2}[config.choice_with] if config.choose else 0
+
+
+def training_budget(scene, plans: list, base, config: AdaptConfig, depth_views: int, record: dict,
+                    t_start: float) -> float:
+    """Seconds the training may take from ``t_start``: ``config.minutes`` less what the choice's
+    extra depth passes will take (:func:`choice_passes` x ``depth_views`` x the seconds of one pass
+    of ``base`` on the first plan, timed here: its first pass, so if anything an overestimate), at
+    least ``config.min_train_minutes``. Noted in ``record``."""
+    from fastmvs_cli.depth import infer_one_network
+
+    passes = choice_passes(config) * depth_views
+    total = 60.0 * config.minutes
+    if passes == 0:
+        return total
+    t = time.perf_counter()
+    with torch.inference_mode():
+        infer_one_network(base, scene, plans[0], None)
+    pass_s = time.perf_counter() - t
+    budget = max(total - passes * pass_s, 60.0 * min(config.min_train_minutes, config.minutes))
+    record["budget"] = {"minutes": config.minutes, "pass_seconds": round(pass_s, 3), "extra_passes": passes,
+                        "training_seconds": round(budget - (time.perf_counter() - t_start), 2)}
+    log.info("adaptation: %d extra network passes of about %.2f s each in the depth stage; training gets %.0f s",
+             passes, pass_s, budget - (time.perf_counter() - t_start))
+    return budget
 
 
 def _base_record(base) -> dict:
@@ -289,7 +322,7 @@ def _write_record(folder: Path, record: dict) -> None:
 
 
 def _train(scene, plans, train, held, base, folder: Path, config: AdaptConfig, record: dict, t_start: float,
-           tell: Progress) -> tuple[dict, Path]:
+           budget: float, tell: Progress) -> tuple[dict, Path]:
     from fastmvs_cli.train.dataset import MVSTrainDataset
     from fastmvs_cli.train.selfsup import plans_view_set
     from fastmvs_cli.train.trainer import LOG_NAME, Trainer, recalibrate_bn, summarise
@@ -298,7 +331,6 @@ def _train(scene, plans, train, held, base, folder: Path, config: AdaptConfig, r
     train_views = plans_view_set(scene, plans, config.num_depth, scene.model_path.name, train, True)
     held_views = plans_view_set(scene, plans, config.num_depth, scene.model_path.name, held, True)
     tcfg = train_config(config, base, train_views.image_size, any(q % 2 for q in train_views.quarters))
-    budget = 60.0 * config.minutes
     train_set = MVSTrainDataset([train_views], tcfg)
     held_set = MVSTrainDataset([held_views], tcfg, augment=False)
     model = copy.deepcopy(base.model).float()

@@ -120,14 +120,15 @@ def compute_depth_maps(scene, model, workspace: str | Path | None = None, view_c
 
 
 def adapt_model(scene, model, workspace: str | Path | None = None, view_config: ViewConfig = ViewConfig(),
-                config: AdaptConfig = AdaptConfig(), progress=None):
+                config: AdaptConfig = AdaptConfig(), progress=None, depth_views: int | None = None):
     """``model`` (a DepthEstimator) fine-tuned on ``scene``'s own views with the photometric loss,
     within ``config``'s budget, each view with the sources, depth range and turns ``view_config``
     plans for it (fastmvs_cli.adapt: held-out views decide when to stop and whether the adapted
     weights are kept). The weights and their record go to ``WORKSPACE/adapt/`` (default
     ``scene.workspace``); a rerun with the same weights, settings and plans reuses them. ``model``
     is left as it is. -> :class:`fastmvs_cli.adapt.AdaptResult` (``.estimator`` for
-    :func:`compute_depth_maps`, ``.adapted``, ``.record``, ``.message``)."""
+    :func:`compute_depth_maps`, ``.adapted``, ``.record``, ``.message``). ``depth_views``: how many
+    views will be computed with it (default all; the budget leaves time for their extra passes)."""
     from fastmvs_cli import workspace as wspace
     from fastmvs_cli.adapt import adapt_estimator, check_config as check_adapt
     from fastmvs_cli.views import check_config, plan_views
@@ -136,7 +137,7 @@ def adapt_model(scene, model, workspace: str | Path | None = None, view_config: 
     check_adapt(config)
     ws = Path(workspace) if workspace is not None else Path(scene.workspace)
     with wspace.session(ws):
-        return adapt_estimator(scene, plan_views(scene, view_config), model, ws, config, progress)
+        return adapt_estimator(scene, plan_views(scene, view_config), model, ws, config, progress, depth_views)
 
 
 @dataclass

@@ -345,15 +345,16 @@ ADAPT_OPT = typer.Option(False, "--adapt/--no-adapt",
                               "loss; held-out views decide when to stop and whether the result is kept). The adapted "
                               "weights stay in DIR/adapt/ and a rerun reuses them.")
 ADAPT_MINUTES_OPT = typer.Option(AdaptConfig.minutes, "--adapt-minutes",
-                                 help="Budget of --adapt in minutes (0: no adaptation).")
+                                 help="What --adapt may add, in minutes: the training and the depth stage's extra "
+                                      "passes (0: no adaptation).")
 ADAPT_CHOICE_OPT = typer.Option(AdaptConfig.choose, "--adapt-choice/--no-adapt-choice",
-                                help="With adapted weights, run a second network too (--adapt-choice-with) and keep, per "
-                                     "pixel, the depth the sources confirm better (the depth stage takes about twice as "
-                                     "long).")
+                                help="With adapted weights, run other networks too (--adapt-choice-with) and keep, per "
+                                     "pixel, the depth the sources confirm best (the depth stage takes two or three times "
+                                     "as long).")
 ADAPT_CHOICE_WITH_OPT = typer.Option(AdaptConfig.choice_with, "--adapt-choice-with",
-                                     help="The second network of --adapt-choice: 'base' (the base weights), 'mirrored' (the "
-                                          "adapted weights on every view mirrored left to right) or 'both' (a third "
-                                          "network pass).")
+                                     help="The other networks of --adapt-choice: 'both' (two more passes a view), or "
+                                          "'mirrored' (the adapted weights on every view mirrored left to right) or "
+                                          "'base' (the base weights) alone.")
 
 
 def ray_config(ray: Optional[str], actors: Optional[int] = None,
@@ -452,7 +453,7 @@ def depth(
                               f"{scene.workspace / 'undistorted'}", highlight=False, soft_wrap=True)
         verify_images(scene)                            # every image, not only this view's
         if acfg is not None:
-            adaptation = adapt_model(scene, model, scene.workspace, vcfg, acfg)
+            adaptation = adapt_model(scene, model, scene.workspace, vcfg, acfg, depth_views=1)
             model = adaptation.estimator
             console.print(f"adapt: {adaptation.message} ({adaptation.seconds:.1f} s)", highlight=False)
         run = compute_depth_maps(scene, model, scene.workspace, vcfg, views=[view], sources=view_keys(sources),

@@ -330,12 +330,16 @@ class AdaptConfig:
     training recipe is train.config.TrainConfig's, with the fields below; docs/measurements.md,
     "Scene adaptation (issue 20)", has the figures behind the defaults."""
 
-    minutes: float = 3.0
-    """Wall-clock budget of the whole adaptation (hold-out checks, steps, BatchNorm statistics);
-    0: no adaptation (the base weights, exactly as without --adapt). Sized so that a 50-view
-    project on 2 CPU cores takes at most 5 minutes more than without, the second depth pass of
-    ``choose`` included (dtu_scan65, 49 views at the default 1280 px: 5.3 minutes more with 3.5,
-    so 3; docs/measurements.md, "Adapted and base depth, chosen per pixel")."""
+    minutes: float = 4.5
+    """Wall-clock budget of what ``--adapt`` adds to the run: the adaptation (hold-out checks, steps,
+    BatchNorm statistics) and the depth stage's extra network passes of ``choose`` (one per view and
+    candidate: adapt.choice_passes), which are timed on the first view before training
+    (adapt.training_budget); the training gets the rest, at least ``min_train_minutes``. 0: no
+    adaptation (the base weights, exactly as without --adapt). Sized so that a 50-view project on 2
+    CPU cores takes at most 5 minutes more than without (docs/measurements.md, "Three candidates")."""
+    min_train_minutes: float = 1.0
+    """The training's share of ``minutes`` at least, however long the extra passes will take (a
+    project of many views or large images takes longer than ``minutes`` more, as its depth stage does)."""
     max_steps: int = 300
     """Optimizer steps at most (the budget's end on a GPU, where a step takes milliseconds)."""
     lr: float = 2e-5
@@ -375,22 +379,23 @@ class AdaptConfig:
     stage). On the idle 2-core machine two threads took 86 steps in 90 s against 61 with one; on
     cores other work keeps busy, one thread is far faster (2-thread steps 5-10x slower there)."""
     choose: bool = True
-    """With adapted weights, the depth stage runs a second network on every view (``choice_with``)
-    and keeps, per pixel, the depth whose photometric error against the sources is lower
-    (fastmvs_cli.depth_choice): about twice the depth stage's time; more accurate on every real
-    scene we have than the adapted maps alone (docs/measurements.md, "Adapted and base depth,
-    chosen per pixel", "The adapted weights mirrored"). False: the adapted maps."""
-    choice_with: str = "base"
-    """The second network of ``choose``: "base", the base weights (a per-pixel way back to them
-    where the adaptation hurt), or "mirrored", the adapted weights run on every view mirrored left
-    to right (DepthEstimator.mirrored): better on every real scene measured, but on the rendered
-    far-backdrop kind it lost most of the adaptation's gain, where the adapted weights alone are
-    worse than the base weights (docs/measurements.md, "The adapted weights mirrored")."""
+    """With adapted weights, the depth stage runs more networks on every view (``choice_with``)
+    and keeps, per pixel, the depth whose photometric error against the sources is lowest
+    (fastmvs_cli.depth_choice): more accurate on every real scene we have than the adapted maps
+    alone (docs/measurements.md, "Adapted and base depth, chosen per pixel", "The adapted weights
+    mirrored", "Three candidates"). False: the adapted maps, one pass per view."""
+    choice_with: str = "both"
+    """The other candidates of ``choose``: "both" (two more passes per view), the adapted weights run
+    on every view mirrored left to right (DepthEstimator.mirrored: the same geometry, errors
+    elsewhere) and the base weights (a per-pixel way back to them where the adaptation hurt);
+    "mirrored" or "base" alone (one more pass). "both" was the most accurate on every real and
+    rendered kind measured; "mirrored" alone lost the adaptation's gain on the rendered
+    far-backdrop kind, where the adapted weights alone are worse than the base weights."""
     choice_window: int = 5
     """Pixels (of the depth map) on a side of the square over which the choice averages the error."""
     choice_margin: float = 0.05
-    """The second network's depth replaces the adapted one only where its error is at least this
-    share lower (ties and near-ties stay the adapted weights')."""
+    """Another network's depth replaces the adapted one only where its error is at least this share
+    lower (ties and near-ties stay the adapted weights')."""
 
 
 @dataclass(frozen=True)

@@ -410,14 +410,14 @@ def infer_two_pass(estimator, scene, plan, cache: FeatureCache | None = None):
     cam.txt)."""
     from fastmvs_cli.depth_choice import choose_depth, view_inputs
 
-    maps, last = _one_estimator_two_pass(estimator, scene, plan, cache)
+    maps, last = infer_one_network(estimator, scene, plan, cache)
     inputs = None  # the views at the maps' size, read once for the choice and the propagation
     if estimator.alternative is not None:
         maps = {k: v.copy() for k, v in maps.items()}  # the passes may share buffers (reuse_buffers)
         others, alt_cache = [], cache
         for alt in estimator.candidates:  # the alternative, its alternative, ...
             alt_cache = alt_cache.alternative if alt_cache is not None else None
-            other = _one_estimator_two_pass(alt, scene, plan, alt_cache)[0]
+            other = infer_one_network(alt, scene, plan, alt_cache)[0]
             others.append({k: v.copy() for k, v in other.items()})
         inputs = view_inputs(scene, plan, maps["refined_depth"].shape, cache)
         maps, shares = choose_depth(scene, plan, maps, others, estimator.choice_window, estimator.choice_margin,
@@ -437,7 +437,10 @@ def infer_two_pass(estimator, scene, plan, cache: FeatureCache | None = None):
     return maps, last
 
 
-def _one_estimator_two_pass(estimator, scene, plan, cache: FeatureCache | None):
+def infer_one_network(estimator, scene, plan, cache: FeatureCache | None = None):
+    """One estimator's maps of ``plan`` (infer_view), again over the narrowed range for a view with
+    a second pass; no choice, no propagation: what each candidate of the choice costs. -> (maps,
+    the plan of the last pass)."""
     from dataclasses import replace
 
     from fastmvs_cli.views import narrowed_range

@@ -129,21 +129,22 @@ def test_rerun_reuses_the_adapted_weights(runs, project, model, tmp_path):
 
 def test_each_depth_is_the_adapted_or_the_second_networks_chosen_by_the_sources(runs, project, model, tmp_path):
     """AdaptConfig.choose (the default): every pixel of an adapted workspace's depth maps is the
-    adapted weights' depth there or the second network's: the base weights (``choice_with``
-    "base", the default), the same weights run mirrored ("mirrored") or either of them ("both",
-    three candidates); each is used, and made_with records the choice. The same adapted weights
+    adapted weights' depth there or another network's: the same weights run mirrored and the base
+    weights (``choice_with`` "both", the default: three candidates), or one of them ("mirrored",
+    "base"); each is used, and made_with records the choice. The same adapted weights
     without it (``choose=False``, reused, not trained again) give the adapted weights' maps alone;
     the chosen maps are as close to the exact depth as those (on real scenes closer:
     docs/measurements.md) and much closer than the base weights'."""
     import dataclasses
 
     base, adapted = runs
-    ws = {k: tmp_path / k for k in ("alone", "mirrored", "with_mirrored", "with_both")}
+    assert ADAPT.choice_with == "both"  # the default: the runs' adapted workspace
+    ws = {k: tmp_path / k for k in ("alone", "mirrored", "with_mirrored", "with_base")}
     for w in ws.values():
         shutil.copytree(adapted.workspace / ADAPT_DIR, w / ADAPT_DIR)
     alone = _reconstruct(project, ws["alone"], model, replace(ADAPT, choose=False))
     assert alone.adapt["reused"] and alone.adapt["result"] == "adapted" and alone.computed == 6
-    for key, choice in (("with_mirrored", "mirrored"), ("with_both", "both")):
+    for key, choice in (("with_mirrored", "mirrored"), ("with_base", "base")):
         run = _reconstruct(project, ws[key], model, replace(ADAPT, choice_with=choice))
         assert run.adapt["reused"] and run.computed == 6
     # the adapted weights' maps of the mirrored views alone
@@ -153,9 +154,9 @@ def test_each_depth_is_the_adapted_or_the_second_networks_chosen_by_the_sources(
     fm.compute_depth_maps(scene, dataclasses.replace(own.estimator, mirrored=True), ws["mirrored"], VIEWS)
     tuned = weights_id(adapted.workspace / ADAPT_DIR / WEIGHTS_NAME)
     mirrored, plain = {"weights": tuned, "mirrored": True}, {"weights": model.weights_id}
-    cases = {"chosen": (adapted.workspace, [base.workspace], plain),
+    cases = {"chosen_base": (ws["with_base"], [base.workspace], plain),
              "chosen_mirrored": (ws["with_mirrored"], [ws["mirrored"]], mirrored),
-             "chosen_both": (ws["with_both"], [ws["mirrored"], base.workspace], {**mirrored, "also": [plain]})}
+             "chosen_both": (adapted.workspace, [ws["mirrored"], base.workspace], {**mirrored, "also": [plain]})}
     for key, (chosen_ws, other_ws, who) in cases.items():
         from_other = []  # [views, candidates]: share of each view's pixels from each other map
         for name in project.names:
@@ -170,14 +171,38 @@ def test_each_depth_is_the_adapted_or_the_second_networks_chosen_by_the_sources(
         shares = np.mean(from_other, axis=0)
         assert np.all(shares > 0.02) and shares.sum() < 0.98, (key, shares)
     errors = {k: _relative_errors(project, w) for k, w in
-              (("base", base.workspace), ("alone", ws["alone"]), ("chosen", adapted.workspace),
-               ("chosen_mirrored", ws["with_mirrored"]), ("chosen_both", ws["with_both"]))}
+              (("base", base.workspace), ("alone", ws["alone"]), ("chosen_base", ws["with_base"]),
+               ("chosen_mirrored", ws["with_mirrored"]), ("chosen_both", adapted.workspace))}
     within = {k: float(np.mean(e < 0.01)) for k, e in errors.items()}
     # measured (6 views 160x128, 20 steps): within 1 % of the exact depth base 54.3, alone 60.8,
     # chosen with the base weights 60.9, with the mirrored views 63.7, with both 63.6 %
-    for key in ("chosen", "chosen_mirrored", "chosen_both"):
+    for key in ("chosen_base", "chosen_mirrored", "chosen_both"):
         assert within[key] > within["base"] + 0.03 and within[key] >= within["alone"] - 0.002, within
         assert errors[key].mean() < 0.9 * errors["base"].mean(), {k: e.mean() for k, e in errors.items()}
+
+
+def test_the_training_leaves_time_for_the_extra_depth_passes(runs, project, model):
+    """AdaptConfig.minutes is what --adapt adds: the training gets it less the choice's extra passes
+    (choice_passes per view, each timed on the first view), at least min_train_minutes; without
+    the choice, all of it. The runs' record says what it got."""
+    import time
+
+    from fastmvs_cli.adapt import choice_passes, training_budget
+    from fastmvs_cli.views import plan_views
+
+    rec = json.loads((runs[1].workspace / ADAPT_DIR / RECORD_NAME).read_text())["budget"]
+    assert rec["extra_passes"] == 2 * 6 and rec["pass_seconds"] > 0
+    assert rec["training_seconds"] <= 60 * ADAPT.minutes - rec["extra_passes"] * rec["pass_seconds"]
+    assert [choice_passes(replace(ADAPT, choice_with=c)) for c in ("both", "mirrored", "base")] == [2, 1, 1]
+    assert choice_passes(replace(ADAPT, choose=False)) == 0
+    scene = fm.load_scene(project.path, config=SCENE)
+    plans = plan_views(scene, VIEWS)
+    cfg = replace(ADAPT, minutes=2.0, min_train_minutes=0.5)
+    t0, record = time.perf_counter(), {}
+    budget = training_budget(scene, plans, model, cfg, 6, record, t0)
+    assert budget == pytest.approx(120.0 - 12 * record["budget"]["pass_seconds"], abs=0.01)  # rounded to ms
+    assert training_budget(scene, plans, model, cfg, 10 ** 6, {}, t0) == 30.0  # the floor
+    assert training_budget(scene, plans, model, replace(cfg, choose=False), 10 ** 6, {}, t0) == 120.0
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
@@ -218,6 +243,7 @@ def test_depth_adapt_records_its_decision(project, tmp_path):
     assert "adapt: " in res.stdout and ("adapted" in res.stdout or "base weights kept" in res.stdout), res.stdout
     made = json.loads(next((ws / "depth").glob("*.made_with.json")).read_text())
     assert ("adapted_from" in made) == (rec["result"] == "adapted")
+    assert rec["budget"]["extra_passes"] == 2  # one view's: its mirrored and base passes
     bad = _cli("depth", str(project.path), "--view", project.names[0], "--output", str(tmp_path / "bad"),
                "--adapt", "--adapt-minutes", "-1")
     assert bad.returncode == 2 and "--adapt-minutes" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
