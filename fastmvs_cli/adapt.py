@@ -6,7 +6,8 @@ Training is ``fastmvs train --colmap``'s (train.trainer.Trainer over a self-supe
 on the depth stage's own view plans: each reference with its own sources, depth range and quarter
 turns. Every k-th planned view is held out as a reference (``AdaptConfig.holdout``); its
 photometric loss, on fixed samples (best sources, centre crop), is measured for the base weights
-first and then every ``check_every`` steps. Training stops at the budget (``minutes``, ``max_steps``)
+first and then every ``check_every`` steps. Training stops at the budget (``minutes``, less the
+time the depth stage's extra passes of the choice will take: :func:`training_budget`; ``max_steps``)
 or after ``patience`` checks without a lower held-out loss; the state with the lowest held-out
 loss is kept, and a copy of it with BatchNorm statistics re-estimated on the scene is one more
 candidate. The adapted weights are used only when a candidate's held-out loss is at least
@@ -253,18 +254,27 @@ def training_budget(scene, plans: list, base, config: AdaptConfig, depth_views: 
                     t_start: float) -> float:
     """Seconds the training may take from ``t_start``: ``config.minutes`` less what the choice's
     extra depth passes will take (:func:`choice_passes` x ``depth_views`` x the seconds of one pass
-    of ``base`` on the first plan, timed here: its first pass, so if anything an overestimate), at
-    least ``config.min_train_minutes``. Noted in ``record``."""
-    from fastmvs_cli.depth import infer_one_network
+    of ``base``, timed here), at least ``config.min_train_minutes``. Noted in ``record``.
+
+    The pass timed is the second of two (the first two plans, through a feature cache as the depth
+    stage runs them): the first pays one-time costs (allocation, thread pools, a GPU's start-up):
+    on dtu_scan65 on 2 CPU cores it took about twice as long as each extra pass of the depth stage,
+    at 640 px and at 1280."""
+    from fastmvs_cli.depth import FeatureCache, infer_one_network
 
     passes = choice_passes(config) * depth_views
     total = 60.0 * config.minutes
     if passes == 0:
         return total
-    t = time.perf_counter()
+    timed = plans[:2]
+    cache = FeatureCache(base, scene) if base.caches_features else None
+    if cache is not None:
+        cache.expect(timed)
     with torch.inference_mode():
-        infer_one_network(base, scene, plans[0], None)
-    pass_s = time.perf_counter() - t
+        for plan in timed:
+            t = time.perf_counter()
+            infer_one_network(base, scene, plan, cache)
+            pass_s = time.perf_counter() - t
     budget = max(total - passes * pass_s, 60.0 * min(config.min_train_minutes, config.minutes))
     record["budget"] = {"minutes": config.minutes, "pass_seconds": round(pass_s, 3), "extra_passes": passes,
                         "training_seconds": round(budget - (time.perf_counter() - t_start), 2)}

@@ -337,7 +337,7 @@ class AdaptConfig:
     (adapt.training_budget); the training gets the rest, at least ``min_train_minutes``. 0: no
     adaptation (the base weights, exactly as without --adapt). Sized so that a 50-view project on 2
     CPU cores takes at most 5 minutes more than without (docs/measurements.md, "Three candidates")."""
-    min_train_minutes: float = 1.0
+    min_train_minutes: float = 0.5
     """The training's share of ``minutes`` at least, however long the extra passes will take (a
     project of many views or large images takes longer than ``minutes`` more, as its depth stage does)."""
     max_steps: int = 300

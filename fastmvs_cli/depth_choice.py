@@ -1,15 +1,15 @@
-"""The depth stage's per-pixel choice between two (or more) networks' depth maps of one view
-(``--adapt``: the scene-adapted weights and their base weights, or the same weights mirrored, or
-both): at each pixel the depth whose photometric
-error against the view's sources (:mod:`fastmvs_cli.photometric`, at the depth map's resolution),
-averaged over a ``window`` x ``window`` neighbourhood, is lower (the second map's by at least the
-share ``margin``); its confidence goes with it.
+"""The depth stage's per-pixel choice among networks' depth maps of one view (``--adapt``: the
+scene-adapted weights, the same weights run mirrored, the base weights): at each pixel the depth
+whose photometric error against the view's sources (:mod:`fastmvs_cli.photometric`, at the depth
+map's resolution), averaged over a ``window`` x ``window`` neighbourhood, is lowest (another map's
+lower than the first's by at least the share ``margin``); its confidence goes with it.
 
-Why: adaptation fixes many pixels and breaks a few others, and the two weights' errors are in
+Why: adaptation fixes many pixels and breaks a few others, and the candidates' errors are in
 different places. At 640 px with our weights, sparse points within 1 %, base / adapted alone /
-chosen: templeSparseRing 95.7 / 96.9 / 97.4 %, dtu_scan65 98.4 / 98.9 / 99.0 % (beyond 10 mm 1.18 /
-0.75 / 0.64 %), the fused clouds no worse than the base weights' (docs/measurements.md, "Adapted and
-base depth, chosen per pixel"). The cost: a second network pass per view.
+chosen with the base weights: templeSparseRing 95.7 / 96.9 / 97.4 %, dtu_scan65 98.4 / 98.9 / 99.0
+% (beyond 10 mm 1.18 / 0.75 / 0.64 %), the fused clouds no worse than the base weights'
+(docs/measurements.md, "Adapted and base depth, chosen per pixel"; three candidates: "Three
+candidates"). The cost: a network pass per view and candidate.
 """
 
 from __future__ import annotations
