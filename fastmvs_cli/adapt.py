@@ -91,6 +91,8 @@ def check_config(config: AdaptConfig) -> None:
 
     if not config.minutes >= 0:
         raise AdaptError(f"--adapt-minutes {config.minutes}: give 0 (off) or more minutes")
+    if not config.min_train_minutes >= 0:
+        raise AdaptError(f"adapt min_train_minutes {config.min_train_minutes}: give 0 or more minutes")
     if config.width % 64 or config.height % 64 or config.width <= 0 or config.height <= 0:
         raise AdaptError(f"adapt size {config.width}x{config.height}: both sides must be positive multiples of 64")
     if config.num_depth % 8 or config.num_depth <= 0:
@@ -227,11 +229,11 @@ def adapt_estimator(scene, plans: list, base, workspace: Path, config: AdaptConf
         record.update(result="skipped", reason="fewer than two views with enough sources")
         _write_record(folder, record)
         return AdaptResult(base, adapted=False, record=record, seconds=time.perf_counter() - t_start)
+    budget = training_budget(scene, plans, base, config, len(plans) if depth_views is None else depth_views,
+                             record, t_start)  # with the depth stage's threads
     threads = torch.get_num_threads()
     if config.cpu_threads > 0 and base.device.type == "cpu":
         torch.set_num_threads(config.cpu_threads)
-    budget = training_budget(scene, plans, base, config, len(plans) if depth_views is None else depth_views,
-                             record, t_start)
     try:
         record, path = _train(scene, plans, train, held, base, folder, config, record, t_start, budget, tell)
     finally:

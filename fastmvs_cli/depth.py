@@ -404,9 +404,9 @@ def infer_view(estimator, scene, plan, cache: FeatureCache | None = None) -> dic
 def infer_two_pass(estimator, scene, plan, cache: FeatureCache | None = None):
     """infer_view, then, for a view with a second pass (``plan.depth.second_pass``), infer_view again
     over the range narrowed to its confident first-pass depths (views.narrowed_range); with an
-    ``estimator.alternative``, the same with it (and with its alternative, ...: estimator.candidates),
-    and each pixel's depth chosen among them (fastmvs_cli.depth_choice); then the spatial propagation (``estimator.spatial``,
-    fastmvs_cli.spatial_propagation). -> (maps, the plan of the last pass: its range goes into the
+    ``estimator.alternative``, the same with it (and with its alternative, ...:
+    estimator.candidates), and each pixel's depth chosen among them (fastmvs_cli.depth_choice); then
+    the spatial propagation (``estimator.spatial``, fastmvs_cli.spatial_propagation). -> (maps, the plan of the last pass: its range goes into the
     cam.txt)."""
     from fastmvs_cli.depth_choice import choose_depth, view_inputs
 

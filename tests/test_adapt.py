@@ -247,6 +247,9 @@ def test_depth_adapt_records_its_decision(project, tmp_path):
     bad = _cli("depth", str(project.path), "--view", project.names[0], "--output", str(tmp_path / "bad"),
                "--adapt", "--adapt-minutes", "-1")
     assert bad.returncode == 2 and "--adapt-minutes" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    bad = _cli("depth", str(project.path), "--view", project.names[0], "--output", str(tmp_path / "bad"),
+               "--adapt", "--adapt-choice-with", "mirror")
+    assert bad.returncode == 2 and "base, mirrored or both" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "bad").exists()
 
 
