@@ -406,8 +406,8 @@ def infer_two_pass(estimator, scene, plan, cache: FeatureCache | None = None):
     over the range narrowed to its confident first-pass depths (views.narrowed_range); with an
     ``estimator.alternative``, the same with it (and with its alternative, ...:
     estimator.candidates), and each pixel's depth chosen among them (fastmvs_cli.depth_choice); then
-    the spatial propagation (``estimator.spatial``, fastmvs_cli.spatial_propagation). -> (maps, the plan of the last pass: its range goes into the
-    cam.txt)."""
+    the spatial propagation (``estimator.spatial``, fastmvs_cli.spatial_propagation). -> (maps, the
+    plan of the last pass: its range goes into the cam.txt)."""
     from fastmvs_cli.depth_choice import choose_depth, view_inputs
 
     maps, last = infer_one_network(estimator, scene, plan, cache)
