@@ -46,7 +46,7 @@ WEIGHTS_NAME = "fastmvsnet_adapted.safetensors"
 RECORD_FORMAT = "fastmvs-adapt-v1"
 
 #: AdaptConfig fields of the depth stage, not of the training: no part of the adaptation's key.
-DEPTH_STAGE_FIELDS = ("choose", "choice_with", "choice_window", "choice_margin")
+DEPTH_STAGE_FIELDS = ("choose", "choice_with", "choice_window", "choice_margin", "choice_max_size")
 #: AdaptConfig.choice_with's values.
 CHOICES = ("base", "mirrored", "both")
 #: Seconds kept at the end of the budget for writing the weights and the record.
@@ -105,6 +105,8 @@ def check_config(config: AdaptConfig) -> None:
         raise AdaptError(f"adapt choice_window {config.choice_window}: give an odd whole number of pixels (1, 3, 5, ...)")
     if config.choice_with not in CHOICES:
         raise AdaptError(f"--adapt-choice-with {config.choice_with!r}: give {', '.join(CHOICES[:-1])} or {CHOICES[-1]}")
+    if not (isinstance(config.choice_max_size, int) and config.choice_max_size >= 0):
+        raise AdaptError(f"adapt choice_max_size {config.choice_max_size}: give a whole number of pixels, or 0")
     if not 0 <= config.choice_margin < 1:
         raise AdaptError(f"adapt choice_margin {config.choice_margin}: give a share in [0, 1)")
     if not 0 < config.holdout < 1 or config.max_holdout < 1 or config.check_every < 1 or config.patience < 1:
@@ -178,7 +180,8 @@ def _adapted_estimator(base, path: Path, config: AdaptConfig):
     if config.choose:
         alt = {"base": base, "mirrored": estimator(mirrored=True),
                "both": estimator(mirrored=True, alternative=base)}[config.choice_with]
-    return estimator(alternative=alt, choice_window=config.choice_window, choice_margin=config.choice_margin)
+    return estimator(alternative=alt, choice_window=config.choice_window, choice_margin=config.choice_margin,
+                     choice_max_size=config.choice_max_size)
 
 
 def _batches(dataset, device: torch.device):
@@ -258,11 +261,11 @@ def training_budget(scene, plans: list, base, config: AdaptConfig, depth_views: 
     extra depth passes will take (:func:`choice_passes` x ``depth_views`` x the seconds of one pass
     of ``base``, timed here), at least ``config.min_train_minutes``. Noted in ``record``.
 
-    The pass timed is the second of two (the first two plans, through a feature cache as the depth
-    stage runs them): the first pays one-time costs (allocation, thread pools, a GPU's start-up):
-    on dtu_scan65 on 2 CPU cores it took about twice as long as each extra pass of the depth stage,
-    at 640 px and at 1280."""
-    from fastmvs_cli.depth import FeatureCache, infer_one_network
+    The pass timed is the second of two (the first two plans at the candidates' size,
+    ``choice_max_size``, through a feature cache as the depth stage runs them): the first pays
+    one-time costs (allocation, thread pools, a GPU's start-up): on dtu_scan65 on 2 CPU cores it
+    took about twice as long as each extra pass of the depth stage, at 640 px and at 1280."""
+    from fastmvs_cli.depth import FeatureCache, candidate_size, infer_one_network
 
     passes = choice_passes(config) * depth_views
     total = 60.0 * config.minutes
@@ -275,7 +278,7 @@ def training_budget(scene, plans: list, base, config: AdaptConfig, depth_views: 
     with torch.inference_mode():
         for plan in timed:
             t = time.perf_counter()
-            infer_one_network(base, scene, plan, cache)
+            infer_one_network(base, scene, plan, cache, candidate_size(plan.ref.camera.size, config.choice_max_size))
             pass_s = time.perf_counter() - t
     budget = max(total - passes * pass_s, 60.0 * min(config.min_train_minutes, config.minutes))
     record["budget"] = {"minutes": config.minutes, "pass_seconds": round(pass_s, 3), "extra_passes": passes,

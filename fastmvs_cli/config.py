@@ -396,6 +396,11 @@ class AdaptConfig:
     choice_margin: float = 0.05
     """Another network's depth replaces the adapted one only where its error is at least this share
     lower (ties and near-ties stay the adapted weights')."""
+    choice_max_size: int = 640
+    """Longest side of the other candidates' network images: where the depth stage's are larger, the
+    other networks run on the views resized to this (a quarter of the pixels at the CLI's 1280 px)
+    and their depth and confidence are resized to the adapted maps' size for the choice, so the
+    extra passes leave the training its share of the budget; 0: at the depth stage's size."""
 
 
 @dataclass(frozen=True)

@@ -70,7 +70,7 @@ def made_with(plan, estimator, pad: str = "edge") -> dict:
             "quarters": int(plan.quarters), "source_quarters": plan.view_quarters[1:],
             "depth": [float(r.depth_min), float(r.depth_interval), int(r.num_depth), float(r.depth_max)],
             **_sampling_settings(r), **_gn_settings(estimator), **_adapted_settings(estimator),
-            **_choice_settings(estimator), **_spatial_settings(estimator)}
+            **_choice_settings(estimator, plan), **_spatial_settings(estimator)}
 
 
 def _gn_settings(estimator) -> dict:
@@ -85,9 +85,10 @@ def _adapted_settings(estimator) -> dict:
     return {"adapted_from": estimator.adapted_from} if estimator.adapted_from else {}
 
 
-def _choice_settings(estimator) -> dict:
+def _choice_settings(estimator, plan) -> dict:
     """made_with entry of a per-pixel choice with another estimator (fastmvs_cli.depth_choice):
-    its weights and the window; none without one."""
+    its weights and the window, and the candidates' network size where it is not the view's
+    (candidate_size); none without one."""
     alt = estimator.alternative
     if alt is None:
         return {}
@@ -97,8 +98,10 @@ def _choice_settings(estimator) -> dict:
 
     # more candidates (the alternative's own alternative, ...) under "also"; none with one, as before
     also = [{"weights": e.weights_id, **mirrored(e)} for e in estimator.candidates[1:]]
+    size = candidate_size(plan.ref.camera.size, estimator.choice_max_size)
     return {"choice": {"weights": alt.weights_id, **mirrored(alt), "window": int(estimator.choice_window),
-                       "margin": float(estimator.choice_margin), **({"also": also} if also else {})}}
+                       "margin": float(estimator.choice_margin), **({"also": also} if also else {}),
+                       **({"size": list(size)} if size else {})}}
 
 
 def _spatial_settings(estimator) -> dict:
@@ -354,18 +357,20 @@ def mirrored_input(estimator, img: np.ndarray, K: np.ndarray) -> tuple[np.ndarra
 
 
 @torch.inference_mode()
-def infer_view(estimator, scene, plan, cache: FeatureCache | None = None) -> dict[str, np.ndarray]:
+def infer_view(estimator, scene, plan, cache: FeatureCache | None = None,
+               size: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
     """Run the network (a :class:`fastmvs_cli.estimator.DepthEstimator`) on one plan. -> maps [h, w]
     float32: refined_depth, confidence (both at half the view's network size, the padding cropped
     off), coarse_depth, propagated_depth (1/8, 1/4, rounded up); the seconds per stage are left in
-    estimator.stage_times."""
+    estimator.stage_times. size: (W, H) of the network images instead of the reference's own
+    (every view resized to it, as sources of another camera always are: :func:`image_tensor`)."""
     from fastmvs_cli.network.fastmvsnet import FeatureSet
 
     if not plan.sources:
         raise ViewError(f"view {plan.ref.name} has no source views; pass --sources or pick another view")
     views = plan.views
     device = estimator.device
-    size = plan.ref.camera.size
+    size = tuple(size) if size is not None else plan.ref.camera.size
     turns = plan.view_quarters  # each view turned (fastmvs_cli.orientation); outputs turned back below
     q = turns[0]
     T = np.stack([turn_cameras(np.eye(3), v.cam_from_world, size, t)[1] for v, t in zip(views, turns)])  # [V, 4, 4]
@@ -415,10 +420,11 @@ def infer_two_pass(estimator, scene, plan, cache: FeatureCache | None = None):
     if estimator.alternative is not None:
         maps = {k: v.copy() for k, v in maps.items()}  # the passes may share buffers (reuse_buffers)
         others, alt_cache = [], cache
+        size = candidate_size(plan.ref.camera.size, estimator.choice_max_size)
         for alt in estimator.candidates:  # the alternative, its alternative, ...
             alt_cache = alt_cache.alternative if alt_cache is not None else None
-            other = infer_one_network(alt, scene, plan, alt_cache)[0]
-            others.append({k: v.copy() for k, v in other.items()})
+            other = infer_one_network(alt, scene, plan, alt_cache, size)[0]
+            others.append({k: resized_map(other[k], maps[k].shape) for k in ("refined_depth", "confidence")})
         inputs = view_inputs(scene, plan, maps["refined_depth"].shape, cache)
         maps, shares = choose_depth(scene, plan, maps, others, estimator.choice_window, estimator.choice_margin,
                                     inputs)
@@ -437,20 +443,41 @@ def infer_two_pass(estimator, scene, plan, cache: FeatureCache | None = None):
     return maps, last
 
 
-def infer_one_network(estimator, scene, plan, cache: FeatureCache | None = None):
-    """One estimator's maps of ``plan`` (infer_view), again over the narrowed range for a view with
-    a second pass; no choice, no propagation: what each candidate of the choice costs. -> (maps,
-    the plan of the last pass)."""
+def infer_one_network(estimator, scene, plan, cache: FeatureCache | None = None,
+                      size: tuple[int, int] | None = None):
+    """One estimator's maps of ``plan`` (infer_view, at ``size`` if given), again over the narrowed
+    range for a view with a second pass; no choice, no propagation: what each candidate of the
+    choice costs. -> (maps, the plan of the last pass)."""
     from dataclasses import replace
 
     from fastmvs_cli.views import narrowed_range
 
-    maps = infer_view(estimator, scene, plan, cache)
+    maps = infer_view(estimator, scene, plan, cache, size)
     narrow = narrowed_range(plan.depth, maps["refined_depth"], maps["confidence"])
     if narrow is not None:
         plan = replace(plan, depth=narrow)
-        maps = infer_view(estimator, scene, plan, cache)
+        maps = infer_view(estimator, scene, plan, cache, size)
     return maps, plan
+
+
+def candidate_size(size: tuple[int, int], max_size: int) -> tuple[int, int] | None:
+    """Network size (W, H) of the choice's other candidates for a reference of network size ``size``:
+    longest side ``max_size``, the aspect kept, even sides (as sizing.network_fit rounds); None
+    where the reference is no larger (or ``max_size`` is 0): the reference's own size."""
+    w, h = size
+    if max_size <= 0 or max(w, h) <= max_size:
+        return None
+    s = max_size / max(w, h)
+    w1, h1 = (max(2, int(np.floor(n * s + 0.5))) for n in (w, h))
+    return w1 + w1 % 2, h1 + h1 % 2
+
+
+def resized_map(a: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """A depth or confidence map [h', w'] resized (bilinear, pixel centres aligned) to ``shape``
+    (h, w); a copy where it has that shape (the passes may share buffers)."""
+    if a.shape == tuple(shape):
+        return a.copy()
+    return cv2.resize(a, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
 
 
 def run_depth(scene, plan, estimator, workspace: Path, save_stages: bool = False, overwrite: bool = True,

@@ -43,6 +43,8 @@ class DepthEstimator:
     network that is not mirror-symmetric, so its errors differ (the adapted weights' alternative)."""
     choice_window: int = AdaptConfig.choice_window
     choice_margin: float = AdaptConfig.choice_margin
+    choice_max_size: int = 0
+    """Longest side of the candidates' network images (depth.candidate_size); 0: the views' own."""
     spatial: SpatialPropagationConfig = field(default_factory=SpatialPropagationConfig)
     """Spatial propagation of every view's depth after the network (and the choice), as the depth
     stage runs it (fastmvs_cli.spatial_propagation); ``SpatialPropagationConfig(sweeps=())``: none."""

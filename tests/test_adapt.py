@@ -181,6 +181,42 @@ def test_each_depth_is_the_adapted_or_the_second_networks_chosen_by_the_sources(
         assert errors[key].mean() < 0.9 * errors["base"].mean(), {k: e.mean() for k, e in errors.items()}
 
 
+def test_the_other_candidates_run_smaller_where_the_views_are_larger(runs, project, model, tmp_path):
+    """AdaptConfig.choice_max_size: where the views' network images are larger, the other
+    candidates run on the views resized to that longest side and their maps are resized back to
+    the adapted maps' size for the choice: every pixel is the adapted weights' depth or the
+    smaller base pass's, resized (depth.resized_map), and made_with records that size."""
+    from fastmvs_cli.depth import FeatureCache, candidate_size, infer_one_network, resized_map
+    from fastmvs_cli.views import plan_views
+
+    size = candidate_size((160, 128), 96)
+    assert size == (96, 78) and candidate_size((160, 128), 160) is None and candidate_size((160, 128), 0) is None
+    ws = {k: tmp_path / k for k in ("alone", "small")}
+    for w in ws.values():
+        shutil.copytree(runs[1].workspace / ADAPT_DIR, w / ADAPT_DIR)
+    _reconstruct(project, ws["alone"], model, replace(ADAPT, choose=False))
+    run = _reconstruct(project, ws["small"], model, replace(ADAPT, choice_with="base", choice_max_size=96))
+    assert run.adapt["reused"] and run.computed == 6
+    scene = fm.load_scene(project.path, config=SCENE)
+    cache = FeatureCache(model, scene)
+    shares = []
+    for plan in plan_views(scene, VIEWS):
+        stem = depth_io.stem_of(plan.ref.name)
+        mine, chosen = (depth_io.read_pfm(ws[k] / "depth" / f"{stem}.pfm") for k in ("alone", "small"))
+        small = infer_one_network(model, scene, plan, cache, size)[0]["refined_depth"]
+        assert small.shape == (39, 48)  # half the candidates' network size
+        other = resized_map(small, mine.shape)
+        from_other = np.isclose(chosen, other, rtol=1e-5, atol=0) & (chosen != mine)
+        assert np.all((chosen == mine) | from_other), plan.ref.name
+        shares.append(from_other.mean())
+        made = json.loads((ws["small"] / "depth" / f"{stem}.made_with.json").read_text())
+        assert made["choice"]["size"] == [96, 78] and made["choice"]["weights"] == model.weights_id
+    assert 0.02 < np.mean(shares) < 0.98, shares
+    # the views no larger than choice_max_size (the default, 640): the candidates at the views' size
+    made = json.loads((runs[1].workspace / "depth" / f"{depth_io.stem_of(project.names[0])}.made_with.json").read_text())
+    assert "size" not in made["choice"]
+
+
 def test_the_training_leaves_time_for_the_extra_depth_passes(runs, project, model):
     """AdaptConfig.minutes is what --adapt adds: the training gets it less the choice's extra passes
     (choice_passes per view, each timed on the first view), at least min_train_minutes; without
