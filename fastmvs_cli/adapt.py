@@ -257,19 +257,24 @@ def choice_passes(config: AdaptConfig) -> int:
 
 def training_budget(scene, plans: list, base, config: AdaptConfig, depth_views: int, record: dict,
                     t_start: float) -> float:
-    """Seconds the training may take from ``t_start``: ``config.minutes`` less what the choice's
-    extra depth passes will take (:func:`choice_passes` x ``depth_views`` x the seconds of one pass
-    of ``base``, timed here), at least ``config.min_train_minutes``. Noted in ``record``.
+    """Seconds the training may take from ``t_start``: ``config.minutes`` less what the choice will
+    add to the depth stage, at least ``config.min_train_minutes``. Noted in ``record``. Per view the
+    choice adds :func:`choice_passes` passes of ``base`` and a photometric cost of each candidate
+    (depth_choice.photometric_cost at the depth map's size; the views at that size are read for the
+    spatial propagation anyway), both timed here, times ``depth_views``.
 
     The pass timed is the second of two (the first two plans at the candidates' size,
     ``choice_max_size``, through a feature cache as the depth stage runs them): the first pays
     one-time costs (allocation, thread pools, a GPU's start-up): on dtu_scan65 on 2 CPU cores it
-    took about twice as long as each extra pass of the depth stage, at 640 px and at 1280."""
-    from fastmvs_cli.depth import FeatureCache, candidate_size, infer_one_network
+    took about twice as long as each extra pass of the depth stage, at 640 px and at 1280. Without
+    the costs, DTU's 49 views at 1280 px added 5.0 minutes with a 4.5-minute budget (the costs of
+    its three 640x480 maps: 0.3 s a view)."""
+    from fastmvs_cli.depth import FeatureCache, candidate_size, infer_one_network, resized_map
+    from fastmvs_cli.depth_choice import photometric_cost, view_inputs
 
-    passes = choice_passes(config) * depth_views
+    per_view = choice_passes(config)
     total = 60.0 * config.minutes
-    if passes == 0:
+    if per_view == 0:
         return total
     timed = plans[:2]
     cache = FeatureCache(base, scene) if base.caches_features else None
@@ -278,13 +283,24 @@ def training_budget(scene, plans: list, base, config: AdaptConfig, depth_views: 
     with torch.inference_mode():
         for plan in timed:
             t = time.perf_counter()
-            infer_one_network(base, scene, plan, cache, candidate_size(plan.ref.camera.size, config.choice_max_size))
+            maps = infer_one_network(base, scene, plan, cache, candidate_size(plan.ref.camera.size,
+                                                                             config.choice_max_size))[0]
             pass_s = time.perf_counter() - t
-    budget = max(total - passes * pass_s, 60.0 * min(config.min_train_minutes, config.minutes))
-    record["budget"] = {"minutes": config.minutes, "pass_seconds": round(pass_s, 3), "extra_passes": passes,
+        W, H = plan.ref.camera.size
+        depth = resized_map(maps["refined_depth"], (-(-H // 2), -(-W // 2)))  # the adapted maps' size
+        inputs = view_inputs(scene, plan, depth.shape, cache)
+        t = time.perf_counter()
+        photometric_cost(inputs, depth, config.choice_window)
+        cost_s = time.perf_counter() - t
+    extra = depth_views * (per_view * pass_s + (per_view + 1) * cost_s)
+    budget = max(total - extra, 60.0 * min(config.min_train_minutes, config.minutes))
+    record["budget"] = {"minutes": config.minutes, "pass_seconds": round(pass_s, 3),
+                        "extra_passes": per_view * depth_views, "cost_seconds": round(cost_s, 3),
+                        "costs": (per_view + 1) * depth_views,
                         "training_seconds": round(budget - (time.perf_counter() - t_start), 2)}
-    log.info("adaptation: %d extra network passes of about %.2f s each in the depth stage; training gets %.0f s",
-             passes, pass_s, budget - (time.perf_counter() - t_start))
+    log.info("adaptation: %d extra network passes of about %.2f s each and %d photometric costs of %.2f s in the "
+             "depth stage; training gets %.0f s", per_view * depth_views, pass_s, (per_view + 1) * depth_views,
+             cost_s, budget - (time.perf_counter() - t_start))
     return budget
 
 

@@ -332,11 +332,12 @@ class AdaptConfig:
 
     minutes: float = 4.5
     """Wall-clock budget of what ``--adapt`` adds to the run: the adaptation (hold-out checks, steps,
-    BatchNorm statistics) and the depth stage's extra network passes of ``choose`` (one per view and
-    candidate: adapt.choice_passes), which are timed on the first view before training
-    (adapt.training_budget); the training gets the rest, at least ``min_train_minutes``. 0: no
-    adaptation (the base weights, exactly as without --adapt). Sized so that a 50-view project on 2
-    CPU cores takes at most 5 minutes more than without (docs/measurements.md, "Three candidates")."""
+    BatchNorm statistics) and what ``choose`` adds to the depth stage (a network pass per view and
+    other candidate, adapt.choice_passes, and each candidate's photometric cost), timed on the
+    second view before training (adapt.training_budget); the training gets the rest, at least
+    ``min_train_minutes``. 0: no adaptation (the base weights, exactly as without --adapt). Sized so
+    that a 50-view project on 2 CPU cores takes at most 5 minutes more than without
+    (docs/measurements.md, "Three candidates", "Smaller candidates")."""
     min_train_minutes: float = 0.5
     """The training's share of ``minutes`` at least, however long the extra passes will take (a
     project of many views or large images takes longer than ``minutes`` more, as its depth stage does)."""

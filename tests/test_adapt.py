@@ -218,17 +218,19 @@ def test_the_other_candidates_run_smaller_where_the_views_are_larger(runs, proje
 
 
 def test_the_training_leaves_time_for_the_extra_depth_passes(runs, project, model):
-    """AdaptConfig.minutes is what --adapt adds: the training gets it less the choice's extra passes
-    (choice_passes per view, each timed on the first view), at least min_train_minutes; without
-    the choice, all of it. The runs' record says what it got."""
+    """AdaptConfig.minutes is what --adapt adds: the training gets it less what the choice adds
+    (choice_passes per view and a photometric cost of each candidate, timed on the second view),
+    at least min_train_minutes; without the choice, all of it. The runs' record says what it got."""
     import time
 
     from fastmvs_cli.adapt import choice_passes, training_budget
     from fastmvs_cli.views import plan_views
 
     rec = json.loads((runs[1].workspace / ADAPT_DIR / RECORD_NAME).read_text())["budget"]
-    assert rec["extra_passes"] == 2 * 6 and rec["pass_seconds"] > 0
-    assert rec["training_seconds"] <= 60 * ADAPT.minutes - rec["extra_passes"] * rec["pass_seconds"]
+    assert rec["extra_passes"] == 2 * 6 and rec["costs"] == 3 * 6
+    assert rec["pass_seconds"] > 0 and rec["cost_seconds"] > 0
+    assert rec["training_seconds"] <= (60 * ADAPT.minutes - rec["extra_passes"] * rec["pass_seconds"]
+                                       - rec["costs"] * rec["cost_seconds"])
     assert [choice_passes(replace(ADAPT, choice_with=c)) for c in ("both", "mirrored", "base")] == [2, 1, 1]
     assert choice_passes(replace(ADAPT, choose=False)) == 0
     scene = fm.load_scene(project.path, config=SCENE)
@@ -236,7 +238,8 @@ def test_the_training_leaves_time_for_the_extra_depth_passes(runs, project, mode
     cfg = replace(ADAPT, minutes=2.0, min_train_minutes=0.5)
     t0, record = time.perf_counter(), {}
     budget = training_budget(scene, plans, model, cfg, 6, record, t0)
-    assert budget == pytest.approx(120.0 - 12 * record["budget"]["pass_seconds"], abs=0.01)  # rounded to ms
+    rec = record["budget"]
+    assert budget == pytest.approx(120.0 - 12 * rec["pass_seconds"] - 18 * rec["cost_seconds"], abs=0.03)  # ms
     assert training_budget(scene, plans, model, cfg, 10 ** 6, {}, t0) == 30.0  # the floor
     assert training_budget(scene, plans, model, replace(cfg, choose=False), 10 ** 6, {}, t0) == 120.0
 

@@ -79,13 +79,13 @@ def test_with_more_candidates_each_pixel_takes_the_lowest_cost(rendered):
 
 def test_ray_actors_rebuild_the_alternative(rendered):
     """An estimator with an alternative (as --adapt makes it) travels to Ray actors whole: the
-    actors' copy has the alternative's weights, whether it runs mirrored and the window, so their
-    made_with agrees."""
+    actors' copy has the alternative's weights, whether it runs mirrored, the window and the
+    candidates' size, so their made_with agrees."""
     import dataclasses
 
     import torch
 
-    from fastmvs_cli.depth import made_with
+    from fastmvs_cli.depth import candidate_size, made_with
     from fastmvs_cli.distributed.depth_actors import build_estimator, model_spec
     from fastmvs_cli.estimator import DepthEstimator
     from shared_data import any_weights
@@ -115,6 +115,13 @@ def test_ray_actors_rebuild_the_alternative(rendered):
     assert made_with(plan, copy) == made_with(plan, est)
     assert made_with(plan, est)["choice"] == {"weights": "adapted:0", "mirrored": True, "window": 7, "margin": 0.05,
                                               "also": [{"weights": base.weights_id}]}
+    # the other candidates at a smaller size (AdaptConfig.choice_max_size) where the view is larger
+    W, H = plan.ref.camera.size
+    est = dataclasses.replace(est, choice_max_size=max(W, H) // 2)
+    copy = build_estimator(model_spec(est), torch.device("cpu"))
+    assert copy.choice_max_size == max(W, H) // 2 and made_with(plan, copy) == made_with(plan, est)
+    assert made_with(plan, est)["choice"]["size"] == list(candidate_size((W, H), max(W, H) // 2))
+    assert "size" not in made_with(plan, dataclasses.replace(est, choice_max_size=max(W, H)))["choice"]
 
 
 def test_view_inputs_from_the_feature_cache_equal_a_fresh_read(rendered):
