@@ -213,7 +213,8 @@ def test_the_other_candidates_run_smaller_where_the_views_are_larger(runs, proje
         assert made["choice"]["size"] == [96, 78] and made["choice"]["weights"] == model.weights_id
     assert 0.02 < np.mean(shares) < 0.98, shares
     # the views no larger than choice_max_size (the default, 640): the candidates at the views' size
-    made = json.loads((runs[1].workspace / "depth" / f"{depth_io.stem_of(project.names[0])}.made_with.json").read_text())
+    stem = depth_io.stem_of(project.names[0])
+    made = json.loads((runs[1].workspace / "depth" / f"{stem}.made_with.json").read_text())
     assert "size" not in made["choice"]
 
 

@@ -81,7 +81,8 @@ def model_spec(estimator) -> dict:
     return {"settings": estimator.settings, "run": estimator.run.settings(),
             "weights_id": estimator.weights_id, "weights_file": estimator.weights_file,
             "adapted_from": estimator.adapted_from, "choice_window": estimator.choice_window,
-            "choice_margin": estimator.choice_margin, "choice_max_size": estimator.choice_max_size, "spatial": estimator.spatial, "mirrored": estimator.mirrored,
+            "choice_margin": estimator.choice_margin, "choice_max_size": estimator.choice_max_size,
+            "spatial": estimator.spatial, "mirrored": estimator.mirrored,
             "alternative": model_spec(alt) if alt is not None else None,
             "state": {k: v.detach().cpu() for k, v in estimator.model.state_dict().items()}}
 
