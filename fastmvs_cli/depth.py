@@ -462,14 +462,15 @@ def infer_one_network(estimator, scene, plan, cache: FeatureCache | None = None,
 
 def candidate_size(size: tuple[int, int], max_size: int) -> tuple[int, int] | None:
     """Network size (W, H) of the choice's other candidates for a reference of network size ``size``:
-    longest side ``max_size``, the aspect kept, even sides (as sizing.network_fit rounds); None
-    where the reference is no larger (or ``max_size`` is 0): the reference's own size."""
-    w, h = size
-    if max_size <= 0 or max(w, h) <= max_size:
+    the reference's network image fitted to longest side ``max_size`` as a project's images are
+    (sizing.network_fit, a pad mode: the aspect kept, even sides); None where the reference is no
+    larger (or ``max_size`` is 0): the reference's own size."""
+    from fastmvs_cli.config import SceneConfig
+    from fastmvs_cli.sizing import network_fit
+
+    if max_size <= 0 or max(size) <= max_size:
         return None
-    s = max_size / max(w, h)
-    w1, h1 = (max(2, int(np.floor(n * s + 0.5))) for n in (w, h))
-    return w1 + w1 % 2, h1 + h1 % 2
+    return network_fit(*size, SceneConfig(max_size=max_size, multiple=8, pad="edge")).size
 
 
 def resized_map(a: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
