@@ -47,8 +47,11 @@ RECORD_FORMAT = "fastmvs-adapt-v1"
 
 #: AdaptConfig fields of the depth stage, not of the training: no part of the adaptation's key.
 DEPTH_STAGE_FIELDS = ("choose", "choice_with", "choice_window", "choice_margin", "choice_max_size")
-#: AdaptConfig.choice_with's values.
-CHOICES = ("base", "mirrored", "both")
+#: AdaptConfig.choice_with's values -> the choice's other candidates besides the adapted weights, in
+#: order: the adapted weights run "mirrored", the "base" weights, always last (_adapted_estimator,
+#: choice_passes).
+CHOICE_CANDIDATES = {"base": ("base",), "mirrored": ("mirrored",), "both": ("mirrored", "base")}
+CHOICES = tuple(CHOICE_CANDIDATES)
 #: Seconds kept at the end of the budget for writing the weights and the record.
 SAVE_SECONDS = 1.0
 #: progress(stage, done, total, message), as reconstruct's.
@@ -176,10 +179,9 @@ def _adapted_estimator(base, path: Path, config: AdaptConfig):
         return DepthEstimator(model, settings, base.device, weights_id(path), path, base.run.settings(),
                               adapted_from=base.weights_id, spatial=base.spatial, **kw)
 
-    alt = None
-    if config.choose:
-        alt = {"base": base, "mirrored": estimator(mirrored=True),
-               "both": estimator(mirrored=True, alternative=base)}[config.choice_with]
+    alt = None  # the candidates chained from the last: each the alternative of the one before
+    for name in reversed(CHOICE_CANDIDATES[config.choice_with] if config.choose else ()):
+        alt = base if name == "base" else estimator(mirrored=True, alternative=alt)
     return estimator(alternative=alt, choice_window=config.choice_window, choice_margin=config.choice_margin,
                      choice_max_size=config.choice_max_size)
 
@@ -252,25 +254,26 @@ def adapt_estimator(scene, plans: list, base, workspace: Path, config: AdaptConf
 def choice_passes(config: AdaptConfig) -> int:
     """Network passes per view the depth stage adds with adapted weights: one per candidate of the
     per-pixel choice besides the adapted weights themselves (none without ``choose``)."""
-    return {"base": 1, "mirrored": 1, "both": 2}[config.choice_with] if config.choose else 0
+    return len(CHOICE_CANDIDATES[config.choice_with]) if config.choose else 0
 
 
 def training_budget(scene, plans: list, base, config: AdaptConfig, depth_views: int, record: dict,
                     t_start: float) -> float:
     """Seconds the training may take from ``t_start``: ``config.minutes`` less what the choice will
     add to the depth stage, at least ``config.min_train_minutes``. Noted in ``record``. Per view the
-    choice adds :func:`choice_passes` passes of ``base`` and a photometric cost of each candidate
-    (depth_choice.photometric_cost at the depth map's size; the views at that size are read for the
-    spatial propagation anyway), both timed here, times ``depth_views``.
+    choice adds :func:`choice_passes` passes of ``base``, the view's depth_choice.ViewPhotometry
+    and a photometric cost of each candidate (depth_choice.photometric_cost at the depth map's size;
+    the views at that size are read for the spatial propagation anyway), all timed here, times
+    ``depth_views``.
 
     The pass timed is the second of two (the first two plans at the candidates' size,
     ``choice_max_size``, through a feature cache as the depth stage runs them): the first pays
     one-time costs (allocation, thread pools, a GPU's start-up): on dtu_scan65 on 2 CPU cores it
     took about twice as long as each extra pass of the depth stage, at 640 px and at 1280. Without
     the costs, DTU's 49 views at 1280 px added 5.0 minutes with a 4.5-minute budget (the costs of
-    its three 640x480 maps: 0.3 s a view)."""
-    from fastmvs_cli.depth import FeatureCache, candidate_size, infer_one_network, resized_map
-    from fastmvs_cli.depth_choice import photometric_cost, view_inputs
+    its three 640x480 maps: then 0.8 s a view)."""
+    from fastmvs_cli.depth import FeatureCache, candidate_size, infer_one_network, map_shape, resized_map
+    from fastmvs_cli.depth_choice import ViewPhotometry, photometric_cost, view_inputs
 
     per_view = choice_passes(config)
     total = 60.0 * config.minutes
@@ -286,16 +289,18 @@ def training_budget(scene, plans: list, base, config: AdaptConfig, depth_views: 
             maps = infer_one_network(base, scene, plan, cache, candidate_size(plan.ref.camera.size,
                                                                              config.choice_max_size))[0]
             pass_s = time.perf_counter() - t
-        W, H = plan.ref.camera.size
-        depth = resized_map(maps["refined_depth"], (-(-H // 2), -(-W // 2)))  # the adapted maps' size
+        depth = resized_map(maps["refined_depth"], map_shape(plan.ref.camera.size))  # the adapted maps' size
         inputs = view_inputs(scene, plan, depth.shape, cache)
         t = time.perf_counter()
-        photometric_cost(inputs, depth, config.choice_window)
-        cost_s = time.perf_counter() - t
-    extra = depth_views * (per_view * pass_s + (per_view + 1) * cost_s)
+        photo = ViewPhotometry(inputs)
+        setup_s = time.perf_counter() - t
+        photometric_cost(photo, depth, config.choice_window)
+        cost_s = time.perf_counter() - t - setup_s
+    extra = depth_views * (per_view * pass_s + setup_s + (per_view + 1) * cost_s)
     budget = max(total - extra, 60.0 * min(config.min_train_minutes, config.minutes))
     record["budget"] = {"minutes": config.minutes, "pass_seconds": round(pass_s, 3),
                         "extra_passes": per_view * depth_views, "cost_seconds": round(cost_s, 3),
+                        "cost_setup_seconds": round(setup_s, 3),
                         "costs": (per_view + 1) * depth_views,
                         "training_seconds": round(budget - (time.perf_counter() - t_start), 2)}
     log.info("adaptation: %d extra network passes of about %.2f s each and %d photometric costs of %.2f s in the "

@@ -243,6 +243,13 @@ def crop_output(a: np.ndarray, pads: tuple[int, int, int, int], input_size: tupl
     return np.ascontiguousarray(a[..., y0:y0 + -(-H // fy), x0:x0 + -(-W // fx)])
 
 
+def map_shape(size: tuple[int, int]) -> tuple[int, int]:
+    """(h, w) of the refined depth and confidence maps of a network image of ``size`` (W, H): half
+    of it, rounded up (:func:`crop_output` at scale 2; turns do not change it: infer_view turns the
+    maps back)."""
+    return -(-size[1] // 2), -(-size[0] // 2)
+
+
 def image_tensor(scene, view, size: tuple[int, int] | None = None) -> tuple[torch.Tensor, np.ndarray]:
     """A view's network image as raw BGR floats [3, H, W] and its K [3, 3].
 

@@ -3,9 +3,10 @@ reference through the depth (pixel centres at +0.5, :func:`fastmvs_cli.geometry.
 per-pixel error ``a (1 - SSIM) / 2 + (1 - a) |I_ref - I_warp|`` (images in 0..1, 3x3 SSIM), the
 minimum over the sources (a pixel occluded in one source is usually seen in another).
 
-The self-supervised loss of training and ``--adapt`` (:mod:`fastmvs_cli.train.selfsup`) and the
-depth stage's per-pixel choice between two networks' depths (:mod:`fastmvs_cli.depth_choice`)
-both use it.
+The self-supervised loss of training and ``--adapt`` (:mod:`fastmvs_cli.train.selfsup`) uses it;
+the depth stage's per-pixel choice between networks' depths and its spatial propagation compute the
+same error with what does not depend on the depth computed once per view
+(:class:`fastmvs_cli.depth_choice.ViewPhotometry`).
 """
 
 from __future__ import annotations
@@ -24,9 +25,10 @@ OUT_OF_FRAME_ERROR = 1e3
 def box_mean(x: torch.Tensor, k: int) -> torch.Tensor:
     """Mean over k x k pixels without padding: x [..., H + k - 1, W + k - 1] -> [..., H, W].
     F.avg_pool2d(x, k, 1) up to rounding (2e-7), as sums of shifted slices: 2-3x faster on the CPU
-    (the spatial propagation's error maps). The training loss and the --adapt choice keep
-    avg_pool2d: a 20-step adaptation on the tests' small render took another checkpoint with these
-    rounding differences, and the measured adapted weights were trained with avg_pool2d."""
+    (depth_choice.ViewPhotometry: the --adapt choice's and the spatial propagation's error maps).
+    The training loss keeps avg_pool2d: a 20-step adaptation on the tests' small render took
+    another checkpoint with these rounding differences, and the measured adapted weights were
+    trained with avg_pool2d."""
     h, w = x.shape[-2] - k + 1, x.shape[-1] - k + 1
     r = sum(x[..., :, i:i + w] for i in range(k))
     return sum(r[..., i:i + h, :] for i in range(k)) * (1.0 / (k * k))

@@ -24,68 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from fastmvs_cli.config import SpatialPropagationConfig
-from fastmvs_cli.depth_choice import SSIM_WEIGHT, UNSEEN_ERROR
-from fastmvs_cli.geometry import pixel_grid, relative_pose, sample
-from fastmvs_cli.photometric import OUT_OF_FRAME_ERROR, box_mean, error_from_parts, in_frame, ssim_from_moments
-
-#: BGR -> grey weights (OpenCV's, ITU-R BT.601).
-GREY = (0.114, 0.587, 0.299)
-
-
-class GreyPhotometry:
-    """The photometric error of depth maps of one view (photometric.photometric_error's, min over
-    the sources, on grey images instead of colour), with everything that does not depend on the
-    depth computed once: the grey images, the reference's 3x3 statistics, the rays. Grey: three
-    times less work than colour for the same result (at 640 px, ours, sparse points within 1 %:
-    dtu_scan65 99.35 vs 99.39 %, templeSparseRing 98.21 vs 98.13 %).
-
-    inputs: depth_choice.view_inputs (images [1, V, 3, h, w] BGR 0-255, K [1, V, 3, 3] at h x w,
-    cam_from_world [1, V, 4, 4])."""
-
-    def __init__(self, inputs):
-        images, K, T = inputs
-        w = torch.tensor(GREY, dtype=images.dtype, device=images.device)[:, None, None]
-        grey = (images[0] * w).sum(1, keepdim=True) / 255.0  # [V, 1, h, w]
-        self.h, self.w = grey.shape[-2:]
-        self.ref = grey[:1]  # [1, 1, h, w]
-        self.src = grey[1:]  # [S, 1, h, w]
-        self.ref_padded = F.pad(self.ref, (1, 1, 1, 1), mode="reflect")
-        self.mx = box_mean(self.ref_padded, 3)
-        self.sx = box_mean(self.ref_padded * self.ref_padded, 3) - self.mx * self.mx
-        S = self.src.shape[0]
-        self.rays = torch.linalg.inv(K[0, 0]) @ pixel_grid(self.h, self.w, images.device)  # [3, hw] (z = 1)
-        rel = torch.stack([relative_pose(T[:, s + 1], T[:, 0])[0] for s in range(S)])  # [S, 4, 4] src_from_ref
-        self.KR = K[0, 1:] @ rel[:, :3, :3]  # [S, 3, 3]
-        self.Kt = K[0, 1:] @ rel[:, :3, 3:4]  # [S, 3, 1]
-
-    def error(self, depth: torch.Tensor) -> torch.Tensor:
-        """depth [1, 1, h, w] -> [h, w] per-pixel error (UNSEEN_ERROR where no source sees a pixel
-        or it has no depth)."""
-        h, w = self.h, self.w
-        p = self.KR @ (self.rays * depth.reshape(1, -1)) + self.Kt  # [S, 3, hw]
-        z = p[:, 2:3]
-        uv = (p[:, :2] / z.clamp(min=1e-8)).view(-1, 2, h, w)
-        y = sample(self.src, uv)  # [S, 1, h, w]
-        inside = in_frame(uv, z.view(-1, 1, h, w), h, w)  # [S, 1, h, w]
-        yp = F.pad(y, (1, 1, 1, 1), mode="reflect")
-        my = box_mean(yp, 3)
-        sy = box_mean(yp * yp, 3) - my * my
-        sxy = box_mean(self.ref_padded * yp, 3) - self.mx * my
-        ssim = ssim_from_moments(self.mx, my, self.sx, sy, sxy)
-        err = error_from_parts(ssim, (self.ref - y).abs(), SSIM_WEIGHT)
-        err = torch.where(inside, err, torch.full_like(err, OUT_OF_FRAME_ERROR)).min(0).values[0]  # [h, w]
-        seen = inside.any(0)[0] & (depth[0, 0] > 0)
-        return torch.where(seen, err, torch.full_like(err, UNSEEN_ERROR))
-
-    def cost(self, depth: torch.Tensor, window: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """(error() box-averaged over ``window`` x ``window`` pixels (edges replicated) [h, w],
-        where some source sees the pixel through ``depth`` (bool [h, w]))."""
-        err = self.error(depth)
-        seen = err < UNSEEN_ERROR
-        if window > 1:
-            err = box_mean(F.pad(err[None, None], (window // 2,) * 4, mode="replicate"), window)[0, 0]
-        return err, seen
-
+from fastmvs_cli.depth_choice import ViewPhotometry
 
 def check_config(config: SpatialPropagationConfig) -> None:
     """Refuse settings that cannot work (one-line ConfigError naming the field)."""
@@ -118,7 +57,7 @@ def propagate(inputs, maps: dict[str, np.ndarray], config: SpatialPropagationCon
     says, computed on ``device`` (the network's); inputs: depth_choice.view_inputs at the maps' size.
     -> (maps, share of pixels changed)."""
     check_config(config)
-    photo = GreyPhotometry(tuple(t.to(device) for t in inputs))
+    photo = ViewPhotometry(tuple(t.to(device) for t in inputs), grey=True)
     depth = torch.from_numpy(np.ascontiguousarray(maps["refined_depth"], np.float32))[None, None].to(device)  # [1, 1, h, w]
     conf = torch.from_numpy(np.ascontiguousarray(maps["confidence"], np.float32))[None, None].to(device)
     start = depth.clone()

@@ -220,8 +220,9 @@ def test_the_other_candidates_run_smaller_where_the_views_are_larger(runs, proje
 
 def test_the_training_leaves_time_for_the_extra_depth_passes(runs, project, model):
     """AdaptConfig.minutes is what --adapt adds: the training gets it less what the choice adds
-    (choice_passes per view and a photometric cost of each candidate, timed on the second view),
-    at least min_train_minutes; without the choice, all of it. The runs' record says what it got."""
+    (choice_passes per view, the view's photometry and a photometric cost of each candidate, timed
+    on the second view), at least min_train_minutes; without the choice, all of it. The runs'
+    record says what it got."""
     import time
 
     from fastmvs_cli.adapt import choice_passes, training_budget
@@ -229,9 +230,9 @@ def test_the_training_leaves_time_for_the_extra_depth_passes(runs, project, mode
 
     rec = json.loads((runs[1].workspace / ADAPT_DIR / RECORD_NAME).read_text())["budget"]
     assert rec["extra_passes"] == 2 * 6 and rec["costs"] == 3 * 6
-    assert rec["pass_seconds"] > 0 and rec["cost_seconds"] > 0
+    assert rec["pass_seconds"] > 0 and rec["cost_seconds"] > 0 and rec["cost_setup_seconds"] >= 0
     assert rec["training_seconds"] <= (60 * ADAPT.minutes - rec["extra_passes"] * rec["pass_seconds"]
-                                       - rec["costs"] * rec["cost_seconds"])
+                                       - 6 * rec["cost_setup_seconds"] - rec["costs"] * rec["cost_seconds"])
     assert [choice_passes(replace(ADAPT, choice_with=c)) for c in ("both", "mirrored", "base")] == [2, 1, 1]
     assert choice_passes(replace(ADAPT, choose=False)) == 0
     scene = fm.load_scene(project.path, config=SCENE)
@@ -240,7 +241,8 @@ def test_the_training_leaves_time_for_the_extra_depth_passes(runs, project, mode
     t0, record = time.perf_counter(), {}
     budget = training_budget(scene, plans, model, cfg, 6, record, t0)
     rec = record["budget"]
-    assert budget == pytest.approx(120.0 - 12 * rec["pass_seconds"] - 18 * rec["cost_seconds"], abs=0.03)  # ms
+    assert budget == pytest.approx(120.0 - 12 * rec["pass_seconds"] - 6 * rec["cost_setup_seconds"]
+                                   - 18 * rec["cost_seconds"], abs=0.03)  # ms
     assert training_budget(scene, plans, model, cfg, 10 ** 6, {}, t0) == 30.0  # the floor
     assert training_budget(scene, plans, model, replace(cfg, choose=False), 10 ** 6, {}, t0) == 120.0
 

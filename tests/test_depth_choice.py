@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import fastmvs_cli as fm
-from fastmvs_cli.depth_choice import choose_depth, photometric_cost, view_inputs
+from fastmvs_cli.depth_choice import ViewPhotometry, choose_depth, photometric_cost, view_inputs
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +31,8 @@ def test_true_depth_has_the_lower_photometric_cost(rendered):
     inputs = view_inputs(scene, plan, gt.shape)
     assert inputs[0].shape == (1, len(plan.views), 3, *gt.shape)
     wrong, square = _patched(gt, 1.04)
-    true_cost, wrong_cost = photometric_cost(inputs, gt, 5), photometric_cost(inputs, wrong, 5)
+    photo = ViewPhotometry(inputs)
+    true_cost, wrong_cost = photometric_cost(photo, gt, 5), photometric_cost(photo, wrong, 5)
     inner = cv2.erode(square.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
     far = ~cv2.dilate(square.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
     assert np.mean(true_cost[inner] < wrong_cost[inner]) > 0.9

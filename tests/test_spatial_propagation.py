@@ -1,7 +1,8 @@
 """The depth stage's spatial propagation (fastmvs_cli.spatial_propagation) on a rendered project
-with exact depth: its grey photometric error is photometric.photometric_error's on grey images, a
-patch of wrong depth inside right depth is repaired from its surroundings, the right depth stays,
-and the depth stage records it in made_with (and leaves it out with --no-spatial-propagation)."""
+with exact depth: its grey photometric error is photometric.photometric_error's on grey images (the
+choice's colour one on the colour images), a patch of wrong depth inside right depth is repaired
+from its surroundings, the right depth stays, and the depth stage records it in made_with (and
+leaves it out with --no-spatial-propagation)."""
 
 from __future__ import annotations
 
@@ -15,9 +16,9 @@ import pytest
 import torch
 
 from fastmvs_cli.config import SpatialPropagationConfig
-from fastmvs_cli.depth_choice import SSIM_WEIGHT, view_inputs
+from fastmvs_cli.depth_choice import GREY, SSIM_WEIGHT, ViewPhotometry, view_inputs
 from fastmvs_cli.photometric import photometric_error
-from fastmvs_cli.spatial_propagation import GREY, GreyPhotometry, propagate, shifted
+from fastmvs_cli.spatial_propagation import propagate, shifted
 from fastmvs_cli.depth_io import read_pfm
 
 FASTMVS = Path(sys.executable).parent / "fastmvs"
@@ -36,15 +37,19 @@ def test_shifted_moves_and_repeats_the_border():
     assert shifted(a, 2, -2)[0, 0].tolist() == [[2, 3, 3, 3], [2, 3, 3, 3], [2, 3, 3, 3]]
 
 
-def test_grey_error_is_the_photometric_error_of_grey_images(rendered):
+@pytest.mark.parametrize("grey", [True, False])
+def test_view_photometry_is_the_photometric_error(rendered, grey):
+    """depth_choice.ViewPhotometry (the propagation's grey error, the choice's colour one) is
+    photometric_error's of the grey or colour images."""
     _, scene, plan, gt = rendered
     inputs = view_inputs(scene, plan, gt.shape)
     images, K, T = inputs
-    grey = (images * torch.tensor(GREY)[None, None, :, None, None]).sum(2, keepdim=True).expand_as(images)
+    if grey:  # three equal channels: the grey error
+        images = (images * torch.tensor(GREY)[None, None, :, None, None]).sum(2, keepdim=True).expand_as(images)
     d = torch.from_numpy(gt)[None, None]
     for depth in (d, d * 1.03):
-        ref, seen = photometric_error(grey, K, T, depth, SSIM_WEIGHT)  # three equal channels: the grey error
-        ours = GreyPhotometry(inputs).error(depth)
+        ref, seen = photometric_error(images, K, T, depth, SSIM_WEIGHT)
+        ours = ViewPhotometry(inputs, grey=grey).error(depth)
         assert seen.any()
         np.testing.assert_allclose(ours[seen[0, 0]].numpy(), ref[seen].numpy(), atol=2e-4)  # float rounding of the warp
         assert (ours[~seen[0, 0]] == 1.0).all()
