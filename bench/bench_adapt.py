@@ -13,7 +13,7 @@ eval`` (DTU with ``--thresholds 1,2,10``, in mm, inside its masks). Columns: the
 points (track >= 3) whose depth is within 1 %, DTU also the median error and the share beyond 10
 mm; the fused cloud by bench_cloud's real-scene score (share of sparse points with a cloud point
 within 0.5 % of their depth, DTU mask recall at 1 mm); the adapt stage's seconds, steps and decision
-(WS/adapt/adapt.json). Workspaces are kept under --out: a rerun only scores (reconstruct skips
+(WS/adapt/adapt.json); reconstruct's wall time and peak RSS (its process's, os.wait4). Workspaces are kept under --out: a rerun only scores (reconstruct skips
 finished work, adapt reuses its record). Writes OUT/results.json and OUT/table.md. Synthetic kinds:
 the share of pixels whose depth is within 1 % of the exact depth (eval's depth_vs_gt) and the fused
 cloud's F-score at 0.5 % of the median depth (bench_cloud's synthetic score).
@@ -23,9 +23,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -41,13 +43,18 @@ REAL = [s for s in SCENES if not s.synthetic]
 FASTMVS = shutil.which("fastmvs") or str(Path(sys.executable).with_name("fastmvs"))
 
 
-def run(cmd: list[str]) -> float:
-    """Run a fastmvs command (output kept out of the table), seconds; a failure stops the bench."""
+def run(cmd: list[str]) -> tuple[float, float]:
+    """Run a fastmvs command (output kept out of the table) -> (seconds, its peak RSS in GB: the
+    process's own, from os.wait4, which subprocess.run does not give); a failure stops the bench."""
     t = time.perf_counter()
-    p = subprocess.run([FASTMVS, *cmd], capture_output=True, text=True)
-    if p.returncode:
-        sys.exit(f"{' '.join(cmd)} failed ({p.returncode}):\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}")
-    return time.perf_counter() - t
+    with tempfile.TemporaryFile("w+") as out:
+        p = subprocess.Popen([FASTMVS, *cmd], stdout=out, stderr=subprocess.STDOUT, text=True)
+        _, status, usage = os.wait4(p.pid, 0)
+        p.returncode = os.waitstatus_to_exitcode(status)
+        if p.returncode:
+            out.seek(0)
+            sys.exit(f"{' '.join(cmd)} failed ({p.returncode}):\n{out.read()[-4000:]}")
+    return time.perf_counter() - t, usage.ru_maxrss / 2 ** 20  # ru_maxrss: KiB on Linux
 
 
 def one(spec, label: str, weights: Path | None, adapt: bool, a) -> dict:
@@ -58,7 +65,7 @@ def one(spec, label: str, weights: Path | None, adapt: bool, a) -> dict:
         cmd += ["--weights", str(weights)]
     if adapt:
         cmd += ["--adapt", "--adapt-minutes", str(a.minutes), "--adapt-choice-with", a.choice_with]
-    seconds = run(cmd)
+    seconds, peak_gb = run(cmd)
     ev = ["eval", str(project), "-o", str(ws)]
     if spec.name == "dtu_scan65":
         ev += ["--thresholds", "1,2,10"]
@@ -66,7 +73,8 @@ def one(spec, label: str, weights: Path | None, adapt: bool, a) -> dict:
     report = json.loads((ws / "eval.json").read_text())
     s = report["depth_vs_sparse"]
     row = {"within_1%": 100 * s["within_rel"]["0.01"], "median_abs": s["median_abs"],
-           "beyond_abs": 100 * s["beyond_abs"] if s["within_abs"] else None, "reconstruct_s": seconds}
+           "beyond_abs": 100 * s["beyond_abs"] if s["within_abs"] else None, "reconstruct_s": seconds,
+           "peak_rss_gb": peak_gb}
     if spec.synthetic:  # the exact depth instead of the sparse points
         row["within_1%"] = 100 * report["depth_vs_gt"]["within_rel"]["0.01"]
     scene = load_scene(project, workspace=ws, config=SceneConfig())
@@ -106,12 +114,20 @@ def adapt_cell(r: dict | None) -> str:
     return f"{r['adapt_s'] / 60:.1f} min, {r['steps']} steps, {kept}"
 
 
+def run_cell(r: dict | None, dtu: bool) -> str:
+    """reconstruct's wall minutes and peak RSS (a rerun that found the work done: its own)."""
+    if not r or r.get("peak_rss_gb") is None:
+        return "-"
+    return f"{r['reconstruct_s'] / 60:.1f} min, {r['peak_rss_gb']:.2f} GB"
+
+
 def table(results: dict) -> str:
     cols = [("ours", "base"), ("ours", "adapt"), ("official", "base"), ("official", "adapt")]
     head = "| scene | " + " | ".join(f"{w} {'--adapt' if m == 'adapt' else ''}".strip() for w, m in cols)
     lines = [head + " | adapt stage (ours / official) |", "|" + " --- |" * 6]
     for parts, fn in ((("depth within 1 %", "exact depth within 1 %"), cell),
-                      (("cloud cover@0.5 %", "cloud F-score@0.5 %"), cloud_cell)):
+                      (("cloud cover@0.5 %", "cloud F-score@0.5 %"), cloud_cell),
+                      (("reconstruct: wall, peak RSS",) * 2, run_cell)):
         for spec in SCENES:
             part = parts[spec.synthetic]
             rs = [results.get(w, {}).get(m, {}).get(spec.name) for w, m in cols]

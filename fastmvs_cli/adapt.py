@@ -267,9 +267,10 @@ def training_budget(scene, plans: list, base, config: AdaptConfig, depth_views: 
     ``depth_views``.
 
     The pass timed is the second of two (the first two plans at the candidates' size,
-    ``choice_max_size``, through a feature cache as the depth stage runs them): the first pays
-    one-time costs (allocation, thread pools, a GPU's start-up): on dtu_scan65 on 2 CPU cores it
-    took about twice as long as each extra pass of the depth stage, at 640 px and at 1280. Without
+    ``choice_max_size``, through a feature cache as the depth stage runs them), and the cost the
+    second of two: the first pays one-time costs (allocation, thread pools, a GPU's start-up): on
+    dtu_scan65 on 2 CPU cores the first pass took about twice as long as each extra pass of the
+    depth stage, at 640 px and at 1280. Without
     the costs, DTU's 49 views at 1280 px added 5.0 minutes with a 4.5-minute budget (the costs of
     its three 640x480 maps: then 0.8 s a view)."""
     from fastmvs_cli.depth import FeatureCache, candidate_size, infer_one_network, map_shape, resized_map
@@ -294,8 +295,10 @@ def training_budget(scene, plans: list, base, config: AdaptConfig, depth_views: 
         t = time.perf_counter()
         photo = ViewPhotometry(inputs)
         setup_s = time.perf_counter() - t
+        photometric_cost(photo, depth, config.choice_window)  # the first pays one-time costs too
+        t = time.perf_counter()
         photometric_cost(photo, depth, config.choice_window)
-        cost_s = time.perf_counter() - t - setup_s
+        cost_s = time.perf_counter() - t
     extra = depth_views * (per_view * pass_s + setup_s + (per_view + 1) * cost_s)
     budget = max(total - extra, 60.0 * min(config.min_train_minutes, config.minutes))
     record["budget"] = {"minutes": config.minutes, "pass_seconds": round(pass_s, 3),
