@@ -13,8 +13,9 @@ eval`` (DTU with ``--thresholds 1,2,10``, in mm, inside its masks). Columns: the
 points (track >= 3) whose depth is within 1 %, DTU also the median error and the share beyond 10
 mm; the fused cloud by bench_cloud's real-scene score (share of sparse points with a cloud point
 within 0.5 % of their depth, DTU mask recall at 1 mm); the adapt stage's seconds, steps and decision
-(WS/adapt/adapt.json); reconstruct's wall time and peak RSS (its process's, os.wait4). Workspaces are kept under --out: a rerun only scores (reconstruct skips
-finished work, adapt reuses its record). Writes OUT/results.json and OUT/table.md. Synthetic kinds:
+(WS/adapt/adapt.json); reconstruct's wall time and peak RSS (its process's, os.wait4). Workspaces
+are kept under --out: a rerun only scores (reconstruct skips finished work, adapt reuses its
+record). Writes OUT/results.json and OUT/table.md. Synthetic kinds:
 the share of pixels whose depth is within 1 % of the exact depth (eval's depth_vs_gt) and the fused
 cloud's F-score at 0.5 % of the median depth (bench_cloud's synthetic score).
 """

@@ -270,9 +270,8 @@ def training_budget(scene, plans: list, base, config: AdaptConfig, depth_views: 
     ``choice_max_size``, through a feature cache as the depth stage runs them), and the cost the
     second of two: the first pays one-time costs (allocation, thread pools, a GPU's start-up): on
     dtu_scan65 on 2 CPU cores the first pass took about twice as long as each extra pass of the
-    depth stage, at 640 px and at 1280. Without
-    the costs, DTU's 49 views at 1280 px added 5.0 minutes with a 4.5-minute budget (the costs of
-    its three 640x480 maps: then 0.8 s a view)."""
+    depth stage, at 640 px and at 1280. Without the costs, DTU's 49 views at 1280 px added 5.0
+    minutes with a 4.5-minute budget (the costs of its three 640x480 maps: then 0.8 s a view)."""
     from fastmvs_cli.depth import FeatureCache, candidate_size, infer_one_network, map_shape, resized_map
     from fastmvs_cli.depth_choice import ViewPhotometry, photometric_cost, view_inputs
 

@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from fastmvs_cli.config import SpatialPropagationConfig
 from fastmvs_cli.depth_choice import ViewPhotometry
 
+
 def check_config(config: SpatialPropagationConfig) -> None:
     """Refuse settings that cannot work (one-line ConfigError naming the field)."""
     from fastmvs_cli.errors import ConfigError
